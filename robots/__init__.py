@@ -1,0 +1,21 @@
+"""Robot models for swept volumes: presets of the paper's Table I and any user URDF.
+
+    from robots import load_robot, link_poses, sample_pairs
+    robot = load_robot("ur5")                      # fetches the model once (see robots.assets)
+    c0, c1 = sample_pairs(robot, seed=0, start=0, count=4)
+    poses = link_poses(robot, robot.interpolate(c0, c1, robot.steps))   # (4, T, L, 4, 4)
+
+This package knows no other project package (kernels, factory, training, evaluation).
+"""
+
+from .assets import AssetError, asset_root, cache_dir
+from .model import GridSpec, Robot, RobotSpec, build_robot, link_poses, steps_for_dt
+from .presets import PRESETS, UserRobot, load_robot
+from .sampling import sample_pairs, uniform
+from .urdf import URDFError
+
+__all__ = [
+    "AssetError", "GridSpec", "PRESETS", "Robot", "RobotSpec", "URDFError", "UserRobot",
+    "asset_root", "build_robot", "cache_dir", "link_poses", "load_robot", "sample_pairs",
+    "steps_for_dt", "uniform",
+]

@@ -1,0 +1,255 @@
+"""URDF reading: prune a URDF to the moving chain(s), resolve meshes, build link geometry.
+
+yourdfpy parses the file (links, joints, mimic tags, geometry); this module keeps the links on
+the paths from ``base_link`` to each tip plus what is rigidly attached to them, writes that
+sub-tree back as URDF text for pytorch-kinematics, and turns each kept link's visual (or
+collision) elements into one triangle mesh in the link frame (the frame pk reports).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+import yourdfpy
+from yourdfpy import urdf as yu
+
+__all__ = ["URDFError", "Tree", "read_tree", "link_geometry", "resolve_mesh_path"]
+
+MOVABLE = ("revolute", "continuous", "prismatic")
+SUPPORTED = MOVABLE + ("fixed",)
+MESH_SUFFIXES = (".stl", ".dae", ".obj", ".ply", ".glb", ".gltf")
+
+
+class URDFError(ValueError):
+    """A URDF that cannot be used; the message names the file and the element."""
+
+
+@dataclass
+class Tree:
+    """The kept part of a URDF: links and joints in parent-before-child order.
+
+    ``joints`` holds every kept joint; ``movable`` the names of the movable ones, in order.
+    ``urdf_text`` is the pruned (and scaled) URDF that pytorch-kinematics builds its chain from.
+    """
+
+    path: Path
+    links: list[yu.Link]
+    joints: list[yu.Joint]
+    movable: list[str]
+    urdf_text: str
+    scale: float
+
+
+def _load(path: Path) -> yourdfpy.URDF:
+    if not path.exists():
+        raise URDFError(f"{path}: no such URDF file")
+    try:
+        return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+    except Exception as exc:  # yourdfpy raises lxml/ValueError/KeyError variously
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise URDFError(f"{path}: malformed URDF ({msg})") from None
+
+
+def _path_to(children_of_parent: dict, parent_of: dict, base: str, tip: str, path: Path):
+    chain = []
+    link = tip
+    while link != base:
+        if link not in parent_of:
+            raise URDFError(f"{path}: link {tip!r} is not below base link {base!r}")
+        joint = parent_of[link]
+        chain.append(joint)
+        link = joint.parent
+    return chain[::-1]
+
+
+def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...],
+              scale: float = 1.0) -> Tree:
+    """Read ``path`` and keep the sub-tree spanned by ``base_link`` -> each of ``tip_links``.
+
+    Links rigidly attached (fixed joints) below a kept moving link are kept too (grippers,
+    flanges). Joint origins and prismatic limits are multiplied by ``scale`` (metres).
+    """
+    path = Path(path)
+    model = _load(path)
+    robot = model.robot
+    links = {link.name: link for link in robot.links}
+    for name in (base_link, *tip_links):
+        if name not in links:
+            raise URDFError(f"{path}: unknown link {name!r}; links: {', '.join(links)}")
+    parent_of = {j.child: j for j in robot.joints}
+    kids: dict[str, list[yu.Joint]] = {}
+    for j in robot.joints:
+        kids.setdefault(j.parent, []).append(j)
+
+    kept_joints: list[yu.Joint] = []
+    for tip in tip_links:
+        for j in _path_to(kids, parent_of, base_link, tip, path):
+            if j not in kept_joints:
+                kept_joints.append(j)
+    # rigid attachments below any kept link except the base (the base's fixed children are
+    # usually the rest of a larger robot: torso, other arm, pedestal)
+    frontier = [j.child for j in kept_joints]
+    while frontier:
+        link = frontier.pop()
+        for j in kids.get(link, []):
+            if j.type == "fixed" and j not in kept_joints:
+                kept_joints.append(j)
+                frontier.append(j.child)
+    for j in kept_joints:
+        if j.type not in SUPPORTED:
+            raise URDFError(f"{path}: joint {j.name!r} has unsupported type {j.type!r} "
+                            f"(supported: {', '.join(SUPPORTED)})")
+    kept_joints = _topological(kept_joints, base_link)
+    movable = [j.name for j in kept_joints if j.type in MOVABLE]
+    if not movable:
+        raise URDFError(f"{path}: the chain {base_link!r} -> {', '.join(tip_links)} "
+                        "has no movable joint")
+    kept_links = [links[base_link]] + [links[j.child] for j in kept_joints]
+    joints = [_scaled_joint(j, scale) for j in kept_joints]
+    sub = yu.Robot(name=robot.name or "robot", links=[_bare_link(link) for link in kept_links],
+                   joints=joints)
+    text = yourdfpy.URDF(sub, build_scene_graph=False, load_meshes=False).write_xml_string()
+    if isinstance(text, bytes):
+        text = text.decode()
+    text = re.sub(r"^<\?xml[^>]*\?>\s*", "", text)  # pk's parser refuses str with a declaration
+    return Tree(path, kept_links, joints, movable, text, scale)
+
+
+def _topological(joints: list[yu.Joint], base: str) -> list[yu.Joint]:
+    order, done = [], {base}
+    pending = list(joints)
+    while pending:
+        ready = [j for j in pending if j.parent in done]
+        for j in ready:
+            order.append(j)
+            done.add(j.child)
+            pending.remove(j)
+    return order
+
+
+def _scaled_joint(joint: yu.Joint, scale: float) -> yu.Joint:
+    j = copy.deepcopy(joint)
+    if j.origin is None:
+        j.origin = np.eye(4)
+    j.origin = np.array(j.origin, dtype=float)
+    j.origin[:3, 3] *= scale
+    if j.type == "prismatic" and j.limit is not None:
+        j.limit.lower = None if j.limit.lower is None else j.limit.lower * scale
+        j.limit.upper = None if j.limit.upper is None else j.limit.upper * scale
+    j.dynamics = None
+    j.safety_controller = None
+    j.calibration = None
+    return j
+
+
+def _bare_link(link: yu.Link) -> yu.Link:
+    # pk only needs frames; geometry is built here, so it is dropped from the text it reads
+    return yu.Link(name=link.name)
+
+
+_PACKAGE = re.compile(r"^package://([^/]+)/(.*)$")
+
+
+def resolve_mesh_path(filename: str, urdf_path: Path, package_map: dict[str, str]) -> Path:
+    """Map a URDF mesh reference (``package://``, ``file://``, relative, absolute) to a file."""
+    m = _PACKAGE.match(filename)
+    if m:
+        pkg, rest = m.groups()
+        if pkg in package_map:
+            return Path(package_map[pkg]) / rest
+        for parent in urdf_path.resolve().parents:  # ROS layout: <pkg>/urdf/x.urdf
+            if parent.name == pkg:
+                return parent / rest
+            if (parent / pkg).is_dir():
+                return parent / pkg / rest
+        return urdf_path.parent / pkg / rest
+    if filename.startswith("file://"):
+        return Path(filename[len("file://"):])
+    p = Path(filename)
+    return p if p.is_absolute() else urdf_path.parent / p
+
+
+def _mesh_cache_file(path: Path) -> Path:
+    from .assets import cache_dir
+
+    root = cache_dir()
+    try:
+        key = str(path.resolve().relative_to(root.resolve()))
+    except ValueError:
+        key = str(path.resolve())
+    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
+    return root / "meshes" / f"{digest}.npz"
+
+
+def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimesh:
+    cached = _mesh_cache_file(path)
+    if cached.exists():
+        with np.load(cached) as z:
+            return trimesh.Trimesh(z["vertices"], z["faces"], process=False)
+    if not path.exists():
+        raise URDFError(f"{urdf_path}: {element}: mesh file {path} not found")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise URDFError(f"{urdf_path}: {element}: unsupported mesh format {path.suffix!r}")
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:
+        raise URDFError(f"{urdf_path}: {element}: cannot read mesh {path}: {exc}") from None
+    mesh = trimesh.Trimesh(np.asarray(loaded.vertices, np.float64),
+                           np.asarray(loaded.faces, np.int64), process=True)
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cached.with_suffix(".tmp.npz")
+    np.savez(tmp, vertices=mesh.vertices.astype(np.float64), faces=mesh.faces.astype(np.int32))
+    os.replace(tmp, cached)
+    return mesh
+
+
+def _geometry_mesh(geom: yu.Geometry, urdf_path: Path, package_map, element: str):
+    if geom.mesh is not None:
+        path = resolve_mesh_path(geom.mesh.filename, urdf_path, package_map)
+        mesh = _load_mesh_file(path, urdf_path, element).copy()
+        if geom.mesh.scale is not None:
+            mesh.apply_scale(np.broadcast_to(np.asarray(geom.mesh.scale, float), 3))
+        return mesh
+    if geom.box is not None:
+        return trimesh.creation.box(extents=np.asarray(geom.box.size, float))
+    if geom.cylinder is not None:
+        return trimesh.creation.cylinder(radius=geom.cylinder.radius,
+                                         height=geom.cylinder.length, sections=32)
+    if geom.sphere is not None:
+        return trimesh.creation.icosphere(subdivisions=3, radius=geom.sphere.radius)
+    raise URDFError(f"{urdf_path}: {element}: geometry has no mesh, box, cylinder or sphere")
+
+
+def link_geometry(tree: Tree, link: yu.Link, geometry: str,
+                  package_map: dict[str, str]) -> tuple[trimesh.Trimesh | None, bool]:
+    """One triangle mesh of ``link``'s visual or collision elements, in the link frame (m).
+
+    Returns ``(mesh, single_closed_body)``; ``mesh`` is None for a link without geometry.
+    ``single_closed_body`` is True only for one watertight connected body, the case where a
+    closest-normal sign test is exact; everything else needs generalized winding numbers.
+    Geometry is scaled by ``tree.scale``.
+    """
+    elements = link.visuals if geometry == "visual" else link.collisions
+    pieces = []
+    for k, el in enumerate(elements or []):
+        if el.geometry is None:
+            continue
+        tag = f"link {link.name!r} {geometry}[{k}]"
+        mesh = _geometry_mesh(el.geometry, tree.path, package_map, tag)
+        if el.origin is not None:
+            mesh.apply_transform(np.asarray(el.origin, float))
+        pieces.append(mesh)
+    if not pieces:
+        return None, False
+    mesh = trimesh.util.concatenate(pieces) if len(pieces) > 1 else pieces[0]
+    if tree.scale != 1.0:
+        mesh.apply_scale(tree.scale)
+    closed = len(pieces) == 1 and mesh.is_watertight and mesh.body_count == 1
+    return mesh, bool(closed)
