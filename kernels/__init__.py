@@ -1,0 +1,13 @@
+"""NVIDIA Warp kernels for swept-volume occupancy grids (CUDA and CPU, exact).
+
+    from kernels import Grid, LinkMeshes, swept_occupancy, pack_bits
+    occ = swept_occupancy(LinkMeshes(links, device="cuda"), poses, Grid(origin, voxel, shape))
+
+Imports only Warp and numpy: it knows no other project package.
+"""
+
+from .grid import Grid
+from .occupancy import LAYOUTS, SEMANTICS, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
+
+__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "pack_bits", "swept_occupancy",
+           "unpack_bits"]

@@ -1,0 +1,454 @@
+"""Swept-volume occupancy with NVIDIA Warp, on CUDA and CPU through the same kernels.
+
+    meshes = LinkMeshes([(V0, F0, closed0), ...], device="cuda")   # link frames, metres
+    occ = swept_occupancy(meshes, poses, grid)          # poses (B, T, L, 4, 4) -> (B, X, Y, Z)
+
+A voxel is on when the robot occupies it at any of the T poses (the paper's Eq. 1):
+
+- ``overlap`` (default): some link's interior or surface meets the voxel *cell*. Exact: a
+  centre inside, or closer to the surface than w/2, is on; farther than the half diagonal
+  w*sqrt(3)/2 is off; in between an exact triangle-box separating-axis test decides.
+- ``center``: the voxel's centre lies inside some link.
+
+Inside tests use generalized winding numbers for meshes that are not one closed body and the
+angle-weighted normal sign where they are. ``pad: (B, T)`` metres dilates every pose's test
+(the ``certified`` time mode): a voxel is on when it lies within ``pad`` of the link.
+
+Two layouts compute the same function: ``sparse`` (default; one thread per voxel of each
+pose's culled link box, a prefix sum over (sample, step, link) items) and ``dense`` (one
+thread per sample and voxel, looping over steps and links). Both call the same per-voxel test,
+so they agree bit for bit; the tests check that, and CPU against CUDA.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .grid import Grid
+
+__all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
+
+SEMANTICS = ("overlap", "center")
+LAYOUTS = ("sparse", "dense")
+_MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
+
+wp.config.quiet = True
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+@wp.func
+def _axis_separates(axis: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
+    # box centred at the origin with half size h on every axis
+    p0 = wp.dot(axis, v0)
+    p1 = wp.dot(axis, v1)
+    p2 = wp.dot(axis, v2)
+    r = h * (wp.abs(axis[0]) + wp.abs(axis[1]) + wp.abs(axis[2]))
+    lo = wp.min(p0, wp.min(p1, p2))
+    hi = wp.max(p0, wp.max(p1, p2))
+    return lo > r or hi < -r
+
+
+@wp.func
+def tri_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
+    """Triangle (relative to the box centre) against the cube [-h, h]^3 (Akenine-Moller)."""
+    for d in range(3):
+        lo = wp.min(v0[d], wp.min(v1[d], v2[d]))
+        hi = wp.max(v0[d], wp.max(v1[d], v2[d]))
+        if lo > h or hi < -h:
+            return False
+    e0 = v1 - v0
+    e1 = v2 - v1
+    e2 = v0 - v2
+    n = wp.cross(e0, e1)
+    if _axis_separates(n, v0, v1, v2, h):
+        return False
+    for a in range(3):
+        u = wp.vec3(0.0, 0.0, 0.0)
+        u[a] = 1.0
+        if _axis_separates(wp.cross(u, e0), v0, v1, v2, h):
+            return False
+        if _axis_separates(wp.cross(u, e1), v0, v1, v2, h):
+            return False
+        if _axis_separates(wp.cross(u, e2), v0, v1, v2, h):
+            return False
+    return True
+
+
+@wp.func
+def _cell_meets_surface(mesh: wp.uint64, R: wp.mat33, t: wp.vec3, c_local: wp.vec3,
+                        c_world: wp.vec3, h: float):
+    # candidate triangles: those whose boxes meet the local AABB of the (rotated) voxel cube
+    ext = wp.vec3(
+        h * (wp.abs(R[0, 0]) + wp.abs(R[1, 0]) + wp.abs(R[2, 0])),
+        h * (wp.abs(R[0, 1]) + wp.abs(R[1, 1]) + wp.abs(R[2, 1])),
+        h * (wp.abs(R[0, 2]) + wp.abs(R[1, 2]) + wp.abs(R[2, 2])),
+    )
+    m = wp.mesh_get(mesh)
+    query = wp.mesh_query_aabb(mesh, c_local - ext, c_local + ext)
+    face = int(0)
+    while wp.mesh_query_aabb_next(query, face):
+        a = m.points[m.indices[3 * face + 0]]
+        b = m.points[m.indices[3 * face + 1]]
+        c = m.points[m.indices[3 * face + 2]]
+        # world frame, relative to the voxel centre (the cube is world-axis aligned)
+        va = R * a + t - c_world
+        vb = R * b + t - c_world
+        vc = R * c + t - c_world
+        if tri_box_overlap(va, vb, vc, h):
+            return True
+    return False
+
+
+@wp.func
+def voxel_on(mesh: wp.uint64, closed: int, R: wp.mat33, t: wp.vec3, c_world: wp.vec3,
+             w: float, pad: float, overlap: int):
+    """Whether the voxel centred at ``c_world`` (width w) is on for one link at one pose.
+
+    ``R, t``: the link's pose (local -> world); ``pad``: dilation radius (m)."""
+    c_local = wp.transpose(R) * (c_world - t)
+    if closed == 1:
+        q = wp.mesh_query_point_sign_normal(mesh, c_local, 1.0e6)
+    else:
+        q = wp.mesh_query_point_sign_winding_number(mesh, c_local, 1.0e6)
+    if not q.result:
+        return False
+    if q.sign < 0.0:
+        return True
+    d = wp.length(c_local - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+    if overlap == 0:
+        return d <= pad
+    h = 0.5 * w + pad
+    if d <= h:
+        return True
+    if d > h * 1.7320508075688772:
+        return False
+    return _cell_meets_surface(mesh, R, t, c_local, c_world, h)
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+@wp.kernel
+def item_boxes(
+    poses: wp.array(dtype=wp.mat44),     # (B*T*L,) local -> world
+    pads: wp.array(dtype=float),         # (B*T,)
+    lo_local: wp.array(dtype=wp.vec3),   # (L,) link AABB in its frame
+    hi_local: wp.array(dtype=wp.vec3),
+    num_links: int,
+    origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
+    box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
+    box_hi: wp.array(dtype=wp.vec3i),
+    counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range, 0 if empty
+):
+    tid = wp.tid()
+    l = tid % num_links
+    P = poses[tid]
+    R = wp.mat33(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2])
+    t = wp.vec3(P[0, 3], P[1, 3], P[2, 3])
+    centre = 0.5 * (lo_local[l] + hi_local[l])
+    half = 0.5 * (hi_local[l] - lo_local[l])
+    ext = wp.vec3(
+        wp.abs(R[0, 0]) * half[0] + wp.abs(R[0, 1]) * half[1] + wp.abs(R[0, 2]) * half[2],
+        wp.abs(R[1, 0]) * half[0] + wp.abs(R[1, 1]) * half[1] + wp.abs(R[1, 2]) * half[2],
+        wp.abs(R[2, 0]) * half[0] + wp.abs(R[2, 1]) * half[1] + wp.abs(R[2, 2]) * half[2],
+    )
+    # padded so that float rounding in culling can never drop a voxel the exact test keeps
+    eps = 1.0e-3 * w + 1.0e-5 + pads[tid / num_links]
+    c = R * centre + t
+    mn = (c - ext - wp.vec3(eps) - origin) / w
+    mx = (c + ext + wp.vec3(eps) - origin) / w
+    lo = wp.vec3i(wp.max(int(wp.ceil(mn[0] - 1.0)), 0), wp.max(int(wp.ceil(mn[1] - 1.0)), 0),
+                  wp.max(int(wp.ceil(mn[2] - 1.0)), 0))
+    hi = wp.vec3i(wp.min(int(wp.floor(mx[0])), sx - 1), wp.min(int(wp.floor(mx[1])), sy - 1),
+                  wp.min(int(wp.floor(mx[2])), sz - 1))
+    box_lo[tid] = lo
+    box_hi[tid] = hi
+    n = 0
+    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+        n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    counts[tid] = n
+
+
+@wp.func
+def _pose_parts(P: wp.mat44):
+    R = wp.mat33(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2])
+    return R, wp.vec3(P[0, 3], P[1, 3], P[2, 3])
+
+
+@wp.kernel
+def sweep_sparse(
+    offsets: wp.array(dtype=int),        # (n,) exclusive prefix sum of counts over items
+    item_base: int,                      # first item of this launch
+    num_items: int,
+    poses: wp.array(dtype=wp.mat44),
+    pads: wp.array(dtype=float),
+    box_lo: wp.array(dtype=wp.vec3i),
+    box_hi: wp.array(dtype=wp.vec3i),
+    mesh_ids: wp.array(dtype=wp.uint64),
+    closed: wp.array(dtype=int),
+    num_links: int, steps: int,
+    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
+):
+    tid = wp.tid()
+    # the item whose range holds tid: the last offset <= tid
+    lo = int(0)
+    hi = num_items - 1
+    while lo < hi:
+        mid = (lo + hi + 1) / 2
+        if offsets[mid] <= tid:
+            lo = mid
+        else:
+            hi = mid - 1
+    item = item_base + lo
+    k = tid - offsets[lo]
+    blo = box_lo[item]
+    bhi = box_hi[item]
+    ny = bhi[1] - blo[1] + 1
+    nz = bhi[2] - blo[2] + 1
+    i = blo[0] + k / (ny * nz)
+    j = blo[1] + (k / nz) % ny
+    kk = blo[2] + k % nz
+    b = item / (steps * num_links)
+    cell = b * voxels + (i * sy + j) * sz + kk
+    if occ[cell] != wp.uint8(0):
+        return
+    l = item % num_links
+    R, t = _pose_parts(poses[item])
+    c = origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
+    if voxel_on(mesh_ids[l], closed[l], R, t, c, w, pads[item / num_links], overlap):
+        occ[cell] = wp.uint8(1)
+
+
+@wp.kernel
+def sweep_dense(
+    poses: wp.array(dtype=wp.mat44),
+    pads: wp.array(dtype=float),
+    box_lo: wp.array(dtype=wp.vec3i),
+    box_hi: wp.array(dtype=wp.vec3i),
+    mesh_ids: wp.array(dtype=wp.uint64),
+    closed: wp.array(dtype=int),
+    num_links: int, steps: int,
+    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    occ: wp.array(dtype=wp.uint8),
+):
+    tid = wp.tid()
+    b = tid / voxels
+    v = tid % voxels
+    i = v / (sy * sz)
+    j = (v / sz) % sy
+    kk = v % sz
+    c = origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
+    for s in range(steps):
+        for l in range(num_links):
+            item = (b * steps + s) * num_links + l
+            blo = box_lo[item]
+            bhi = box_hi[item]
+            if i >= blo[0] and i <= bhi[0] and j >= blo[1] and j <= bhi[1] and kk >= blo[2] and kk <= bhi[2]:
+                R, t = _pose_parts(poses[item])
+                if voxel_on(mesh_ids[l], closed[l], R, t, c, w, pads[item / num_links], overlap):
+                    occ[tid] = wp.uint8(1)
+                    return
+
+
+@wp.kernel
+def check_poses(poses: wp.array(dtype=wp.mat44), tol: float, bad: wp.array(dtype=int)):
+    tid = wp.tid()
+    P = poses[tid]
+    R, t = _pose_parts(P)
+    E = wp.transpose(R) * R - wp.identity(n=3, dtype=float)
+    err = float(0.0)
+    for a in range(3):
+        for b in range(3):
+            err = wp.max(err, wp.abs(E[a, b]))
+    last = wp.abs(P[3, 0]) + wp.abs(P[3, 1]) + wp.abs(P[3, 2]) + wp.abs(P[3, 3] - 1.0)
+    finite = wp.isfinite(t) and wp.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[0, 1] + P[0, 2]
+                                           + P[1, 0] + P[1, 2] + P[2, 0] + P[2, 1])
+    if not finite or err > tol or last > tol or wp.determinant(R) < 0.0:
+        wp.atomic_add(bad, 0, 1)
+
+
+@wp.kernel
+def pack_kernel(occ: wp.array2d(dtype=wp.uint8), voxels: int, out: wp.array2d(dtype=wp.uint8)):
+    b, byte = wp.tid()
+    acc = int(0)
+    for bit in range(8):
+        v = byte * 8 + bit
+        if v < voxels:
+            if occ[b, v] != wp.uint8(0):
+                acc = acc | (1 << (7 - bit))  # most significant bit first, as np.packbits
+    out[b, byte] = wp.uint8(acc)
+
+
+# ----------------------------------------------------------------------------- host side
+
+
+@dataclass
+class LinkMeshes:
+    """Link meshes on one device, in their link frames (metres).
+
+    ``links``: ``[(vertices (V, 3), faces (F, 3), closed), ...]``; ``closed`` is True only for
+    one watertight body (normal-sign inside tests); otherwise winding numbers are used.
+    Keeps every ``wp.Mesh`` alive as long as this object lives."""
+
+    links: list
+    device: str = "cpu"
+    meshes: list = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if not self.links:
+            raise ValueError("Expected at least one link mesh. Got none")
+        self.device = str(wp.get_device(self.device))
+        self.meshes, lo, hi, closed = [], [], [], []
+        for n, (v, f, c) in enumerate(self.links):
+            v = np.asarray(v, np.float32)
+            f = np.asarray(f, np.int32)
+            if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+                raise ValueError(f"Expected link {n} vertices (V, 3) and faces (F, 3). "
+                                 f"Got {v.shape} and {f.shape}")
+            if len(v) == 0 or len(f) == 0:
+                raise ValueError(f"Expected a non-empty mesh for link {n}. Got {len(v)} "
+                                 f"vertices and {len(f)} faces")
+            if not np.isfinite(v).all() or f.min() < 0 or f.max() >= len(v):
+                raise ValueError(f"Expected finite vertices and faces indexing them for link {n}")
+            self.meshes.append(wp.Mesh(
+                points=wp.array(v, dtype=wp.vec3, device=self.device),
+                indices=wp.array(f.reshape(-1), dtype=int, device=self.device),
+                support_winding_number=True,
+            ))
+            lo.append(v.min(0))
+            hi.append(v.max(0))
+            closed.append(1 if c else 0)
+        self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
+        self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
+        self.radius = np.array([np.linalg.norm(np.asarray(v, float), axis=1).max()
+                                for v, _, _ in self.links])
+        self.ids = wp.array([m.id for m in self.meshes], dtype=wp.uint64, device=self.device)
+        self.closed = wp.array(closed, dtype=int, device=self.device)
+
+    def __len__(self) -> int:
+        return len(self.meshes)
+
+
+def _as_warp(x, dtype, device, n):
+    """A flat ``(n,)`` warp view of float32 data (numpy, warp or any DLPack tensor).
+
+    Returns ``(view, owner)``; keep ``owner`` alive while the view is used."""
+    if not isinstance(x, (np.ndarray, wp.array)) and hasattr(x, "__dlpack__"):
+        x = wp.from_dlpack(x)
+    if isinstance(x, wp.array):
+        if x.dtype != wp.float32:
+            raise ValueError(f"Expected float32 poses and pads. Got {x.dtype.__name__}")
+        x = x.to(device) if x.device != wp.get_device(device) else x
+        x = x if x.is_contiguous else x.contiguous()
+        return wp.array(ptr=x.ptr, dtype=dtype, shape=(n,), device=x.device, copy=False), x
+    a = np.ascontiguousarray(x, np.float32)
+    a = a.reshape((n, 4, 4) if dtype == wp.mat44 else (n,))
+    return wp.array(a, dtype=dtype, device=device), a
+
+
+def _validate_poses(poses, meshes: LinkMeshes):
+    shape = tuple(poses.shape)
+    if len(shape) != 5 or shape[2] != len(meshes) or shape[3:] != (4, 4):
+        raise ValueError(f"Expected poses of shape (B, T, {len(meshes)}, 4, 4). Got {shape}")
+    if shape[0] == 0 or shape[1] == 0:
+        raise ValueError(f"Expected at least one sample and one step. Got poses {shape}")
+    return shape[0], shape[1]
+
+
+def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "overlap",
+                    pad=None, layout: str = "sparse", out: wp.array | None = None,
+                    check: bool = True) -> wp.array:
+    """Swept occupancy of B motions. Returns a ``wp.array`` uint8 ``(B, X, Y, Z)`` on
+    ``meshes.device`` (1 = on).
+
+    ``poses: (B, T, L, 4, 4)`` float32 link-to-world (numpy, or any DLPack tensor on the
+    device); ``pad: (B, T)`` metres of dilation per pose (None: 0); ``check``: reject NaN and
+    non-rigid poses with ``ValueError`` (one device reduction)."""
+    if semantics not in SEMANTICS:
+        raise ValueError(f"Expected semantics in {SEMANTICS}. Got {semantics!r}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"Expected layout in {LAYOUTS}. Got {layout!r}")
+    if not isinstance(grid, Grid):
+        raise ValueError(f"Expected a kernels.Grid. Got {type(grid).__name__}")
+    B, T = _validate_poses(poses, meshes)
+    L, dev = len(meshes), meshes.device
+    n = B * T * L
+    P, _keep_p = _as_warp(poses, wp.mat44, dev, n)
+    if pad is None:
+        pads, _keep_pad = wp.zeros(B * T, dtype=float, device=dev), None
+    else:
+        if tuple(pad.shape) != (B, T):
+            raise ValueError(f"Expected pad of shape ({B}, {T}). Got {tuple(pad.shape)}")
+        pads, _keep_pad = _as_warp(pad, float, dev, B * T)
+    if check:
+        bad = wp.zeros(1, dtype=int, device=dev)
+        wp.launch(check_poses, dim=n, inputs=[P, 1.0e-3, bad], device=dev)
+        if int(bad.numpy()[0]):
+            raise ValueError(f"Expected finite rigid poses (R^T R = I within 1e-3, det R > 0, "
+                             f"last row 0 0 0 1). Got {int(bad.numpy()[0])} bad of {n}")
+    sx, sy, sz = grid.shape
+    origin = wp.vec3(*grid.origin)
+    box_lo = wp.empty(n, dtype=wp.vec3i, device=dev)
+    box_hi = wp.empty(n, dtype=wp.vec3i, device=dev)
+    counts = wp.empty(n, dtype=int, device=dev)
+    wp.launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, origin, grid.voxel,
+                                         sx, sy, sz, box_lo, box_hi, counts], device=dev)
+    if out is None:
+        out = wp.zeros(B * grid.size, dtype=wp.uint8, device=dev)
+    else:
+        out.zero_()
+    overlap = 1 if semantics == "overlap" else 0
+    common = [meshes.ids, meshes.closed, L, T, origin, grid.voxel, sy, sz, grid.size, overlap]
+    if layout == "dense":
+        wp.launch(sweep_dense, dim=B * grid.size,
+                  inputs=[P, pads, box_lo, box_hi, *common, out], device=dev)
+    else:
+        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev)
+    return out.reshape((B, sx, sy, sz))
+
+
+def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev):
+    c = counts.numpy().astype(np.int64)  # host prefix sum in int64, split into int32 launches
+    ends = np.cumsum(c)
+    start, n = 0, len(c)
+    while start < n:
+        base = ends[start - 1] if start else 0
+        stop = int(np.searchsorted(ends, base + _MAX_THREADS, side="right"))
+        stop = max(stop, start + 1)
+        total = int(ends[stop - 1] - base)
+        if total > 0:
+            offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
+            offsets = wp.array(offs, dtype=int, device=dev)
+            wp.launch(sweep_sparse, dim=total,
+                      inputs=[offsets, start, stop - start, P, pads, box_lo, box_hi, *common, out],
+                      device=dev)
+        start = stop
+
+
+def pack_bits(occ: wp.array) -> wp.array:
+    """``(B, X, Y, Z)`` uint8 0/1 -> ``(B, ceil(XYZ/8))`` uint8, MSB first (``np.packbits``)."""
+    B = occ.shape[0]
+    voxels = int(np.prod(occ.shape[1:]))
+    flat = occ.reshape((B, voxels))
+    out = wp.empty((B, (voxels + 7) // 8), dtype=wp.uint8, device=occ.device)
+    wp.launch(pack_kernel, dim=out.shape, inputs=[flat, voxels, out], device=occ.device)
+    return out
+
+
+def unpack_bits(packed: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Inverse of :func:`pack_bits` on the host: ``(B, nbytes)`` -> ``(B, X, Y, Z)`` bool."""
+    packed = np.asarray(packed, np.uint8)
+    voxels = int(np.prod(shape))
+    bits = np.unpackbits(packed, axis=-1, count=voxels)
+    return bits.reshape(packed.shape[:-1] + tuple(shape)).astype(bool)
+
+
+def half_diagonal(w: float) -> float:
+    return 0.5 * math.sqrt(3.0) * w

@@ -1,0 +1,172 @@
+"""Occupancy kernels against analytic answers and against each other (layouts, devices)."""
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+from conftest import random_pose
+
+from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
+
+GRID = Grid(origin=(-0.6, -0.55, -0.5), voxel=0.1, shape=(12, 11, 10))
+
+
+def _obb_meets_cells(P, half, grid):
+    """Independent reference: which axis-aligned voxel cells meet the box ``half`` at pose P
+    (separating axis theorem for two boxes: 15 axes)."""
+    c = grid.centers().reshape(-1, 3)
+    R, t = P[:3, :3], P[:3, 3]
+    h = grid.voxel / 2
+    A = np.eye(3)
+    axes = [A[i] for i in range(3)] + [R[:, i] for i in range(3)]
+    axes += [np.cross(A[i], R[:, j]) for i in range(3) for j in range(3)]
+    on = np.ones(len(c), bool)
+    d = t[None, :] - c
+    for ax in axes:
+        n = np.linalg.norm(ax)
+        if n < 1e-9:
+            continue
+        ax = ax / n
+        r_cell = h * np.abs(ax).sum()
+        r_box = np.sum(half * np.abs(R.T @ ax))
+        on &= np.abs(d @ ax) <= r_cell + r_box
+    return on.reshape(grid.shape)
+
+
+def _centres_in_box(P, half, grid):
+    c = grid.centers().reshape(-1, 3)
+    local = (c - P[:3, 3]) @ P[:3, :3]
+    return (np.abs(local) < half).all(1).reshape(grid.shape)
+
+
+def _run(links, poses, grid=GRID, device="cpu", **kw):
+    lm = LinkMeshes(links, device=device)
+    return swept_occupancy(lm, np.asarray(poses, np.float32), grid, **kw).numpy().astype(bool)
+
+
+def test_box_at_random_poses_matches_analytic(device, rng):
+    half = np.array([0.17, 0.11, 0.23])
+    box = trimesh.creation.box(extents=2 * half)
+    for _ in range(6):
+        P = random_pose(rng)
+        poses = P[None, None, None]
+        over = _run([(box.vertices, box.faces, True)], poses, device=device)[0]
+        cent = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center")[0]
+        np.testing.assert_array_equal(cent, _centres_in_box(P, half, GRID))
+        np.testing.assert_array_equal(over, _obb_meets_cells(P, half, GRID))
+        assert over.sum() > cent.sum() > 0
+
+
+def test_sphere_bounds(device, rng):
+    r = 0.31
+    s = trimesh.creation.icosphere(subdivisions=4, radius=r)
+    r_in = np.min(np.abs(np.einsum("ij,ij->i", s.face_normals, s.triangles[:, 0])))
+    P = np.eye(4)
+    P[:3, 3] = rng.uniform(-0.1, 0.1, 3)
+    grid_c = GRID.centers().reshape(-1, 3) - P[:3, 3]
+    dist_c = np.linalg.norm(grid_c, axis=1)
+    # distance from the sphere centre to the nearest point of each cell
+    h = GRID.voxel / 2
+    dist_cell = np.linalg.norm(np.maximum(np.abs(grid_c) - h, 0), axis=1)
+    for sem, dist in (("center", dist_c), ("overlap", dist_cell)):
+        occ = _run([(s.vertices, s.faces, True)], P[None, None, None], device=device,
+                   semantics=sem)[0].reshape(-1)
+        assert occ[dist < r_in - 1e-6].all()
+        assert not occ[dist > r + 1e-6].any()
+        assert occ.sum() > 0
+
+
+def test_sweep_is_or_of_single_poses_and_center_in_overlap(device, rng):
+    mesh = trimesh.creation.capsule(height=0.35, radius=0.08, count=[12, 12])
+    T = 7
+    poses = np.stack([random_pose(rng) for _ in range(2 * T)]).reshape(2, T, 1, 4, 4)
+    links = [(mesh.vertices, mesh.faces, True)]
+    for sem in ("overlap", "center"):
+        swept = _run(links, poses, device=device, semantics=sem)
+        single = _run(links, poses.reshape(2 * T, 1, 1, 4, 4), device=device, semantics=sem)
+        np.testing.assert_array_equal(swept, single.reshape(2, T, *GRID.shape).any(1))
+    over = _run(links, poses, device=device)
+    cent = _run(links, poses, device=device, semantics="center")
+    assert not (cent & ~over).any()
+    assert over.sum() > cent.sum() > 0
+
+
+def test_open_box_uses_winding_numbers(device, rng):
+    half = np.array([0.2, 0.2, 0.2])
+    box = trimesh.creation.box(extents=2 * half)
+    keep = ~(box.face_normals[:, 2] > 0.5)  # remove the top face: no longer watertight
+    open_box = trimesh.Trimesh(box.vertices, box.faces[keep], process=False)
+    assert not open_box.is_watertight
+    P = random_pose(rng, spread=0.05)
+    got = _run([(open_box.vertices, open_box.faces, False)], P[None, None, None], device=device,
+               semantics="center")[0]
+    want = _centres_in_box(P, half, GRID)
+    # away from the missing face the winding number is far from the 0.5 threshold
+    local = (GRID.centers().reshape(-1, 3) - P[:3, 3]) @ P[:3, :3]
+    far = (local[:, 2] < 0.05).reshape(GRID.shape)
+    np.testing.assert_array_equal(got[far], want[far])
+    assert want[far].sum() > 0
+
+
+def test_pad_dilates(device, rng):
+    box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
+    P = random_pose(rng)
+    poses = P[None, None, None]
+    base = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center")
+    pad = np.full((1, 1), 0.12, np.float32)
+    dil = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center",
+               pad=pad)
+    assert not (base & ~dil).any() and dil.sum() > base.sum()
+    # the dilated centre test equals "distance from the box <= pad"
+    local = (GRID.centers().reshape(-1, 3) - P[:3, 3]) @ P[:3, :3]
+    d = np.linalg.norm(np.maximum(np.abs(local) - 0.1, 0), axis=1).reshape(GRID.shape)
+    np.testing.assert_array_equal(dil[0], d <= 0.12)
+
+
+def _robot_like_links(rng):
+    parts = [trimesh.creation.capsule(height=0.3, radius=0.06, count=[10, 10]),
+             trimesh.creation.box(extents=(0.25, 0.1, 0.15)),
+             trimesh.creation.torus(0.15, 0.04, major_sections=24, minor_sections=10)]
+    return [(p.vertices, p.faces, bool(p.is_watertight and p.body_count == 1)) for p in parts]
+
+
+def test_layouts_and_devices_agree_bit_for_bit(device, rng):
+    links = _robot_like_links(rng)
+    poses = np.stack([random_pose(rng) for _ in range(3 * 5 * 3)]).reshape(3, 5, 3, 4, 4)
+    for sem in ("overlap", "center"):
+        ref = _run(links, poses, device="cpu", layout="sparse", semantics=sem)
+        assert ref.sum() > 0
+        for layout in ("sparse", "dense"):
+            got = _run(links, poses, device=device, layout=layout, semantics=sem)
+            np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
+
+
+def test_pack_bits_round_trip(device, rng):
+    occ = rng.random((3, 5, 4, 7)) < 0.3
+    packed = pack_bits(wp.array(occ.astype(np.uint8), dtype=wp.uint8, device=device)).numpy()
+    np.testing.assert_array_equal(packed, np.packbits(occ.reshape(3, -1), axis=1))
+    np.testing.assert_array_equal(unpack_bits(packed, (5, 4, 7)), occ)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (lambda P: P.reshape(1, 1, 1, 16), "shape"),
+    (lambda P: np.concatenate([P, P], axis=2), "shape"),
+    (lambda P: np.where(np.isnan(P), P, np.nan), "finite rigid"),
+    (lambda P: P * 2.0, "finite rigid"),
+])
+def test_bad_poses(bad, match, rng):
+    box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
+    P = random_pose(rng)[None, None, None].astype(np.float32)
+    with pytest.raises(ValueError, match=match):
+        _run([(box.vertices, box.faces, True)], bad(P))
+
+
+def test_bad_meshes_and_grids():
+    with pytest.raises(ValueError, match="non-empty"):
+        LinkMeshes([(np.zeros((0, 3)), np.zeros((0, 3), int), True)])
+    with pytest.raises(ValueError, match="at least one"):
+        LinkMeshes([])
+    with pytest.raises(ValueError, match="positive sizes"):
+        Grid((0, 0, 0), 0.1, (4, 0, 4))
+    with pytest.raises(ValueError, match="positive voxel"):
+        Grid((0, 0, 0), -0.1, (4, 4, 4))
