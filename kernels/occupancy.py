@@ -341,9 +341,9 @@ def _as_warp(x, dtype, device, n):
 
     Returns ``(view, owner)``; keep ``owner`` alive while the view is used."""
     if not isinstance(x, (np.ndarray, wp.array)) and hasattr(x, "__dlpack__"):
-        x = wp.from_dlpack(x)
+        x = wp.from_dlpack(x, dtype=dtype)  # (B, T, L) mat44: Warp has at most 4 dims
     if isinstance(x, wp.array):
-        if x.dtype != wp.float32:
+        if x.dtype not in (wp.float32, dtype):
             raise ValueError(f"Expected float32 poses and pads. Got {x.dtype.__name__}")
         x = x.to(device) if x.device != wp.get_device(device) else x
         x = x if x.is_contiguous else x.contiguous()

@@ -18,7 +18,12 @@ import torch
 from .assets import SOURCES, asset_root
 from .model import GridSpec, Robot, RobotSpec, build_robot
 
-__all__ = ["PRESETS", "load_robot", "UserRobot"]
+__all__ = ["PRESETS", "TABLE_I_DOF", "load_robot", "UserRobot"]
+
+# the paper's Table I degrees of freedom; tests check every loaded preset against it
+TABLE_I_DOF = {"kuka10": 7, "kuka15": 7, "kuka20": 7, "kuka25": 7, "kuka30": 7, "kuka80": 7,
+               "baxter": 7, "sawyer": 8, "ur3": 6, "ur5": 6, "ur10": 6, "mico": 6,
+               "planar": 16, "pr": 8, "cl": 9}
 
 _KUKA = "rtbdata/xacro/kuka_description/kuka_lbr_iiwa"
 _ERD = "cmeel.prefix/share/example-robot-data/robots"

@@ -1,0 +1,169 @@
+"""``factory bench``: kernel samples/s per robot and device, a naive reference in the same run,
+and the time-step study (what the paper's fixed dt misses against a 16x finer sweep).
+
+    factory bench --robot sawyer --robot kuka80 --device cuda --device cpu
+    python -m factory.bench --dt-study --device cuda      # every preset
+
+Kernel time only: poses are computed first; the timed part is the Warp occupancy kernels and
+bit packing, synchronised. The naive reference is what a user would write without this
+project: per pose and link, transform the trimesh and ``contains`` the voxel centres.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from kernels import pack_bits, swept_occupancy
+
+from .pipeline import Generator, certified_pad
+from .spec import BuildSpec
+
+__all__ = ["bench", "kernel_rate", "naive_rate", "dt_study"]
+
+
+def _default_samples(gen: Generator) -> int:
+    return 4096 if gen.device != "cpu" else 16
+
+
+def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, np.ndarray]:
+    """Samples/s of the occupancy kernels (overlap by default) on precomputed poses.
+
+    Returns (rate, packed result of the last repeat)."""
+    from robots import sample_pairs
+
+    c0, c1 = sample_pairs(gen.robot, gen.spec.seed, 0, samples)
+    batches = [gen.poses(c0[b:b + gen.batch], c1[b:b + gen.batch])
+               for b in range(0, samples, gen.batch)]
+    dev = gen.device
+    occ = swept_occupancy(gen.meshes, batches[0][0][:1], gen.grid, gen.spec.semantics,
+                          pad=None if batches[0][1] is None else batches[0][1][:1])
+    wp.synchronize_device(dev)  # warm-up: module load and first launch
+    best = float("inf")
+    for _ in range(repeat):
+        if dev != "cpu":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        outs = []
+        for P, pad in batches:
+            occ = swept_occupancy(gen.meshes, P, gen.grid, gen.spec.semantics, pad=pad)
+            outs.append(pack_bits(occ))
+        wp.synchronize_device(dev)
+        best = min(best, time.perf_counter() - t0)
+    packed = np.concatenate([o.numpy() for o in outs])
+    return samples / best, packed
+
+
+def naive_rate(gen: Generator, samples: int) -> float:
+    """Samples/s of a per-pose trimesh voxelizer (centre semantics, ray tests)."""
+    from robots import link_poses, sample_pairs
+
+    robot = gen.robot
+    c0, c1 = sample_pairs(robot, gen.spec.seed, 0, samples)
+    q = robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), gen.steps)
+    P = link_poses(robot, q).cpu().numpy().astype(np.float64)
+    centres = gen.grid.centers().reshape(-1, 3)
+    t0 = time.perf_counter()
+    for b in range(samples):
+        occ = np.zeros(len(centres), bool)
+        for t in range(gen.steps):
+            for l, mesh in enumerate(robot.meshes):
+                m = mesh.copy()
+                m.apply_transform(P[b, t, l])
+                lo, hi = m.bounds
+                sel = np.nonzero(((centres >= lo) & (centres <= hi)).all(1) & ~occ)[0]
+                if len(sel):
+                    occ[sel[m.contains(centres[sel])]] = True
+    return samples / (time.perf_counter() - t0)
+
+
+def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | None = None):
+    robots = robots or ["sawyer"]
+    if devices is None:
+        wp.init()
+        devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+    rows = []
+    for name in robots:
+        ref = None
+        for dev in devices:
+            gen = Generator(BuildSpec(robot=name, samples=1), dev)
+            n = samples or _default_samples(gen)
+            rate, packed = kernel_rate(gen, n)
+            k = min(len(packed), 8)
+            if ref is None:
+                ref = (dev, packed[:k])
+                agree = "-"
+            else:
+                agree = "yes" if np.array_equal(ref[1], packed[:k]) else "NO"
+            rows.append((name, gen.device, n, rate, agree, _card(gen.device)))
+            print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  "
+                  f"agrees with {ref[0]}: {agree}", file=sys.stderr)
+        if naive:
+            gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
+            rate = naive_rate(gen, naive)
+            rows.append((name, "naive (trimesh, cpu)", naive, rate, "-", "CPU"))
+            print(f"{name:8} naive   {naive:6d} samples  {rate:12.3f} samples/s", file=sys.stderr)
+    table = ["| robot | device | samples | samples/s | first 8 agree | card |",
+             "|---|---|---:|---:|---|---|"]
+    table += [f"| {r} | {d} | {n} | {s:.1f} | {a} | {c} |" for r, d, n, s, a, c in rows]
+    text = "\n".join(table)
+    print(text)
+    if out:
+        with open(out, "a") as f:
+            f.write(text + "\n")
+    return rows
+
+
+def _card(device: str) -> str:
+    if device == "cpu":
+        import platform
+
+        return f"CPU {platform.processor() or platform.machine()}"
+    return torch.cuda.get_device_name(torch.device(device))
+
+
+def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> dict:
+    """Voxels the fixed dt misses against a ``factor`` x finer sweep, and whether the
+    certified sweep contains the fine one. Percentages of the fine swept volume."""
+    coarse = Generator(BuildSpec(robot=name, samples=samples), device)
+    T = coarse.steps
+    fine = Generator(BuildSpec(robot=name, samples=samples, steps=factor * (T - 1) + 1), device)
+    cert = Generator(BuildSpec(robot=name, samples=samples, certified=True), device)
+    _, _, a = coarse.compute(0, samples)
+    _, _, f = fine.compute(0, samples)
+    _, _, c = cert.compute(0, samples)
+    bits = lambda x: np.unpackbits(x, axis=1).astype(bool)  # noqa: E731
+    a, f, c = bits(a), bits(f), bits(c)
+    missed = (f & ~a).sum()
+    return {"robot": name, "steps": T, "fine_steps": factor * (T - 1) + 1, "samples": samples,
+            "fine_voxels": int(f.sum()), "missed_voxels": int(missed),
+            "missed_pct": 100.0 * missed / max(1, f.sum()),
+            "samples_with_miss_pct": 100.0 * float((f & ~a).any(1).mean()),
+            "certified_contains_fine": bool(not (f & ~c).any()),
+            "certified_extra_pct": 100.0 * (c & ~f).sum() / max(1, f.sum())}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--dt-study", action="store_true")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--samples", type=int, default=256)
+    p.add_argument("--robot", action="append")
+    a = p.parse_args()
+    if a.dt_study:
+        from robots import PRESETS
+
+        print("| robot | steps | fine steps | samples | missed % of fine volume | samples with a miss % "
+              "| certified contains fine | certified extra % |")
+        print("|---|---:|---:|---:|---:|---:|---|---:|")
+        for name in a.robot or list(PRESETS):
+            r = dt_study(name, a.device, a.samples)
+            print(f"| {name} | {r['steps']} | {r['fine_steps']} | {r['samples']} | "
+                  f"{r['missed_pct']:.3f} | {r['samples_with_miss_pct']:.1f} | "
+                  f"{r['certified_contains_fine']} | {r['certified_extra_pct']:.1f} |", flush=True)

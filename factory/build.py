@@ -1,0 +1,275 @@
+"""``factory build``: fill a store shard by shard, resumably, on one device or CPU workers.
+
+    from factory.build import build
+    build(BuildSpec(robot="sawyer", samples=100_000), "datasets/sawyer.zarr", device="cuda")
+
+One writer per shard. On the GPU the device computes shard k+1 while a thread compresses and
+writes shard k; on the CPU each worker process owns whole shards (Warp's CPU backend is one
+thread). Ctrl-C finishes the shards in flight and says how to resume; a killed build leaves at
+most unrecorded shards, which the next run recomputes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata as md
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import signal
+import socket
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from pathlib import Path
+
+from .spec import BuildSpec
+from .store import Dataset, StoreError, create_store, open_dataset, store_exists
+
+__all__ = ["build", "BuildInterrupted", "robot_attrs", "software_versions"]
+
+
+class BuildInterrupted(RuntimeError):
+    pass
+
+
+def software_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("swept-factory", "warp-lang", "torch", "pytorch-kinematics", "zarr", "numpy",
+                "trimesh"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def robot_attrs(spec: BuildSpec) -> dict:
+    from .pipeline import robot_for
+
+    r = robot_for(spec, "cpu")
+    g = r.grid
+    return {
+        "name": r.name, "dof": r.dof, "joint_names": r.joint_names,
+        "joint_types": r.joint_types, "lower": r.lower.tolist(), "upper": r.upper.tolist(),
+        "links": r.link_names, "geometry": spec.geometry, "kind": r.spec.kind,
+        "grid": {"shape": list(g.shape), "voxel": g.voxel, "origin": list(g.origin)},
+        "dt": r.dt if spec.dt is None and spec.steps is None else spec.dt,
+        "steps": spec.resolve_steps(r.dt), "levers": r.levers.tolist(),
+        "source": r.spec.source, "space_usage_paper": r.spec.space_usage_paper,
+    }
+
+
+@contextlib.contextmanager
+def _lock(path: str):
+    if "://" in path:
+        yield  # object stores have no advisory locks; one builder per URL is the user's job
+        return
+    import fcntl
+
+    lock = open(Path(path) / ".lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise StoreError(f"{path}: another build is writing this store right now") from None
+    try:
+        lock.write(f"{os.getpid()} {socket.gethostname()}\n")
+        lock.flush()
+        yield
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+
+def _remove(path: str):
+    if "://" in path:
+        import fsspec
+
+        fs, base = fsspec.core.url_to_fs(path)
+        if fs.exists(base):
+            fs.rm(base, recursive=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _check_writable(path: str):
+    if "://" in path:
+        return
+    p = Path(path)
+    parent = p if p.exists() else p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot create the output folder ({exc.strerror})") from None
+    if not os.access(parent, os.W_OK):
+        raise StoreError(f"{path}: not writable")
+
+
+def _diff(a: dict, b: dict) -> str:
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return ", ".join(f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys)
+
+
+def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
+    if store_exists(out) and not overwrite:
+        ds = open_dataset(out, mode="r+")
+        old = ds.spec
+        if old.to_dict() != spec.to_dict():
+            raise StoreError(f"{out}: holds a store with another spec ({_diff(old.to_dict(), spec.to_dict())}); "
+                             "use --overwrite to replace it or another --out")
+        return ds
+    if overwrite:
+        _remove(out)
+    elif not "://" in out and Path(out).exists() and any(Path(out).iterdir()):
+        raise StoreError(f"{out}: exists and is not a dataset store; choose another --out")
+    attrs = {"robot": robot_attrs(spec), "software": software_versions(),
+             "split": {"train": [0, spec.samples - spec.num_eval],
+                       "eval": [spec.samples - spec.num_eval, spec.samples]}}
+    from kernels import Grid
+
+    g = attrs["robot"]["grid"]
+    packed = Grid(tuple(g["origin"]), g["voxel"], tuple(g["shape"])).packed_size
+    return create_store(out, spec, attrs, packed, attrs["robot"]["dof"])
+
+
+def _todo(ds: Dataset) -> list[int]:
+    records = ds.records()
+    return [k for k in range(ds.spec.num_shards) if k not in records
+            or not ds.shard_ok(k, records[k])]
+
+
+# ------------------------------------------------------------------ worker (CPU processes)
+
+_WORKER = {}
+
+
+def _worker_init(spec_dict: dict, out: str, device: str):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    import torch
+
+    torch.set_num_threads(1)
+    from .pipeline import Generator
+
+    spec = BuildSpec.from_dict(spec_dict)
+    _WORKER["gen"] = Generator(spec, device)
+    _WORKER["ds"] = open_dataset(out, mode="r+")
+
+
+def _run_shard(k: int) -> dict:
+    gen, ds = _WORKER["gen"], _WORKER["ds"]
+    return _compute_and_write(gen, ds, k)
+
+
+def _compute_and_write(gen, ds: Dataset, k: int) -> dict:
+    start, stop = ds.spec.shard_range(k)
+    t0 = time.perf_counter()
+    c0, c1, packed = gen.compute(start, stop - start)
+    seconds = time.perf_counter() - t0
+    return ds.write_shard(k, c0, c1, packed, _record(gen, stop - start, seconds))
+
+
+def _record(gen, n: int, seconds: float) -> dict:
+    return {"seconds": seconds, "per_sample_seconds": seconds / n, "device": gen.device,
+            "host": socket.gethostname(), "finished_at": time.time()}
+
+
+# ------------------------------------------------------------------ driver
+
+
+def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
+          overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
+    """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
+    from tqdm import tqdm
+
+    from .pipeline import resolve_device
+
+    device = resolve_device(device)
+    if workers < 1:
+        raise ValueError(f"Expected --workers >= 1. Got {workers}")
+    _check_writable(out)
+    ds = _open_or_create(spec, out, overwrite)
+    with _lock(out):
+        todo = _todo(ds)
+        done = spec.num_shards - len(todo)
+        bar = tqdm(total=spec.samples, initial=sum(_size(spec, k) for k in range(spec.num_shards)
+                                                   if k not in todo),
+                   unit="sample", disable=not progress, file=sys.stderr, smoothing=0.1,
+                   desc=f"{spec.robot} {device}")
+        stop = {"now": False}
+
+        def on_sigint(signum, frame):
+            if stop["now"]:
+                raise KeyboardInterrupt
+            stop["now"] = True
+            bar.write("interrupt: finishing the shards in flight (Ctrl-C again to abort)")
+
+        old = signal.signal(signal.SIGINT, on_sigint)
+        try:
+            if device == "cpu" and workers > 1:
+                done += _run_workers(spec, ds, out, device, workers, todo, bar, stop)
+            else:
+                done += _run_local(spec, ds, device, todo, bar, stop)
+        finally:
+            signal.signal(signal.SIGINT, old)
+            bar.close()
+    if done < spec.num_shards:
+        raise BuildInterrupted(f"stopped with {done}/{spec.num_shards} shards complete; "
+                               f"resume with: {resume_hint or 'the same command'}")
+    return ds
+
+
+def _size(spec: BuildSpec, k: int) -> int:
+    a, b = spec.shard_range(k)
+    return b - a
+
+
+def _run_local(spec, ds, device, todo, bar, stop) -> int:
+    from .pipeline import Generator
+
+    gen = Generator(spec, device)
+    done = 0
+    # compute on the device in this thread; compress and write in a thread, one shard each
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending = set()
+        for k in todo:
+            if stop["now"]:
+                break
+            start, end = spec.shard_range(k)
+            t0 = time.perf_counter()
+            c0, c1, packed = gen.compute(start, end - start)
+            rec = _record(gen, end - start, time.perf_counter() - t0)
+            while len(pending) >= 2:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done += _collect(finished, bar)
+            pending.add(pool.submit(ds.write_shard, k, c0, c1, packed, rec))
+        finished, _ = wait(pending)
+        done += _collect(finished, bar)
+    return done
+
+
+def _collect(futures, bar) -> int:
+    n = 0
+    for f in futures:
+        rec = f.result()  # re-raises a write error: its shard stays unrecorded
+        bar.update(rec["stop"] - rec["start"])
+        n += 1
+    return n
+
+
+def _run_workers(spec, ds, out, device, workers, todo, bar, stop) -> int:
+    ctx = mp.get_context("spawn")
+    done = 0
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                             initargs=(spec.to_dict(), out, device)) as pool:
+        queue = list(todo)
+        pending = set()
+        while queue or pending:
+            while queue and len(pending) < 2 * workers and not stop["now"]:
+                pending.add(pool.submit(_run_shard, queue.pop(0)))
+            if not pending:
+                break
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            done += _collect(finished, bar)
+    return done

@@ -1,0 +1,200 @@
+"""The ``factory`` command.
+
+    factory build --robot sawyer --samples 100000          # datasets/sawyer.zarr
+    factory robots                                          # the presets
+    factory info datasets/sawyer.zarr
+    factory verify datasets/sawyer.zarr --recompute 16
+    factory bench --robot sawyer --device cuda
+
+Errors reach the user as one line on stderr and a non-zero exit, never a traceback
+(set FACTORY_DEBUG=1 to see one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+
+__all__ = ["main"]
+
+
+def _add_build(sub):
+    p = sub.add_parser(
+        "build", help="sample configuration pairs and write their swept volumes to a store",
+        description="Build (or resume) a sharded Zarr v3 swept-volume dataset. Sample i depends "
+                    "only on (--seed, i): the same command gives the same data on any shard "
+                    "size or worker count. Rerunning a stopped build resumes it.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--robot", help="a preset (see 'factory robots')")
+    src.add_argument("--urdf", help="a URDF file (needs --base, --tip, --grid, --voxel)")
+    p.add_argument("--base", help="base link of --urdf")
+    p.add_argument("--tip", action="append", help="tip link of --urdf (repeat for branches)")
+    p.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid shape")
+    p.add_argument("--voxel", type=float, help="voxel width in metres")
+    p.add_argument("--origin", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="grid lower corner in metres (default: centred on the base)")
+    p.add_argument("--samples", type=int, required=True, help="number of configuration pairs")
+    p.add_argument("--out", help="store path or fsspec URL (default datasets/<robot>.zarr)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (work unit)")
+    p.add_argument("--chunk-size", type=int, default=100, help="samples per chunk (read unit)")
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--dt", type=float, help="interpolation step on t in [0, 1] (default: Table II)")
+    t.add_argument("--steps", type=int, help="number of poses, both ends included")
+    p.add_argument("--certified", action="store_true",
+                   help="dilate each step by half the motion bound: contains the continuous sweep")
+    p.add_argument("--semantics", choices=("overlap", "center"), default="overlap",
+                   help="overlap: voxel cell meets the robot; center: voxel centre inside it")
+    p.add_argument("--geometry", choices=("visual", "collision"), default="visual")
+    p.add_argument("--workers", type=int, default=1, help="CPU worker processes")
+    p.add_argument("--eval-fraction", type=float, default=0.1, help="last fraction for evaluation")
+    p.add_argument("--overwrite", action="store_true", help="replace a store with another spec")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_build)
+
+
+def _spec_from_args(a):
+    from .spec import BuildSpec
+
+    urdf = None
+    name = a.robot
+    if a.urdf:
+        missing = [f"--{n}" for n in ("base", "tip", "grid", "voxel") if not getattr(a, n)]
+        if missing:
+            raise ValueError(f"--urdf needs {', '.join(missing)}")
+        urdf = {"path": os.path.abspath(a.urdf), "base": a.base, "tip": list(a.tip),
+                "shape": list(a.grid), "voxel": a.voxel,
+                "origin": list(a.origin) if a.origin else None}
+        name = os.path.splitext(os.path.basename(a.urdf))[0]
+    else:
+        from robots import PRESETS
+
+        if a.robot not in PRESETS:
+            raise ValueError(f"unknown robot {a.robot!r}; presets: {', '.join(PRESETS)}")
+    return BuildSpec(robot=name, samples=a.samples, seed=a.seed, shard_size=a.shard_size,
+                     chunk_size=min(a.chunk_size, a.shard_size), dt=a.dt, steps=a.steps,
+                     certified=a.certified, semantics=a.semantics, geometry=a.geometry,
+                     eval_fraction=a.eval_fraction, urdf=urdf)
+
+
+def _cmd_build(a):
+    from .build import build
+
+    spec = _spec_from_args(a)
+    out = a.out or os.path.join("datasets", f"{spec.robot}.zarr")
+    argv = [x for x in sys.argv[1:] if x != "--overwrite"]
+    hint = "factory " + " ".join(shlex.quote(x) for x in argv)
+    ds = build(spec, out, device=a.device, workers=a.workers, overwrite=a.overwrite,
+               progress=not a.no_progress, resume_hint=hint)
+    _print_info(ds)
+
+
+def _cmd_robots(a):
+    from robots import PRESETS, TABLE_I_DOF
+
+    print(f"{'robot':8} {'dof':>3}  {'grid':12} {'voxel':>6} {'dt':>6}  source")
+    for name, s in PRESETS.items():
+        dof = TABLE_I_DOF[name]
+        grid = "x".join(map(str, s.grid.shape))
+        src = s.source.get("package", "")
+        src = f"{src} {s.source.get('version', '')}".strip()
+        print(f"{name:8} {dof!s:>3}  {grid:12} {s.grid.voxel:>6} {s.dt:>6}  {src}")
+
+
+def _print_info(ds):
+    import numpy as np
+
+    spec, attrs = ds.spec, ds.attrs
+    rec = ds.records()
+    done = ds.complete_shards()
+    n_done = sum(rec[k]["stop"] - rec[k]["start"] for k in done)
+    secs = np.array([rec[k]["per_sample_seconds"] for k in done]) if done else np.array([])
+    r = attrs["robot"]
+    print(f"{ds.path}: robot {spec.robot} ({r['dof']} DOF), grid {'x'.join(map(str, r['grid']['shape']))} "
+          f"at {r['grid']['voxel']} m, {r['steps']} steps, {spec.semantics}"
+          f"{', certified' if spec.certified else ''}, {spec.geometry} geometry, seed {spec.seed}")
+    print(f"  progress: {len(done)}/{spec.num_shards} shards, {n_done}/{spec.samples} samples")
+    if len(secs):
+        print(f"  generation: {secs.mean() * 1e3:.3f} ms/sample ({1 / secs.mean():.1f} samples/s "
+              f"per writer) on {rec[done[0]]['device']}")
+    paper = r.get("space_usage_paper")
+    paper_s = f" (paper: {paper} %)" if paper is not None else ""
+    print(f"  space usage: {ds.space_usage():.1f} % of the grid{paper_s}")
+    tr, ev = attrs["split"]["train"], attrs["split"]["eval"]
+    print(f"  split: train [{tr[0]}, {tr[1]}), eval [{ev[0]}, {ev[1]})")
+
+
+def _cmd_info(a):
+    from .store import open_dataset
+
+    _print_info(open_dataset(a.path))
+
+
+def _cmd_verify(a):
+    from .verify import verify
+
+    bad = verify(a.path, recompute=a.recompute, device=a.device, seed=a.seed)
+    if bad:
+        raise SystemExit(1)
+
+
+def _cmd_bench(a):
+    from .bench import bench
+
+    bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out)
+
+
+def _build_parser():
+    p = argparse.ArgumentParser(
+        prog="factory", description="Robot swept-volume datasets at GPU speed.")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_build(sub)
+    r = sub.add_parser("robots", help="list the presets (Table I)")
+    r.set_defaults(func=_cmd_robots)
+    i = sub.add_parser("info", help="spec, progress, throughput and space usage of a store")
+    i.add_argument("path")
+    i.set_defaults(func=_cmd_info)
+    v = sub.add_parser("verify", help="check shard checksums and recompute random samples")
+    v.add_argument("path")
+    v.add_argument("--recompute", type=int, default=0, metavar="K",
+                   help="recompute K random samples and compare bit for bit")
+    v.add_argument("--device", default="auto")
+    v.add_argument("--seed", type=int, default=0, help="which samples --recompute picks")
+    v.set_defaults(func=_cmd_verify)
+    b = sub.add_parser("bench", help="kernel samples/s per robot and device, with a naive "
+                                     "reference in the same run")
+    b.add_argument("--robot", action="append", help="preset(s); default sawyer")
+    b.add_argument("--device", action="append", help="device(s); default: cpu and cuda if present")
+    b.add_argument("--samples", type=int, default=None, help="samples per measurement")
+    b.add_argument("--naive", type=int, default=2, help="samples for the naive reference (0: skip)")
+    b.add_argument("--out", help="append the table (Markdown) to this file")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = _build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except KeyboardInterrupt:
+        print("factory: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except Exception as exc:  # one line for the user; FACTORY_DEBUG=1 for the traceback
+        if os.environ.get("FACTORY_DEBUG"):
+            raise
+        from .build import BuildInterrupted
+
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"factory: {msg}", file=sys.stderr)
+        return 130 if isinstance(exc, BuildInterrupted) else 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""From sample numbers to bit-packed swept volumes: sampling, FK, certified pads, kernels.
+
+    gen = Generator(spec, device="cuda")
+    c0, c1, packed = gen.compute(start=0, count=1000)    # (n, D), (n, D), (n, ceil(V/8))
+
+The one place where robots (torch, pytorch-kinematics) meet kernels (Warp).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import warp as wp
+
+from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy
+from robots import Robot, UserRobot, link_poses, load_robot, sample_pairs
+
+from .spec import BuildSpec
+
+__all__ = ["Generator", "resolve_device", "robot_for", "certified_pad", "kernel_grid"]
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda:0`` when Warp and torch both see a GPU, else ``cpu``."""
+    wp.init()
+    if device == "auto":
+        return "cuda:0" if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        device = "cuda:0"
+    if device.startswith("cuda"):
+        if wp.get_cuda_device_count() == 0 or not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: no CUDA device is visible to Warp and torch")
+        idx = int(device.split(":")[1]) if ":" in device else 0
+        if idx >= wp.get_cuda_device_count():
+            raise ValueError(f"--device {device}: only {wp.get_cuda_device_count()} CUDA devices")
+    elif device != "cpu":
+        raise ValueError(f"Expected --device auto, cpu or cuda[:N]. Got {device!r}")
+    return device
+
+
+def robot_for(spec: BuildSpec, device: str = "cpu") -> Robot:
+    if spec.urdf:
+        u = spec.urdf
+        rs = UserRobot(u["path"], u["base"], tuple(u["tip"]), u["shape"], u["voxel"],
+                       origin=u.get("origin"), dt=u.get("dt", 5e-3), name=spec.robot)
+        return load_robot(rs, device, spec.geometry)
+    return load_robot(spec.robot, device, spec.geometry)
+
+
+def kernel_grid(robot: Robot) -> Grid:
+    g = robot.grid
+    return Grid(origin=g.origin, voxel=g.voxel, shape=g.shape)
+
+
+def certified_pad(q: torch.Tensor, levers: torch.Tensor) -> torch.Tensor:
+    """Dilation per pose that makes a fixed-step sweep contain the continuous one.
+
+    ``q: (B, T, D)``, ``levers: (D,)`` (m per unit joint motion) -> ``(B, T)`` metres. Between
+    steps t and t+1 no point moves farther than ``m_t = sum_j |dq_j| * lever_j``, so every
+    point of that segment lies within ``m_t / 2`` of its position at t or t+1; pose t is
+    dilated by half the larger bound of its two segments."""
+    seg = (q[:, 1:] - q[:, :-1]).abs() @ levers  # (B, T-1)
+    zero = torch.zeros_like(seg[:, :1])
+    return 0.5 * torch.maximum(torch.cat([seg, zero], 1), torch.cat([zero, seg], 1))
+
+
+class Generator:
+    """Computes samples of one spec on one device. Holds the robot and its Warp meshes."""
+
+    def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
+        self.spec = spec
+        self.device = resolve_device(device)
+        self.robot = robot_for(spec, "cpu" if self.device == "cpu" else self.device)
+        self.grid = kernel_grid(self.robot)
+        self.steps = spec.resolve_steps(self.robot.dt)
+        self.meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in
+                                  zip(self.robot.meshes, self.robot.closed)], device=self.device)
+        self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float32,
+                                      device=self.robot.device)
+        per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3
+        budget = (1 << 29) if self.device != "cpu" else (1 << 26)
+        self.batch = batch or max(1, min(4096, budget // per_sample))
+
+    def poses(self, c0: np.ndarray, c1: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
+        q = self.robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), self.steps)
+        P = link_poses(self.robot, q).contiguous()  # (B, T, L, 4, 4)
+        pad = certified_pad(q, self.levers).contiguous() if self.spec.certified else None
+        return P, pad
+
+    def occupancy(self, c0: np.ndarray, c1: np.ndarray) -> wp.array:
+        """Unpacked ``(B, X, Y, Z)`` uint8 on the device for one batch."""
+        P, pad = self.poses(c0, c1)
+        if P.is_cuda:
+            torch.cuda.synchronize(P.device)  # Warp runs on its own stream
+        return swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
+
+    def compute(self, start: int, count: int):
+        """Samples ``start .. start+count-1``: ``c0, c1 (n, D) float32``, packed occupancy."""
+        c0, c1 = sample_pairs(self.robot, self.spec.seed, start, count)
+        out = np.empty((count, self.grid.packed_size), np.uint8)
+        for b in range(0, count, self.batch):
+            e = min(count, b + self.batch)
+            occ = self.occupancy(c0[b:e], c1[b:e])
+            out[b:e] = pack_bits(occ).numpy()
+        return c0, c1, out

@@ -1,0 +1,110 @@
+"""The build spec: what a dataset is, validated on construction and stored in its attributes.
+
+    spec = BuildSpec(robot="sawyer", samples=100_000)
+    spec.steps, spec.to_attrs()
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES"]
+
+SEMANTICS = ("overlap", "center")
+GEOMETRIES = ("visual", "collision")
+
+
+def _parse_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            value = int(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"Expected an integer for {name}. Got {value!r}") from None
+    if value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"from [{lo}, {hi}]"
+        raise ValueError(f"Expected {name} {rng}. Got {value}")
+    return value
+
+
+def _parse_choice(name: str, value, choices) -> str:
+    if value not in choices:
+        raise ValueError(f"Expected {name} in {', '.join(choices)}. Got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class BuildSpec:
+    """Everything that determines a dataset's content. Two builds with equal specs give equal
+    data; resuming needs an equal spec.
+
+    ``dt``/``steps``: the time discretisation (``None``: the robot's Table II dt);
+    ``certified``: dilate each step by half the motion bound so the continuous sweep is
+    contained; ``urdf``: a user robot ``{path, base, tip, shape, voxel, origin}``."""
+
+    robot: str
+    samples: int
+    seed: int = 0
+    shard_size: int = 1000
+    chunk_size: int = 100          # samples per Zarr chunk (the training read unit)
+    dt: float | None = None
+    steps: int | None = None
+    certified: bool = False
+    semantics: str = "overlap"
+    geometry: str = "visual"
+    eval_fraction: float = 0.1     # the paper's 90k/10k split
+    urdf: dict | None = field(default=None)
+
+    def __post_init__(self):
+        object.__setattr__(self, "samples", _parse_int("--samples", self.samples, 1))
+        object.__setattr__(self, "seed", _parse_int("--seed", self.seed, 0, 2**63 - 1))
+        object.__setattr__(self, "shard_size", _parse_int("--shard-size", self.shard_size, 1,
+                                                          10_000_000))
+        chunk = min(_parse_int("chunk size", self.chunk_size, 1), self.shard_size)
+        if self.shard_size % chunk:
+            raise ValueError(f"Expected a shard size that is a multiple of the chunk size "
+                             f"{chunk}. Got {self.shard_size}")
+        object.__setattr__(self, "chunk_size", chunk)
+        _parse_choice("--semantics", self.semantics, SEMANTICS)
+        _parse_choice("--geometry", self.geometry, GEOMETRIES)
+        if self.dt is not None and self.steps is not None:
+            raise ValueError("Expected at most one of --dt and --steps. Got both")
+        if self.dt is not None and not (0 < float(self.dt) <= 1 and math.isfinite(self.dt)):
+            raise ValueError(f"Expected --dt in (0, 1]. Got {self.dt}")
+        if self.steps is not None:
+            object.__setattr__(self, "steps", _parse_int("--steps", self.steps, 2))
+        if not 0.0 <= float(self.eval_fraction) < 1.0:
+            raise ValueError(f"Expected --eval-fraction in [0, 1). Got {self.eval_fraction}")
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.samples // self.shard_size)
+
+    def shard_range(self, k: int) -> tuple[int, int]:
+        start = k * self.shard_size
+        return start, min(self.samples, start + self.shard_size)
+
+    @property
+    def num_eval(self) -> int:
+        return int(round(self.samples * self.eval_fraction))
+
+    def resolve_steps(self, robot_dt: float) -> int:
+        if self.steps is not None:
+            return self.steps
+        return int(round(1.0 / (self.dt if self.dt is not None else robot_dt))) + 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> BuildSpec:
+        return cls(**d)
+
+    def content_key(self) -> dict:
+        """The fields that decide content (shard layout excluded: it changes no sample)."""
+        d = self.to_dict()
+        for k in ("shard_size", "chunk_size"):
+            d.pop(k)
+        return d

@@ -1,0 +1,232 @@
+"""The dataset store: a Zarr v3 group, written whole shard by whole shard.
+
+Layout (N samples, D joints, V voxels, S shards)::
+
+    attrs            spec, robot (joints, limits, grid, model source), split, software
+    c0, c1           (N, D) float32           dims (sample, joint)
+    occupancy        (N, ceil(V/8)) uint8     dims (sample, byte); bits MSB first, voxels C order
+    shard_union      (S, ceil(V/8)) uint8     OR of each shard's grids (space usage)
+    records/KKKKKK.json                       completion record of shard K, written atomically
+
+A shard's data is written by exactly one writer (Zarr loses data when two write one shard);
+its record is written only after the data has been read back and its checksum matched.
+Reading::
+
+    ds = open_dataset("datasets/sawyer.zarr")
+    ds.occupancy_grids(slice(0, 8))      # (8, X, Y, Z) bool
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import fsspec
+import numpy as np
+import zarr
+
+from .spec import BuildSpec
+
+__all__ = ["Dataset", "StoreError", "create_store", "open_dataset", "shard_checksum",
+           "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+
+
+class StoreError(ValueError):
+    """A path that is not a usable dataset store; the message says why."""
+
+
+def _is_url(path: str) -> bool:
+    return "://" in str(path)
+
+
+def _fs(path: str):
+    return fsspec.core.url_to_fs(str(path)) if _is_url(path) else (None, str(path))
+
+
+def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in (c0, c1, occ):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _put_atomic(root: str, key: str, data: bytes) -> None:
+    fs, base = _fs(root)
+    if fs is None:
+        path = Path(base) / key
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)  # a record is either absent or whole
+    else:
+        fs.pipe_file(f"{base}/{key}", data)  # single-object puts are atomic on object stores
+
+
+def _list_records(root: str) -> dict[int, dict]:
+    fs, base = _fs(root)
+    out = {}
+    if fs is None:
+        folder = Path(base) / "records"
+        names = [p.name for p in folder.glob("*.json")] if folder.exists() else []
+        read = lambda n: (folder / n).read_bytes()  # noqa: E731
+    else:
+        try:
+            names = [Path(p).name for p in fs.ls(f"{base}/records", detail=False)]
+        except FileNotFoundError:
+            names = []
+        read = lambda n: fs.cat_file(f"{base}/records/{n}")  # noqa: E731
+    for n in names:
+        if n.endswith(".json") and n[:-5].isdigit():
+            try:
+                out[int(n[:-5])] = json.loads(read(n))
+            except (json.JSONDecodeError, OSError):
+                continue  # unreadable record: the shard counts as not done
+    return out
+
+
+@dataclass
+class Dataset:
+    """An open store. ``spec`` is the :class:`BuildSpec`; ``attrs`` all attributes."""
+
+    path: str
+    group: zarr.Group
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.group.attrs)
+
+    @property
+    def spec(self) -> BuildSpec:
+        return BuildSpec.from_dict(self.attrs["spec"])
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        return tuple(self.attrs["robot"]["grid"]["shape"])
+
+    @property
+    def c0(self) -> zarr.Array:
+        return self.group["c0"]
+
+    @property
+    def c1(self) -> zarr.Array:
+        return self.group["c1"]
+
+    @property
+    def occupancy(self) -> zarr.Array:
+        return self.group["occupancy"]
+
+    def __len__(self) -> int:
+        return self.spec.samples
+
+    def records(self) -> dict[int, dict]:
+        return _list_records(self.path)
+
+    def complete_shards(self) -> list[int]:
+        return sorted(k for k in self.records() if 0 <= k < self.spec.num_shards)
+
+    @property
+    def is_complete(self) -> bool:
+        return len(self.complete_shards()) == self.spec.num_shards
+
+    def occupancy_grids(self, index) -> np.ndarray:
+        """Unpacked grids for ``index`` (an int or slice): ``(n, X, Y, Z)`` bool."""
+        from kernels import unpack_bits
+
+        packed = np.atleast_2d(self.occupancy[index])
+        return unpack_bits(packed, self.grid_shape)
+
+    def split(self) -> tuple[range, range]:
+        """(train, eval) sample ranges: the last ``eval_fraction`` of samples is evaluation."""
+        n, e = self.spec.samples, self.spec.num_eval
+        return range(0, n - e), range(n - e, n)
+
+    def write_shard(self, k: int, c0: np.ndarray, c1: np.ndarray, packed: np.ndarray,
+                    record: dict) -> dict:
+        """Write shard ``k`` whole, read it back, then write its completion record."""
+        start, stop = self.spec.shard_range(k)
+        if len(c0) != stop - start:
+            raise ValueError(f"Expected {stop - start} samples for shard {k}. Got {len(c0)}")
+        self.c0[start:stop] = c0
+        self.c1[start:stop] = c1
+        self.occupancy[start:stop] = packed
+        self.group["shard_union"][k] = np.bitwise_or.reduce(packed, axis=0)
+        digest = shard_checksum(c0, c1, packed)
+        back = shard_checksum(self.c0[start:stop], self.c1[start:stop],
+                              self.occupancy[start:stop])
+        if back != digest:
+            raise OSError(f"shard {k}: data read back does not match what was written")
+        record = {"shard": k, "start": start, "stop": stop, "sha256": digest, **record}
+        _put_atomic(self.path, f"records/{k:06d}.json", json.dumps(record).encode())
+        return record
+
+    def shard_ok(self, k: int, record: dict) -> bool:
+        start, stop = self.spec.shard_range(k)
+        try:
+            got = shard_checksum(self.c0[start:stop], self.c1[start:stop],
+                                 self.occupancy[start:stop])
+        except Exception:
+            return False
+        return got == record.get("sha256")
+
+    def space_usage(self) -> float:
+        """Percent of the grid on in at least one sample of the complete shards (Table I)."""
+        from kernels import unpack_bits
+
+        done = self.complete_shards()
+        if not done:
+            return 0.0
+        union = np.bitwise_or.reduce(self.group["shard_union"][done], axis=0)
+        return 100.0 * float(unpack_bits(union[None], self.grid_shape).mean())
+
+
+def _zarr_store(path: str):
+    return path if _is_url(path) else zarr.storage.LocalStore(path)
+
+
+def create_store(path: str, spec: BuildSpec, attrs: dict, packed_size: int, dof: int) -> Dataset:
+    """Create an empty store for ``spec`` at ``path`` (which must not hold a dataset)."""
+    group = zarr.open_group(_zarr_store(path), mode="w", zarr_format=3)
+    n, s, c = spec.samples, spec.shard_size, spec.chunk_size
+    zstd = zarr.codecs.ZstdCodec(level=3)
+    for name in ("c0", "c1"):
+        group.create_array(name, shape=(n, dof), dtype="float32", chunks=(c, dof),
+                           shards=(s, dof), compressors=[zstd], fill_value=0.0,
+                           dimension_names=("sample", "joint"))
+    group.create_array("occupancy", shape=(n, packed_size), dtype="uint8",
+                       chunks=(c, packed_size), shards=(s, packed_size), compressors=[zstd],
+                       fill_value=0, dimension_names=("sample", "byte"))
+    group.create_array("shard_union", shape=(spec.num_shards, packed_size), dtype="uint8",
+                       chunks=(1, packed_size), compressors=[zstd], fill_value=0,
+                       dimension_names=("shard", "byte"))
+    group.attrs.update({"format": "swept-factory", "format_version": FORMAT_VERSION,
+                        "spec": spec.to_dict(), **attrs})
+    return Dataset(str(path), group)
+
+
+def store_exists(path: str) -> bool:
+    fs, base = _fs(path)
+    if fs is None:
+        return (Path(base) / "zarr.json").exists()
+    return fs.exists(f"{base}/zarr.json")
+
+
+def open_dataset(path: str, mode: str = "r") -> Dataset:
+    """Open a store written by ``factory build``; ``StoreError`` if it is not one."""
+    if not store_exists(path):
+        raise StoreError(f"{path}: not a dataset store (no zarr.json); build one with "
+                         "'factory build'")
+    try:
+        group = zarr.open_group(_zarr_store(path), mode=mode, zarr_format=3)
+    except Exception as exc:
+        raise StoreError(f"{path}: cannot open as a Zarr v3 group ({exc})") from None
+    if group.attrs.get("format") != "swept-factory":
+        raise StoreError(f"{path}: a Zarr group, but not a swept-factory dataset")
+    return Dataset(str(path), group)

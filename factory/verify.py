@@ -1,0 +1,50 @@
+"""``factory verify``: checksums and completeness of every shard, and recomputation.
+
+    bad = verify("datasets/sawyer.zarr", recompute=16)   # list of problems, [] when clean
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .store import open_dataset
+
+__all__ = ["verify"]
+
+
+def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
+           quiet: bool = False) -> list[str]:
+    ds = open_dataset(path)
+    spec = ds.spec
+    records = ds.records()
+    problems = []
+    for k in range(spec.num_shards):
+        if k not in records:
+            problems.append(f"shard {k}: incomplete (no completion record)")
+        elif not ds.shard_ok(k, records[k]):
+            a, b = spec.shard_range(k)
+            problems.append(f"shard {k} (samples {a}..{b - 1}): checksum mismatch: corrupted; "
+                            "'factory build' with the same arguments rewrites it")
+    if recompute > 0:
+        from .pipeline import Generator
+
+        done = [k for k in ds.complete_shards() if not any(p.startswith(f"shard {k} ")
+                                                         for p in problems)]
+        pool = np.concatenate([np.arange(*spec.shard_range(k)) for k in done]) if done else []
+        rng = np.random.default_rng(seed)
+        picks = np.sort(rng.choice(pool, size=min(recompute, len(pool)), replace=False))
+        gen = Generator(spec, device)
+        for i in picks:
+            c0, c1, packed = gen.compute(int(i), 1)
+            same = (np.array_equal(c0[0], ds.c0[int(i)]) and np.array_equal(c1[0], ds.c1[int(i)])
+                    and np.array_equal(packed[0], ds.occupancy[int(i)]))
+            if not same:
+                problems.append(f"sample {int(i)}: recomputed on {gen.device} differs from the store")
+    if not quiet:
+        for p in problems:
+            print(p)
+        n = len(records)
+        print(f"{path}: {'OK' if not problems else f'{len(problems)} problem(s)'}: "
+              f"{n}/{spec.num_shards} shards recorded"
+              + (f", {recompute} samples recomputed" if recompute else ""))
+    return problems
