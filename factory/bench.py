@@ -27,7 +27,9 @@ __all__ = ["bench", "kernel_rate", "naive_rate", "dt_study"]
 
 
 def _default_samples(gen: Generator) -> int:
-    return 4096 if gen.device != "cpu" else 16
+    if gen.device != "cpu":
+        return 4096
+    return 16 if gen.grid.size < 50_000 else 4
 
 
 def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, np.ndarray]:
