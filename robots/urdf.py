@@ -50,6 +50,12 @@ class Tree:
 def _load(path: Path) -> yourdfpy.URDF:
     if not path.exists():
         raise URDFError(f"{path}: no such URDF file")
+    try:  # strict first: yourdfpy silently recovers from broken XML
+        from xml.etree import ElementTree
+
+        ElementTree.parse(path)
+    except ElementTree.ParseError as exc:
+        raise URDFError(f"{path}: malformed URDF ({exc})") from None
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
     except Exception as exc:  # yourdfpy raises lxml/ValueError/KeyError variously
@@ -123,14 +129,14 @@ def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...
 
 
 def _topological(joints: list[yu.Joint], base: str) -> list[yu.Joint]:
-    order, done = [], {base}
-    pending = list(joints)
+    """Parent-before-child order that keeps the given order where it already is one (paths
+    from the base come tip by tip, so joints stay grouped by chain)."""
+    order, done, pending = [], {base}, list(joints)
     while pending:
-        ready = [j for j in pending if j.parent in done]
-        for j in ready:
-            order.append(j)
-            done.add(j.child)
-            pending.remove(j)
+        j = next(j for j in pending if j.parent in done)
+        order.append(j)
+        done.add(j.child)
+        pending.remove(j)
     return order
 
 
