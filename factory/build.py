@@ -122,7 +122,7 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
         return ds
     if overwrite:
         _remove(out)
-    elif not "://" in out and Path(out).exists() and any(Path(out).iterdir()):
+    elif "://" not in out and Path(out).exists() and any(Path(out).iterdir()):
         raise StoreError(f"{out}: exists and is not a dataset store; choose another --out")
     attrs = {"robot": robot_attrs(spec), "software": software_versions(),
              "split": {"train": [0, spec.samples - spec.num_eval],
@@ -229,6 +229,7 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
     from .pipeline import Generator
 
     gen = Generator(spec, device)
+    slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
     done = 0
     # compute on the device in this thread; compress and write in a thread, one shard each
     with ThreadPoolExecutor(max_workers=2) as pool:
@@ -240,6 +241,7 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
             t0 = time.perf_counter()
             c0, c1, packed = gen.compute(start, end - start)
             rec = _record(gen, end - start, time.perf_counter() - t0)
+            time.sleep(slow)
             while len(pending) >= 2:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 done += _collect(finished, bar)

@@ -386,7 +386,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     else:
         if tuple(pad.shape) != (B, T):
             raise ValueError(f"Expected pad of shape ({B}, {T}). Got {tuple(pad.shape)}")
-        pads, _keep_pad = _as_warp(pad, float, dev, B * T)
+        pads, _keep_pad = _as_warp(pad, wp.float32, dev, B * T)
     if check:
         bad = wp.zeros(1, dtype=int, device=dev)
         wp.launch(check_poses, dim=n, inputs=[P, 1.0e-3, bad], device=dev)

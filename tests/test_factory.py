@@ -1,0 +1,175 @@
+"""The dataset factory: round trip, determinism, kill-and-resume, verify, CLI errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from factory.build import build
+from factory.pipeline import Generator
+from factory.spec import BuildSpec
+from factory.store import open_dataset
+from factory.verify import verify
+from kernels import LinkMeshes, swept_occupancy
+from robots import link_poses, sample_pairs
+
+ROBOT = "ur3"
+
+
+def _spec(**kw):
+    base = dict(robot=ROBOT, samples=12, shard_size=4, chunk_size=2, steps=9)
+    base.update(kw)
+    return BuildSpec(**base)
+
+
+def _cli(*args, env=None, **kw):
+    return subprocess.run([sys.executable, "-m", "factory", *args], capture_output=True,
+                          text=True, env={**os.environ, **(env or {})}, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ref") / "ref.zarr")
+    return build(_spec(), out, device="cpu", progress=False)
+
+
+def test_round_trip_matches_direct_computation(reference):
+    ds = open_dataset(reference.path)
+    assert ds.is_complete and ds.occupancy.metadata.dimension_names == ("sample", "byte")
+    gen = Generator(_spec(), "cpu")
+    c0, c1 = sample_pairs(gen.robot, 0, 0, 12)
+    np.testing.assert_array_equal(ds.c0[:], c0)
+    np.testing.assert_array_equal(ds.c1[:], c1)
+    # independent of the factory pipeline: FK + kernel by hand, one sample at a time
+    meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in zip(gen.robot.meshes,
+                                                                   gen.robot.closed)])
+    for i in (0, 5, 11):
+        q = gen.robot.interpolate(torch.from_numpy(c0[i:i + 1]), torch.from_numpy(c1[i:i + 1]), 9)
+        occ = swept_occupancy(meshes, link_poses(gen.robot, q).numpy(), gen.grid).numpy()
+        np.testing.assert_array_equal(ds.occupancy_grids(i)[0], occ[0].astype(bool))
+    attrs = ds.attrs
+    assert attrs["robot"]["dof"] == 6 and attrs["robot"]["source"]["package"] == "example-robot-data"
+    assert attrs["split"] == {"train": [0, 11], "eval": [11, 12]}
+    assert 0 < ds.space_usage() < 100
+
+
+def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
+    other = build(_spec(shard_size=6, chunk_size=3), str(tmp_path / "b.zarr"), device="cpu",
+                  workers=2, progress=False)
+    for name in ("c0", "c1", "occupancy"):
+        np.testing.assert_array_equal(other.group[name][:], reference.group[name][:])
+
+
+def test_same_command_twice_same_bytes(reference, tmp_path):
+    again = build(_spec(), str(tmp_path / "again.zarr"), device="cpu", progress=False)
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")
+                if p.is_file() and "records" not in p.parts and p.name != ".lock"}
+
+    assert files(again.path) == files(reference.path)
+
+
+def test_kill_and_resume_equals_uninterrupted(reference, tmp_path):
+    out = str(tmp_path / "killed.zarr")
+    args = ["build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4",
+            "--chunk-size", "2", "--steps", "9", "--device", "cpu", "--out", out, "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-m", "factory", *args], stderr=subprocess.PIPE,
+                            stdout=subprocess.PIPE, env={**os.environ, "FACTORY_SLOW_SHARDS": "1.5"})
+    records = Path(out) / "records"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (records.exists() and any(records.glob("*.json"))):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(records.glob("*.json"))
+    assert 1 <= len(done) < 3
+    first = {p.name: p.read_bytes() for p in done}
+    r = _cli(*args)
+    assert r.returncode == 0, r.stderr
+    ds = open_dataset(out)
+    assert ds.is_complete
+    for name, data in first.items():  # completed shards are never rewritten
+        assert (records / name).read_bytes() == data
+    for name in ("c0", "c1", "occupancy"):
+        np.testing.assert_array_equal(ds.group[name][:], reference.group[name][:])
+
+
+def test_verify_catches_flipped_byte_and_resume_rewrites(reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "flip.zarr"
+    shutil.copytree(reference.path, out)
+    assert verify(str(out), recompute=3, device="cpu", quiet=True) == []
+    shard = next((out / "occupancy").rglob("c/1/*"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    problems = verify(str(out), quiet=True)
+    assert len(problems) == 1 and problems[0].startswith("shard 1 ")
+    r = _cli("verify", str(out))
+    assert r.returncode == 1 and "shard 1" in r.stdout
+    ds = build(_spec(), str(out), device="cpu", progress=False)
+    assert verify(str(out), quiet=True) == []
+    np.testing.assert_array_equal(ds.occupancy[:], reference.occupancy[:])
+
+
+def test_second_concurrent_build_is_refused(reference, tmp_path):
+    import fcntl
+
+    lock = open(Path(reference.path) / ".lock", "w")
+    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4",
+                 "--chunk-size", "2", "--steps", "9", "--device", "cpu", "--out", reference.path)
+        assert r.returncode == 1 and "another build" in r.stderr
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["build", "--robot", "r2d2", "--samples", "4"], "unknown robot 'r2d2'; presets: kuka10"),
+    (["build", "--robot", "ur3", "--samples", "0"], "--samples >= 1"),
+    (["build", "--robot", "ur3", "--samples", "4", "--shard-size", "-3"], "--shard-size"),
+    (["build", "--robot", "ur3", "--samples", "4", "--out", "/proc/nope/x.zarr"], "cannot create"),
+    (["info", "/tmp"], "not a dataset store"),
+    (["build", "--urdf", "x.urdf", "--samples", "4"], "--urdf needs --base"),
+])
+def test_cli_errors_are_one_line(args, match):
+    r = _cli(*args)
+    assert r.returncode != 0
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
+    assert len(lines) == 1 and match in lines[0], r.stderr
+
+
+def test_other_spec_refused_without_overwrite(reference, tmp_path):
+    r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4", "--chunk-size",
+             "2", "--steps", "11", "--device", "cpu", "--out", reference.path)
+    assert r.returncode == 1 and "another spec" in r.stderr and "steps" in r.stderr
+    assert open_dataset(reference.path).is_complete  # nothing lost
+
+
+def test_certified_contains_finer_sweep():
+    n = 6
+    coarse = Generator(BuildSpec(robot="planar", samples=n, steps=6, certified=True), "cpu")
+    fine = Generator(BuildSpec(robot="planar", samples=n, steps=81), "cpu")
+    plain = Generator(BuildSpec(robot="planar", samples=n, steps=6), "cpu")
+    _, _, c = coarse.compute(0, n)
+    _, _, f = fine.compute(0, n)
+    _, _, p = plain.compute(0, n)
+    c, f, p = (np.unpackbits(x, axis=1).astype(bool) for x in (c, f, p))
+    assert not (f & ~c).any()
+    assert (f & ~p).any()  # the plain coarse sweep does miss voxels: the test can fail
+
+
+def test_records_are_json_with_timing(reference):
+    rec = json.loads((Path(reference.path) / "records" / "000000.json").read_text())
+    assert rec["start"] == 0 and rec["stop"] == 4 and rec["per_sample_seconds"] > 0
