@@ -107,11 +107,11 @@ def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | No
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
             rate = naive_rate(gen, naive)
-            rows.append((name, "naive (trimesh, cpu)", naive, rate, "-", "CPU"))
+            rows.append((name, "naive (trimesh, cpu)", naive, rate, "-", _card("cpu")))
             print(f"{name:8} naive   {naive:6d} samples  {rate:12.3f} samples/s", file=sys.stderr)
     table = ["| robot | device | samples | samples/s | first 8 agree | card |",
              "|---|---|---:|---:|---|---|"]
-    table += [f"| {r} | {d} | {n} | {s:.1f} | {a} | {c} |" for r, d, n, s, a, c in rows]
+    table += [f"| {r} | {d} | {n} | {s:.3g} | {a} | {c} |" for r, d, n, s, a, c in rows]
     text = "\n".join(table)
     print(text)
     if out:

@@ -106,12 +106,20 @@ def _cell_meets_surface(mesh: wp.uint64, R: wp.mat33, t: wp.vec3, c_local: wp.ve
 
 
 @wp.func
-def voxel_on(mesh: wp.uint64, closed: int, R: wp.mat33, t: wp.vec3, c_world: wp.vec3,
-             w: float, pad: float, overlap: int):
+def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33, t: wp.vec3,
+             c_world: wp.vec3, w: float, pad: float, overlap: int):
     """Whether the voxel centred at ``c_world`` (width w) is on for one link at one pose.
 
-    ``R, t``: the link's pose (local -> world); ``pad``: dilation radius (m)."""
+    ``R, t``: the link's pose (local -> world); ``lo, hi``: the link's local AABB;
+    ``pad``: dilation radius (m)."""
     c_local = wp.transpose(R) * (c_world - t)
+    # a centre farther than the half diagonal from the link's own box cannot meet the link
+    reach = 0.8660254037844386 * w + pad + 1.0e-5
+    if overlap == 0:
+        reach = pad + 1.0e-5
+    for a in range(3):
+        if c_local[a] < lo[a] - reach or c_local[a] > hi[a] + reach:
+            return False
     if closed == 1:
         q = wp.mesh_query_point_sign_normal(mesh, c_local, 1.0e6)
     else:
@@ -192,6 +200,8 @@ def sweep_sparse(
     box_hi: wp.array(dtype=wp.vec3i),
     mesh_ids: wp.array(dtype=wp.uint64),
     closed: wp.array(dtype=int),
+    lo_local: wp.array(dtype=wp.vec3),
+    hi_local: wp.array(dtype=wp.vec3),
     num_links: int, steps: int,
     origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
     occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
@@ -222,7 +232,8 @@ def sweep_sparse(
     l = item % num_links
     R, t = _pose_parts(poses[item])
     c = origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
-    if voxel_on(mesh_ids[l], closed[l], R, t, c, w, pads[item / num_links], overlap):
+    if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, c, w,
+                pads[item / num_links], overlap):
         occ[cell] = wp.uint8(1)
 
 
@@ -234,6 +245,8 @@ def sweep_dense(
     box_hi: wp.array(dtype=wp.vec3i),
     mesh_ids: wp.array(dtype=wp.uint64),
     closed: wp.array(dtype=int),
+    lo_local: wp.array(dtype=wp.vec3),
+    hi_local: wp.array(dtype=wp.vec3),
     num_links: int, steps: int,
     origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
     occ: wp.array(dtype=wp.uint8),
@@ -252,7 +265,8 @@ def sweep_dense(
             bhi = box_hi[item]
             if i >= blo[0] and i <= bhi[0] and j >= blo[1] and j <= bhi[1] and kk >= blo[2] and kk <= bhi[2]:
                 R, t = _pose_parts(poses[item])
-                if voxel_on(mesh_ids[l], closed[l], R, t, c, w, pads[item / num_links], overlap):
+                if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, c, w,
+                pads[item / num_links], overlap):
                     occ[tid] = wp.uint8(1)
                     return
 
@@ -405,7 +419,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     else:
         out.zero_()
     overlap = 1 if semantics == "overlap" else 0
-    common = [meshes.ids, meshes.closed, L, T, origin, grid.voxel, sy, sz, grid.size, overlap]
+    common = [meshes.ids, meshes.closed, meshes.lo, meshes.hi, L, T, origin, grid.voxel, sy, sz, grid.size, overlap]
     if layout == "dense":
         wp.launch(sweep_dense, dim=B * grid.size,
                   inputs=[P, pads, box_lo, box_hi, *common, out], device=dev)
