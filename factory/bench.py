@@ -20,7 +20,7 @@ import warp as wp
 
 from kernels import pack_bits, swept_occupancy
 
-from .pipeline import Generator, certified_pad
+from .pipeline import Generator
 from .spec import BuildSpec
 
 __all__ = ["bench", "kernel_rate", "naive_rate", "dt_study"]

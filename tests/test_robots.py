@@ -8,8 +8,16 @@ import pytest
 import torch
 import yourdfpy
 
-from robots import (PRESETS, TABLE_I_DOF, URDFError, UserRobot, build_robot, link_poses,
-                    load_robot, sample_pairs)
+from robots import (
+    PRESETS,
+    TABLE_I_DOF,
+    URDFError,
+    UserRobot,
+    build_robot,
+    link_poses,
+    load_robot,
+    sample_pairs,
+)
 from robots.urdf import resolve_mesh_path
 
 SERIAL = [n for n in PRESETS if n not in ("cl",) and not n.startswith("kuka") or n == "kuka20"]
