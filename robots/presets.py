@@ -5,7 +5,8 @@
 
 Grid shapes and voxel widths are Table I's; ``dt`` is Table II's. Grid origins were found by
 ``python -m robots.placement`` (sampled FK of every mesh vertex; base centred in x and y, the
-reachable z range centred in the grid) and are stored here so that datasets never move.
+reachable z range centred in the grid; 1000 sampled pairs) and are stored here so that
+datasets never move. The 2D robots are centred in their plane.
 """
 
 from __future__ import annotations
@@ -131,35 +132,35 @@ def _presets() -> dict[str, RobotSpec]:
     from .planar import cl_spec, planar_spec, pr_spec
 
     specs = [
-        _kuka(10, 10, 0.1, (-0.5, -0.5, -0.25), usage=67.0),
-        _kuka(15, 15, 0.1, (-0.75, -0.75, -0.45), usage=59.2),
-        _kuka(20, 20, 0.1, (-1.0, -1.0, -0.65), usage=50.5),
-        _kuka(25, 25, 0.1, (-1.25, -1.25, -0.85), usage=51.9),
-        _kuka(30, 30, 0.1, (-1.5, -1.5, -1.05), usage=48.5),
-        _kuka(20, 80, 0.025, (-1.0, -1.0, -0.65), usage=42.4),
+        _kuka(10, 10, 0.1, (-0.5, -0.5, -0.26), usage=67.0),
+        _kuka(15, 15, 0.1, (-0.75, -0.75, -0.39), usage=59.2),
+        _kuka(20, 20, 0.1, (-1.0, -1.0, -0.51), usage=50.5),
+        _kuka(25, 25, 0.1, (-1.25, -1.25, -0.64), usage=51.9),
+        _kuka(30, 30, 0.1, (-1.5, -1.5, -0.77), usage=48.5),
+        _kuka(20, 80, 0.025, (-1.0, -1.0, -0.51), usage=42.4),
         RobotSpec(
             name="baxter", urdf=_erd("baxter_description/urdf/baxter.urdf"),
             base="right_arm_mount", tips=("right_hand_link",),
-            grid=GridSpec((22, 22, 21), 0.1, (-1.1, -1.1, -1.05)), dt=1e-2,
+            grid=GridSpec((22, 22, 21), 0.1, (-1.1, -1.1, -0.74)), dt=1e-2,
             package_map=_erd_packages,
             source=_source("example-robot-data", f"{_ERD}/baxter_description/urdf/baxter.urdf"),
             space_usage_paper=53.1,
         ),
         RobotSpec(
             name="sawyer", urdf=_sawyer_urdf, base="right_arm_base_link",
-            tips=("right_l6", "head"), grid=GridSpec((26, 26, 26), 0.1, (-1.3, -1.3, -1.0)),
+            tips=("right_l6", "head"), grid=GridSpec((26, 26, 26), 0.1, (-1.3, -1.3, -0.98)),
             dt=1e-2, package_map=_sawyer_packages,
             source=_source("robosuite", f"{_SAWYER}/urdf/sawyer_arm.urdf + head from "
                            "robosuite/models/assets/robots/sawyer/robot.xml"),
             space_usage_paper=39.5,
         ),
-        _ur(3, 15, (-0.75, -0.75, -0.6), 42.3),
-        _ur(5, 20, (-1.0, -1.0, -0.85), 59.9),
-        _ur(10, 30, (-1.5, -1.5, -1.3), 46.8),
+        _ur(3, 15, (-0.75, -0.75, -0.59), 42.3),
+        _ur(5, 20, (-1.0, -1.0, -0.9), 59.9),
+        _ur(10, 30, (-1.5, -1.5, -1.37), 46.8),
         RobotSpec(
             name="mico", urdf=_mico_urdf, base="m1n6s200_link_base",
             tips=("m1n6s200_end_effector",),
-            grid=GridSpec((15, 15, 15), 0.1, (-0.75, -0.75, -0.55)), dt=5e-3,
+            grid=GridSpec((15, 15, 15), 0.1, (-0.75, -0.75, -0.43)), dt=5e-3,
             source=_source("rtb-data", f"{_KINOVA}/urdf/m1n6s200_standalone.xacro (xacrodoc)"),
             space_usage_paper=35.1,
         ),
