@@ -22,7 +22,6 @@ so they agree bit for bit; the tests check that, and CPU against CUDA.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -142,6 +141,12 @@ def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33
 # ----------------------------------------------------------------------------- kernels
 
 
+@wp.func
+def _pose_parts(P: wp.mat44):
+    R = wp.mat33(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2])
+    return R, wp.vec3(P[0, 3], P[1, 3], P[2, 3])
+
+
 @wp.kernel
 def item_boxes(
     poses: wp.array(dtype=wp.mat44),     # (B*T*L,) local -> world
@@ -156,9 +161,7 @@ def item_boxes(
 ):
     tid = wp.tid()
     l = tid % num_links
-    P = poses[tid]
-    R = wp.mat33(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2])
-    t = wp.vec3(P[0, 3], P[1, 3], P[2, 3])
+    R, t = _pose_parts(poses[tid])
     centre = 0.5 * (lo_local[l] + hi_local[l])
     half = 0.5 * (hi_local[l] - lo_local[l])
     ext = wp.vec3(
@@ -181,12 +184,6 @@ def item_boxes(
     if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
         n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
     counts[tid] = n
-
-
-@wp.func
-def _pose_parts(P: wp.mat44):
-    R = wp.mat33(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2], P[2, 0], P[2, 1], P[2, 2])
-    return R, wp.vec3(P[0, 3], P[1, 3], P[2, 3])
 
 
 @wp.kernel
@@ -463,6 +460,3 @@ def unpack_bits(packed: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     bits = np.unpackbits(packed, axis=-1, count=voxels)
     return bits.reshape(packed.shape[:-1] + tuple(shape)).astype(bool)
 
-
-def half_diagonal(w: float) -> float:
-    return 0.5 * math.sqrt(3.0) * w

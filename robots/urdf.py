@@ -63,7 +63,7 @@ def _load(path: Path) -> yourdfpy.URDF:
         raise URDFError(f"{path}: malformed URDF ({msg})") from None
 
 
-def _path_to(children_of_parent: dict, parent_of: dict, base: str, tip: str, path: Path):
+def _path_to(parent_of: dict, base: str, tip: str, path: Path):
     chain = []
     link = tip
     while link != base:
@@ -96,7 +96,7 @@ def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...
 
     kept_joints: list[yu.Joint] = []
     for tip in tip_links:
-        for j in _path_to(kids, parent_of, base_link, tip, path):
+        for j in _path_to(parent_of, base_link, tip, path):
             if j not in kept_joints:
                 kept_joints.append(j)
     # rigid attachments below any kept link except the base (the base's fixed children are
