@@ -23,7 +23,7 @@ from kernels import pack_bits, swept_occupancy
 from .pipeline import Generator
 from .spec import BuildSpec
 
-__all__ = ["bench", "kernel_rate", "naive_rate", "dt_study"]
+__all__ = ["bench", "kernel_rate", "naive_rate", "dt_study", "space_usage"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -149,6 +149,46 @@ def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> di
             "certified_extra_pct": 100.0 * (c & ~f).sum() / max(1, f.sum())}
 
 
+def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample: int = 16,
+                chunk: int = 2000, progress: bool = False) -> dict:
+    """Table I's space usage: the fraction of the grid that the union of ``samples`` swept
+    volumes covers. The union over samples is the union over all their poses, so the poses of
+    a chunk of samples go to the kernel as one long sweep; ``steps_per_sample`` evenly spaced
+    steps of each sample (endpoints included) stand for its whole path. The ``0`` entry of
+    ``curve`` shows convergence: usage after 1/16, 1/8, ... 1 of the samples."""
+    from tqdm import tqdm
+
+    from robots import link_poses, sample_pairs
+
+    gen = Generator(BuildSpec(robot=name, samples=1), device)
+    robot, S = gen.robot, min(steps_per_sample, gen.steps)
+    idx = torch.as_tensor(np.linspace(0, gen.steps - 1, S).round().astype(np.int64))
+    union = None
+    marks = {max(1, samples >> k) for k in range(5)}
+    chunk = max(1, min(chunk, samples >> 4))
+    curve = {}
+    t0 = time.perf_counter()
+    bar = tqdm(total=samples, unit="samples", disable=not progress, desc=f"{name} usage")
+    for b in range(0, samples, chunk):
+        n = min(chunk, samples - b)
+        c0, c1 = sample_pairs(robot, gen.spec.seed, b, n)
+        q = robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), gen.steps)
+        q = q[:, idx.to(q.device)]
+        P = link_poses(robot, q).reshape(1, n * S, len(gen.meshes), 4, 4).contiguous()
+        if P.is_cuda:
+            torch.cuda.synchronize(P.device)
+        occ = swept_occupancy(gen.meshes, P, gen.grid).numpy()[0].astype(bool)
+        union = occ if union is None else union | occ
+        bar.update(n)
+        for m in sorted(marks):
+            if b < m <= b + n:
+                curve[m] = 100.0 * float(union.mean())
+    bar.close()
+    return {"robot": name, "samples": samples, "steps_per_sample": S,
+            "usage_pct": 100.0 * float(union.mean()), "paper_pct": robot.spec.space_usage_paper,
+            "curve": curve, "seconds": time.perf_counter() - t0}
+
+
 if __name__ == "__main__":
     import argparse
 
@@ -157,7 +197,19 @@ if __name__ == "__main__":
     p.add_argument("--device", default="auto")
     p.add_argument("--samples", type=int, default=256)
     p.add_argument("--robot", action="append")
+    p.add_argument("--space-usage", action="store_true",
+                   help="Table I space usage from --samples samples (16 steps each)")
     a = p.parse_args()
+    if a.space_usage:
+        from robots import PRESETS
+
+        print("| robot | samples | space usage % | paper % | at 1/16, 1/8, 1/4, 1/2 of the samples | s |")
+        print("|---|---:|---:|---:|---|---:|")
+        for name in a.robot or list(PRESETS):
+            r = space_usage(name, a.device, a.samples)
+            c = ", ".join(f"{v:.1f}" for _, v in sorted(r["curve"].items())[:-1])
+            print(f"| {name} | {r['samples']} | {r['usage_pct']:.1f} | {r['paper_pct']} | {c} | "
+                  f"{r['seconds']:.0f} |", flush=True)
     if a.dt_study:
         from robots import PRESETS
 

@@ -25,16 +25,17 @@ __all__ = ["planar_spec", "pr_spec", "cl_spec", "cl_sample", "cl_interpolate", "
            "cl_platform"]
 
 # planar: link length (m) and joint range (rad)
-PLANAR_LINK, PLANAR_RANGE = 0.3, 0.5 * math.pi
+PLANAR_LINK, PLANAR_RANGE = 0.24, 0.5 * math.pi
 # pr: revolute link, prismatic link, prismatic travel (m)
-PR_REV, PR_PRI, PR_TRAVEL = 0.35, 0.35, 0.3
+PR_REV, PR_PRI, PR_TRAVEL = 0.62, 0.62, 0.52
 # cl: base pivots on a circle of radius CL_BASE around the grid centre, link lengths, spoke
-CL_BASE, CL_L1, CL_L2, CL_SPOKE = 1.9, 1.55, 1.55, 0.35
+CL_BASE, CL_L1, CL_L2, CL_SPOKE = 2.1, 1.8, 1.8, 0.7
 CL_ALPHA = (0.5 * math.pi, 0.5 * math.pi + 2 * math.pi / 3, 0.5 * math.pi + 4 * math.pi / 3)
-CL_ELBOW = (1.0, 1.0, 1.0)
+CL_ELBOW = (1.0, 1.0, -1.0)  # legs 2 and 3 mirror each other: elbows stay inside the grid
 CL_PHI = math.pi / 3  # platform orientation range [-CL_PHI, CL_PHI]
 CL_CENTRE = (0.0, 0.0)
-CL_REACH = 1.2  # platform centres are sampled in this disk around CL_CENTRE (m)
+CL_REACH = 1.5  # platform centres are sampled in this disk around CL_CENTRE (m)
+CL_WIDTH, CL_PLATE = 0.5, 1.0  # leg link width; radius of the platform disc (0: spokes only)
 
 
 def _generated(name: str, text: str) -> Path:
@@ -118,7 +119,7 @@ def _cl_base(i: int) -> tuple[float, float]:
 
 
 def _cl_urdf() -> Path:
-    w, t = 0.1, 0.2
+    w, t = CL_WIDTH, 0.2
     parts = ['<robot name="cl">\n', _box_link("ground", (0.2, 0.2, t), (0, 0, 0))]
     for i in range(3):
         bx, by = _cl_base(i)
@@ -128,6 +129,11 @@ def _cl_urdf() -> Path:
             parts.append(_box_link(link, (length, w, t), (length / 2, 0, 0)))
             parts.append(_joint(f"leg{i + 1}_joint{k + 1}", "revolute", parent, link, xyz,
                                 (0, 0, 1), -math.pi, math.pi))
+    if CL_PLATE > 0:  # the platform itself: a disc centred where the spokes meet
+        geom = f'<geometry><cylinder radius="{CL_PLATE}" length="{0.8 * t}"/></geometry>'
+        parts.append(f'  <link name="platform"><visual>{geom}</visual><collision>{geom}</collision></link>\n'
+                     '  <joint name="platform_mount" type="fixed"><parent link="leg1_link3"/>'
+                     f'<child link="platform"/><origin xyz="{CL_SPOKE} 0 0" rpy="0 0 0"/></joint>\n')
     parts.append("</robot>\n")
     return _generated("cl", "".join(parts))
 

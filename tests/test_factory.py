@@ -173,3 +173,25 @@ def test_certified_contains_finer_sweep():
 def test_records_are_json_with_timing(reference):
     rec = json.loads((Path(reference.path) / "records" / "000000.json").read_text())
     assert rec["start"] == 0 and rec["stop"] == 4 and rec["per_sample_seconds"] > 0
+
+
+def test_build_on_cuda_equals_cpu(reference, tmp_path):
+    from conftest import _devices
+
+    if "cuda:0" not in _devices() or not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    ds = build(_spec(), str(tmp_path / "gpu.zarr"), device="cuda", progress=False)
+    a, b = open_dataset(reference.path), open_dataset(ds.path)
+    np.testing.assert_array_equal(a.c0[:], b.c0[:])
+    np.testing.assert_array_equal(a.occupancy[:], b.occupancy[:])
+
+
+def test_space_usage_estimate_equals_store_union(reference):
+    """With every step, the kernel's one-long-sweep union equals the store's union of samples."""
+    from factory.bench import space_usage
+
+    r = space_usage(ROBOT, "cpu", samples=12, steps_per_sample=9)
+    assert r["steps_per_sample"] == 9
+    assert abs(r["usage_pct"] - open_dataset(reference.path).space_usage()) < 1e-9
+    fewer = space_usage(ROBOT, "cpu", samples=12, steps_per_sample=3)
+    assert 0 < fewer["usage_pct"] <= r["usage_pct"]
