@@ -5,6 +5,8 @@
     factory info datasets/sawyer.zarr
     factory verify datasets/sawyer.zarr --recompute 16
     factory bench --robot sawyer --device cuda
+    factory show datasets/sawyer.zarr --index 7 --out sv.png
+    factory export datasets/sawyer.zarr --index 7 --out sv.stl
 
 Errors reach the user as one line on stderr and a non-zero exit, never a traceback
 (set FACTORY_DEBUG=1 to see one).
@@ -148,6 +150,18 @@ def _cmd_bench(a):
     bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out)
 
 
+def _cmd_show(a):
+    from .show import show
+
+    print(show(a.path, a.index, a.out, robot=not a.no_robot))
+
+
+def _cmd_export(a):
+    from .show import export
+
+    print(export(a.path, a.index, a.out))
+
+
 def _build_parser():
     p = argparse.ArgumentParser(
         prog="factory", description="Robot swept-volume datasets at GPU speed.")
@@ -173,6 +187,19 @@ def _build_parser():
     b.add_argument("--naive", type=int, default=2, help="samples for the naive reference (0: skip)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.set_defaults(func=_cmd_bench)
+    s = sub.add_parser("show", help="a PNG of one swept volume: 3D voxels, the robot at c0 and "
+                                    "c1, and slices")
+    s.add_argument("path")
+    s.add_argument("--index", type=int, default=0, help="sample number (negative counts from the end)")
+    s.add_argument("--out", default="sv.png", help="PNG file to write (default sv.png)")
+    s.add_argument("--no-robot", action="store_true", help="draw the swept volume only")
+    s.set_defaults(func=_cmd_show)
+    e = sub.add_parser("export", help="the marching-cubes surface of one swept volume "
+                                      "(.stl, .obj or .npz)")
+    e.add_argument("path")
+    e.add_argument("--index", type=int, default=0, help="sample number (negative counts from the end)")
+    e.add_argument("--out", default="sv.stl", help="file to write: .stl, .obj or .npz (default sv.stl)")
+    e.set_defaults(func=_cmd_export)
     return p
 
 

@@ -86,6 +86,9 @@ class BuildSpec:
         start = k * self.shard_size
         return start, min(self.samples, start + self.shard_size)
 
+    def shard_of(self, index: int) -> int:
+        return index // self.shard_size
+
     @property
     def num_eval(self) -> int:
         return int(round(self.samples * self.eval_fraction))

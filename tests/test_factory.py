@@ -195,3 +195,54 @@ def test_space_usage_estimate_equals_store_union(reference):
     assert abs(r["usage_pct"] - open_dataset(reference.path).space_usage()) < 1e-9
     fewer = space_usage(ROBOT, "cpu", samples=12, steps_per_sample=3)
     assert 0 < fewer["usage_pct"] <= r["usage_pct"]
+
+
+def test_swept_mesh_separates_on_and_off_voxels():
+    """Marching cubes at 0.5 puts every on-voxel centre inside and every off centre outside."""
+    from factory.show import swept_mesh
+
+    i, j, k = np.mgrid[:12, :10, :9]
+    occ = (i - 5.5) ** 2 / 16 + (j - 4.2) ** 2 / 9 + (k - 4) ** 2 / 12 < 1.0
+    origin, w = np.array([-0.3, 0.2, -1.0]), 0.05
+    mesh = swept_mesh(occ, origin, w)
+    assert mesh.is_watertight and mesh.volume > 0
+    centres = origin + (np.argwhere(np.ones_like(occ)) + 0.5) * w
+    inside = mesh.contains(centres)
+    np.testing.assert_array_equal(inside, occ.reshape(-1))
+    on = np.argwhere(occ)
+    np.testing.assert_allclose(mesh.bounds[0], origin + on.min(0) * w, atol=1e-9)
+    np.testing.assert_allclose(mesh.bounds[1], origin + (on.max(0) + 1) * w, atol=1e-9)
+    assert len(swept_mesh(np.zeros((3, 3, 3), bool), origin, w).faces) == 0
+
+
+def test_export_and_show_write_files(reference, tmp_path):
+    import trimesh
+
+    from factory.show import export, swept_mesh
+
+    ds = open_dataset(reference.path)
+    occ = ds.occupancy_grids(4)[0]
+    g = ds.attrs["robot"]["grid"]
+    want = swept_mesh(occ, g["origin"], g["voxel"])
+    got = trimesh.load(export(reference.path, 4, str(tmp_path / "sv.stl")))
+    assert len(got.faces) == len(want.faces) > 0
+    np.testing.assert_allclose(got.bounds, want.bounds, atol=1e-5)
+    z = np.load(export(reference.path, 4, str(tmp_path / "sv.npz")))
+    np.testing.assert_array_equal(z["occupancy"], occ)
+    assert len(z["faces"]) == len(want.faces)
+    r = _cli("show", reference.path, "--index", "-1", "--out", str(tmp_path / "sv.png"))
+    assert r.returncode == 0, r.stderr
+    import matplotlib.image
+
+    img = matplotlib.image.imread(tmp_path / "sv.png")
+    assert img.shape[0] > 400 and img.shape[1] > 800 and img[..., :3].std() > 0.01
+
+
+@pytest.mark.parametrize("args, match", [
+    (["export", "{ref}", "--index", "99", "--out", "x.stl"], "holds samples 0..11"),
+    (["export", "{ref}", "--out", "x.ply"], "expected a file ending in"),
+    (["show", "{ref}", "--out", "x.jpg"], "expected a .png"),
+])
+def test_show_export_errors_are_one_line(reference, tmp_path, args, match):
+    r = _cli(*[a.format(ref=reference.path) for a in args], cwd=tmp_path)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and match in r.stderr, r.stderr
