@@ -147,7 +147,7 @@ def show(path: str, index: int, out: str, robot: bool = True) -> str:
     on = np.argwhere(occ)
     centre = on.mean(0).round().astype(int) if len(on) else np.asarray(shape) // 2
     names = "xyz"
-    for k, (axis, pos) in enumerate(zip(range(3), [(0, 1), (0, 2), (1, 1)])):
+    for axis, pos in enumerate([(0, 1), (0, 2), (1, 1)]):
         a = fig.add_subplot(gs[pos[0], pos[1]])
         sl = np.take(occ, centre[axis], axis=axis)
         u, v = [d for d in range(3) if d != axis]
