@@ -200,7 +200,29 @@ def _build_parser():
     e.add_argument("--index", type=int, default=0, help="sample number (negative counts from the end)")
     e.add_argument("--out", default="sv.stl", help="file to write: .stl, .obj or .npz (default sv.stl)")
     e.set_defaults(func=_cmd_export)
+    _add_plugins(sub)
     return p
+
+
+# Subcommands of packages built on factory (train, evaluate, study). factory never imports
+# them: they register through the entry point group below (declared in pyproject.toml); a
+# source checkout that is not installed falls back to the same list.
+_PLUGIN_GROUP = "swept_factory.commands"
+_PLUGINS_FALLBACK = ("training.cli:register",)
+
+
+def _add_plugins(sub) -> None:
+    import importlib
+    from importlib.metadata import entry_points
+
+    targets = [ep.value for ep in entry_points(group=_PLUGIN_GROUP)] or list(_PLUGINS_FALLBACK)
+    for target in dict.fromkeys(targets):
+        module, _, attr = target.partition(":")
+        try:
+            register = getattr(importlib.import_module(module), attr)
+        except ImportError:
+            continue  # a plugin that is not importable here adds no commands
+        register(sub)
 
 
 def main(argv=None) -> int:

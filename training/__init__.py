@@ -1,4 +1,9 @@
-"""Training swept-volume predictors from factory stores (issue 5: not built yet).
+"""Training swept-volume predictors on factory stores (the paper's networks and ours)."""
 
-Reads stores only through ``factory``'s read side (``factory.open_dataset``).
-"""
+from .data import DeviceSplit, StoreStream, collate, normalizer, open_for_training, unpack_bits_torch
+from .models import MODELS, build_model, probabilities
+from .trainer import LOSSES, CheckpointError, TrainConfig, load_checkpoint, train
+
+__all__ = ["DeviceSplit", "StoreStream", "collate", "normalizer", "open_for_training",
+           "unpack_bits_torch", "MODELS", "build_model", "probabilities", "LOSSES",
+           "CheckpointError", "TrainConfig", "load_checkpoint", "train"]

@@ -1,0 +1,146 @@
+"""The trainer on a tiny store: loss falls, epochs cover the split exactly once, no evaluation
+sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the data split."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from factory.store import open_dataset
+from training import DeviceSplit, StoreStream, TrainConfig, collate, load_checkpoint, train, unpack_bits_torch
+from training.models import build_model
+
+SMALL = dict(hidden=(32, 64), batch=8, progress=False, device="cpu")
+
+
+def test_unpack_bits_torch_matches_store(tiny_store):
+    ds = open_dataset(tiny_store)
+    packed = torch.from_numpy(ds.occupancy[0:6])
+    got = unpack_bits_torch(packed, 12 * 12 * 8).numpy().astype(bool)
+    np.testing.assert_array_equal(got, ds.occupancy_grids(slice(0, 6)).reshape(6, -1))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_epoch_yields_each_training_sample_once(tiny_store, workers):
+    s = StoreStream(tiny_store, "train", seed=3, buffer_chunks=2)
+    seen = []
+    for epoch in (0, 1):
+        s.set_epoch(epoch)
+        rows = torch.cat([r for _, _, r in DataLoader(s, batch_size=7, num_workers=workers,
+                                                      collate_fn=collate)]).tolist()
+        assert sorted(rows) == list(range(48)), "every train row exactly once, no eval row"
+        seen.append(rows)
+    assert seen[0] != seen[1], "order is reshuffled per epoch"
+    ev = StoreStream(tiny_store, "eval", shuffle=False)
+    rows = torch.cat([r for _, _, r in DataLoader(ev, batch_size=5, collate_fn=collate)]).tolist()
+    assert rows == list(range(48, 60))
+
+
+def test_inputs_are_the_stores_normalized_pairs(tiny_store):
+    ds = open_dataset(tiny_store)
+    x, packed, row = next(iter(StoreStream(tiny_store, "train", seed=0)))
+    lo, hi = np.array([-3.0, -1.5]), np.array([3.0, 1.5])
+    want = np.concatenate([2 * (ds.c0[row] - lo) / (hi - lo) - 1, 2 * (ds.c1[row] - lo) / (hi - lo) - 1])
+    np.testing.assert_allclose(x.numpy(), want, atol=1e-6)
+    np.testing.assert_array_equal(packed.numpy(), ds.occupancy[row])
+
+
+@pytest.mark.parametrize("world", [2, 3])
+def test_ranks_partition_the_split(tiny_store, world):
+    """DDP ranks: disjoint, together every training row exactly once."""
+    rows = []
+    for r in range(world):
+        s = StoreStream(tiny_store, "train", seed=1, rank=r, world=world)
+        rows.append([int(i) for _, _, i in s])
+        assert len(rows[-1]) == len(s) > 0
+    assert sorted(sum(rows, [])) == list(range(48))
+    d_rows = [torch.cat([i for _, _, i in DeviceSplit(tiny_store, "train", "cpu", 1, r, 2)
+                         .batches(8, epoch=0)]).tolist() for r in range(2)]
+    assert sorted(d_rows[0] + d_rows[1]) == list(range(48))
+
+
+@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no")])
+def test_loss_falls(tiny_store, tmp_path, model, in_memory):
+    s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,
+                          lr=3e-3, in_memory=in_memory, **SMALL))
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / model / "log.csv")))
+    assert len(rows) == 8 == s["epochs"]
+    assert float(rows[-1]["train_loss"]) < 0.7 * float(rows[0]["train_loss"])
+    ck = load_checkpoint(tmp_path / model)
+    assert ck["epoch"] == s["best_epoch"] and ck["dataset"]["spec"]["robot"] == "tiny"
+    assert (tmp_path / model / "curve.png").stat().st_size > 1000
+
+
+def test_resume_equals_uninterrupted(tiny_store, tmp_path):
+    full = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "full"), epochs=6, **SMALL))
+    part = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), epochs=3, **SMALL))
+    assert part["last_epoch"] == 2
+    done = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), epochs=6, resume=True,
+                             **SMALL))
+    assert done["steps"] == full["steps"] and done["best_eval_loss"] == full["best_eval_loss"]
+    a = load_checkpoint(tmp_path / "full" / "last.pt")["model_state"]
+    b = load_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_train_refusals(tiny_store, tmp_path):
+    from training import CheckpointError
+
+    train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "r"), epochs=1, **SMALL))
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "r"), epochs=1, **SMALL))
+    with pytest.raises(CheckpointError, match="made with"):
+        train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "r"), epochs=2, resume=True,
+                          **{**SMALL, "batch": 4}))
+    with pytest.raises(ValueError, match="--loss mse"):
+        TrainConfig(dataset=tiny_store, model="paper", loss="bce")
+
+
+def test_cli_errors(tiny_store, tmp_path):
+    import subprocess
+    import sys
+
+    def cli(*a):
+        return subprocess.run([sys.executable, "-m", "factory", *a], capture_output=True, text=True)
+
+    r = cli("train", str(tmp_path / "nothing.zarr"))
+    assert r.returncode == 1 and r.stderr.count("\n") == 1, r.stderr
+    import shutil
+
+    part = tmp_path / "partial.zarr"
+    shutil.copytree(tiny_store, part)
+    (part / "records" / "000002.json").unlink()  # as if the build were stopped before shard 2
+    r = cli("train", str(part))
+    assert r.returncode == 1 and "2 of 3 shards done" in r.stderr, r.stderr
+
+
+def test_paper_models_shapes():
+    m = build_model("paper", 7, (80, 80, 80))
+    assert m(torch.zeros(2, 14)).shape == (2, 80 ** 3)
+    assert [l.out_features for l in m.fc if isinstance(l, torch.nn.Linear)] == [125, 250, 500, 1000]
+    m = build_model("paper", 8, (26, 26, 26))
+    assert [l.out_features for l in m.net if isinstance(l, torch.nn.Linear)] == [500, 1000, 2000, 4000, 26 ** 3]
+    assert isinstance(m.net[-1], torch.nn.ReLU)
+    c = build_model("conv", 9, (41, 50, 3))
+    assert c(torch.zeros(3, 18)).shape == (3, 41 * 50 * 3)
+
+
+def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
+    """The same command under torchrun: two gloo ranks train one model, rank 0 writes it."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                        "-m", "factory", "train", tiny_store, "--out", str(out), "--device", "cpu",
+                        "--hidden", "32", "64", "--epochs", "4", "--batch", "8", "--lr", "3e-3",
+                        "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["epochs"] == 4
+    h = load_checkpoint(out / "last.pt")["history"]
+    assert h[-1]["train_loss"] < h[0]["train_loss"]

@@ -1,0 +1,67 @@
+"""``factory train``: the training subcommand, registered with the ``factory`` command as a
+plugin (entry point group ``swept_factory.commands``), so that ``factory`` never imports
+``training``."""
+
+from __future__ import annotations
+
+import json
+
+__all__ = ["register"]
+
+
+def _cmd_train(a):
+    from .trainer import TrainConfig, train
+
+    cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{a.model}",
+                      model=a.model, loss=a.loss, epochs=a.epochs, patience=a.patience,
+                      batch=a.batch, lr=a.lr, seed=a.seed, device=a.device, workers=a.workers,
+                      in_memory=a.in_memory, max_minutes=a.max_minutes, pos_weight=a.pos_weight,
+                      hidden=a.hidden, save_every=a.save_every, resume=a.resume,
+                      overwrite=a.overwrite, progress=not a.no_progress)
+    summary = train(cfg)
+    if summary["rank"] == 0:
+        print(json.dumps(summary, indent=2))
+
+
+def _stem(path: str) -> str:
+    from pathlib import PurePath
+
+    name = PurePath(str(path).rstrip("/")).name
+    return name[:-5] if name.endswith(".zarr") else name
+
+
+def register(sub) -> None:
+    """Add ``train`` to the ``factory`` subcommands."""
+    from .models import MODELS
+    from .trainer import LOSSES
+
+    t = sub.add_parser(
+        "train", help="train a swept-volume predictor on a store (the paper's network by default)",
+        description="Train on DATASET's train split, evaluate on its eval split every epoch, stop "
+                    "after --patience epochs without improvement and keep the best parameters. "
+                    "Defaults are the paper's (Sec. IV-C). Under torchrun it trains with DDP.")
+    t.add_argument("dataset", help="a store written by factory build")
+    t.add_argument("--out", help="run folder (default runs/<store>-<model>)")
+    t.add_argument("--model", choices=MODELS, default="paper",
+                   help="paper: FC [500,1000,2000,4000] (deconv decoder for 80^3); conv: ours")
+    t.add_argument("--loss", choices=LOSSES, default=None,
+                   help="default mse for paper, bce_dice for conv; conservative = BCE with "
+                        "--pos-weight on occupied voxels (few false negatives)")
+    t.add_argument("--epochs", type=int, default=100_000, help="upper bound on epochs")
+    t.add_argument("--patience", type=int, default=100, help="early stop after this many epochs "
+                                                             "without a lower eval loss (paper: 100)")
+    t.add_argument("--batch", type=int, default=100)
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
+    t.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming")
+    t.add_argument("--in-memory", choices=("auto", "yes", "no"), default="auto",
+                   help="load the packed split onto the device once (auto: when it fits)")
+    t.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget")
+    t.add_argument("--pos-weight", type=float, default=20.0)
+    t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
+    t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=_cmd_train)

@@ -1,0 +1,188 @@
+"""Streaming swept-volume stores into torch.
+
+    train = StoreStream("datasets/sawyer.zarr", "train", seed=0)   # IterableDataset
+    loader = DataLoader(train, batch_size=100, num_workers=2, collate_fn=collate)
+    for x, packed, rows in loader:            # x (B, 2*dof) float32, packed (B, nbytes) uint8
+        y = unpack_bits_torch(packed.to("cuda"), voxels)          # (B, V) float32 on the GPU
+
+or, when the packed split fits in GPU memory (100k sawyer grids are 220 MB),
+``DeviceSplit`` loads it once and serves shuffled batches without leaving the device.
+
+Inputs: each joint is mapped linearly from its limits [lower, upper] to [-1, 1]; the input of
+a pair is (norm(c0), norm(c1)). Every preset's joints have finite limits; linear scaling keeps
+a prismatic joint's metres and a revolute joint's radians on one scale, and it is invertible.
+
+Order: an epoch's order depends only on (seed, epoch): whole chunks are dealt to
+(rank, worker) streams, chunk order is shuffled, and samples are shuffled within a buffer of
+``buffer_chunks`` chunks. Every training sample appears exactly once per epoch across all
+workers and ranks. Ranks may get a few samples more or fewer; the trainer steps them together
+with DDP's ``Join`` (uneven inputs).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from factory.store import Dataset, StoreError, open_dataset
+
+__all__ = ["StoreStream", "DeviceSplit", "collate", "unpack_bits_torch", "normalizer",
+           "open_for_training"]
+
+
+def open_for_training(path: str) -> Dataset:
+    """Open a store for training; one-line errors for a non-store or an unfinished build."""
+    ds = open_dataset(path)
+    done, total = len(ds.complete_shards()), ds.spec.num_shards
+    if done < total:
+        raise StoreError(f"{path}: the build is not finished ({done} of {total} shards done); "
+                         f"finish it with `factory build` (it resumes) before training")
+    return ds
+
+
+def normalizer(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """``(offset, scale)`` with ``x = (q - offset) * scale`` in [-1, 1] per joint."""
+    r = ds.attrs["robot"]
+    lo, hi = np.asarray(r["lower"], np.float32), np.asarray(r["upper"], np.float32)
+    return 0.5 * (lo + hi), 2.0 / np.maximum(hi - lo, 1e-9)
+
+
+def unpack_bits_torch(packed: torch.Tensor, voxels: int) -> torch.Tensor:
+    """``(B, nbytes)`` uint8 (MSB first, as the store writes) -> ``(B, voxels)`` float32,
+    on the tensor's device."""
+    shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.uint8)
+    bits = (packed.unsqueeze(-1) >> shifts) & 1
+    return bits.reshape(packed.shape[0], -1)[:, :voxels].float()
+
+
+def _split_range(ds: Dataset, split: str) -> range:
+    train, ev = ds.split()
+    if split not in ("train", "eval"):
+        raise ValueError(f"Expected split 'train' or 'eval'. Got {split!r}")
+    return train if split == "train" else ev
+
+
+def _dist_rank_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+class StoreStream(IterableDataset):
+    """Samples of one split of a store, read chunk by chunk (the store's read unit).
+
+    Yields ``(x, packed, row)``: ``x (2*dof,)`` float32 normalized (c0, c1), ``packed
+    (nbytes,)`` uint8, and the sample's row in the store. Call :meth:`set_epoch` before each
+    epoch (as with DistributedSampler)."""
+
+    def __init__(self, path: str, split: str = "train", seed: int = 0, shuffle: bool = True,
+                 buffer_chunks: int = 8, rank: int | None = None, world: int | None = None):
+        ds = open_for_training(path)
+        self.path, self.split, self.seed, self.shuffle = path, split, seed, shuffle
+        self.buffer_chunks = buffer_chunks
+        self.rows = _split_range(ds, split)
+        self.chunk = int(ds.occupancy.chunks[0])
+        self.voxels = int(np.prod(ds.grid_shape))
+        self.offset, self.scale = normalizer(ds)
+        r, w = _dist_rank_world()
+        self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
+        self.epoch = 0
+        self._ds = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def chunks(self) -> list[tuple[int, int]]:
+        """Row ranges ``[a, b)`` of the split, one per store chunk it touches."""
+        lo, hi = self.rows.start, self.rows.stop
+        out = []
+        for c in range(lo // self.chunk, -(-hi // self.chunk)):
+            a, b = max(lo, c * self.chunk), min(hi, (c + 1) * self.chunk)
+            if a < b:
+                out.append((a, b))
+        return out
+
+    def rank_chunks(self, epoch: int) -> list[tuple[int, int]]:
+        """This rank's chunks for ``epoch``: every ``world``-th chunk of a shuffled order."""
+        chunks = self.chunks()
+        order = np.arange(len(chunks))
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, epoch]).permutation(len(chunks))
+        return [chunks[i] for i in order[self.rank::self.world]]
+
+    def __len__(self) -> int:
+        return sum(b - a for a, b in self.rank_chunks(self.epoch))
+
+    def __iter__(self):
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        if self._ds is None:
+            self._ds = open_dataset(self.path)
+        mine = self.rank_chunks(self.epoch)[wid::nw]
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
+        step = max(1, self.buffer_chunks)
+        for g in range(0, len(mine), step):
+            group = mine[g:g + step]
+            c0 = np.concatenate([self._ds.c0[a:b] for a, b in group])
+            c1 = np.concatenate([self._ds.c1[a:b] for a, b in group])
+            occ = np.concatenate([self._ds.occupancy[a:b] for a, b in group])
+            x = np.concatenate([(c0 - self.offset) * self.scale, (c1 - self.offset) * self.scale], 1)
+            order = rng.permutation(len(x)) if self.shuffle else np.arange(len(x))
+            rows = np.concatenate([np.arange(a, b) for a, b in group])
+            for i in order:
+                yield torch.from_numpy(x[i]), torch.from_numpy(occ[i]), int(rows[i])
+
+
+def collate(items):
+    x, occ, rows = zip(*items)
+    return torch.stack(x), torch.stack(occ), torch.as_tensor(rows)
+
+
+class DeviceSplit:
+    """A whole split loaded once onto ``device`` (packed), served as shuffled batches.
+
+    ``for x, y, rows in split.batches(100, epoch)``: ``x (B, 2*dof)``, ``y (B, V)`` float32
+    unpacked on the device, and the store rows. Order depends only on (seed, epoch, rank); ranks get disjoint slices."""
+
+    def __init__(self, path: str, split: str, device, seed: int = 0, rank: int | None = None,
+                 world: int | None = None):
+        ds = open_for_training(path)
+        rows = _split_range(ds, split)
+        self.voxels = int(np.prod(ds.grid_shape))
+        offset, scale = normalizer(ds)
+        c0 = ds.c0[rows.start:rows.stop]
+        c1 = ds.c1[rows.start:rows.stop]
+        x = np.concatenate([(c0 - offset) * scale, (c1 - offset) * scale], 1)
+        self.x = torch.from_numpy(x).to(device)
+        self.packed = torch.from_numpy(ds.occupancy[rows.start:rows.stop]).to(device)
+        self.start = rows.start
+        self.seed = seed
+        r, w = _dist_rank_world()
+        self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, len(self.x), self.world))
+
+    def batches(self, batch: int, epoch: int | None = None):
+        n = len(self.x)
+        if epoch is None:
+            order = torch.arange(n)
+        else:
+            g = torch.Generator().manual_seed(int(self.seed) * 1_000_003 + int(epoch))
+            order = torch.randperm(n, generator=g)
+        mine = order[self.rank::self.world].to(self.x.device)
+        for b in range(0, len(mine), batch):
+            idx = mine[b:b + batch]
+            yield self.x[idx], unpack_bits_torch(self.packed[idx], self.voxels), idx + self.start
+
+    @staticmethod
+    def fits(path: str, device, fraction: float = 0.25) -> bool:
+        """Whether the packed store takes under ``fraction`` of the device's free memory."""
+        ds = open_dataset(path)
+        need = ds.occupancy.nbytes + 2 * ds.c0.nbytes
+        dev = torch.device(device)
+        if dev.type == "cuda":
+            free, _ = torch.cuda.mem_get_info(dev)
+            return need < fraction * free
+        return need < (1 << 30)

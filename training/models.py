@@ -1,0 +1,112 @@
+"""Swept-volume predictors: the paper's networks (Sec. IV-C) and ours.
+
+All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid in C order.
+``build_model(name, dof, grid_shape)`` picks one:
+
+- ``paper``: fully connected [500, 1000, 2000, 4000] -> V, ReLU after every layer including
+  the output (so its output is read directly as occupancy, thresholded at tau). For grids of
+  80^3 and more (``kuka80``) the paper's decoder: FC [125, 250, 500, 1000], the 1000 reshaped to
+  10^3, then three 3x3x3 stride-2 transposed convolutions (16, 16, 1 filters) to 80^3.
+- ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
+  3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
+  It shares weights across space, which a 4000-wide FC layer cannot.
+
+Models whose outputs are logits say so with ``model.logits = True``; :func:`probabilities`
+turns any model's output into [0, 1] occupancy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["PaperFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
+
+MODELS = ("paper", "conv")
+
+
+def _mlp(sizes, final_relu=True):
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if final_relu or i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PaperFC(nn.Module):
+    logits = False
+
+    def __init__(self, in_dim: int, voxels: int, hidden=(500, 1000, 2000, 4000)):
+        super().__init__()
+        self.net = _mlp([in_dim, *hidden, voxels], final_relu=True)
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class PaperDeconv(nn.Module):
+    """The paper's kuka80 decoder; the output is cropped to the grid if it is not 80^3."""
+
+    logits = False
+
+    def __init__(self, in_dim: int, grid_shape, hidden=(125, 250, 500), filters=16):
+        super().__init__()
+        self.grid_shape = tuple(grid_shape)
+        self.fc = _mlp([in_dim, *hidden, 1000], final_relu=True)
+        k = dict(kernel_size=3, stride=2, padding=1, output_padding=1)
+        self.deconv = nn.Sequential(
+            nn.ConvTranspose3d(1, filters, **k), nn.ReLU(),
+            nn.ConvTranspose3d(filters, filters, **k), nn.ReLU(),
+            nn.ConvTranspose3d(filters, 1, **k), nn.ReLU())
+
+    def forward(self, x):
+        v = self.deconv(self.fc(x).view(-1, 1, 10, 10, 10))[:, 0]
+        X, Y, Z = self.grid_shape
+        return v[:, :X, :Y, :Z].reshape(x.shape[0], -1)
+
+
+class ConvDecoder(nn.Module):
+    logits = True
+
+    def __init__(self, in_dim: int, grid_shape, channels=32, hidden=(500, 1000)):
+        super().__init__()
+        self.grid_shape = tuple(int(s) for s in grid_shape)
+        self.coarse = tuple(max(1, math.ceil(s / 4)) for s in self.grid_shape)
+        self.channels = channels
+        n = channels * math.prod(self.coarse)
+        self.fc = _mlp([in_dim, *hidden, n], final_relu=True)
+        c = channels
+        up = dict(kernel_size=4, stride=2, padding=1)
+        self.deconv = nn.Sequential(
+            nn.ConvTranspose3d(c, c, **up), nn.ReLU(),
+            nn.ConvTranspose3d(c, c // 2, **up), nn.ReLU(),
+            nn.Conv3d(c // 2, 1, kernel_size=3, padding=1))
+
+    def forward(self, x):
+        v = self.fc(x).view(-1, self.channels, *self.coarse)
+        v = self.deconv(v)[:, 0]
+        X, Y, Z = self.grid_shape
+        return v[:, :X, :Y, :Z].reshape(x.shape[0], -1)
+
+
+def build_model(name: str, dof: int, grid_shape, hidden=None) -> nn.Module:
+    """``hidden`` overrides the fully connected widths (tests use small ones)."""
+    grid_shape = tuple(int(s) for s in grid_shape)
+    voxels = math.prod(grid_shape)
+    kw = {} if hidden is None else {"hidden": tuple(hidden)}
+    if name == "paper":
+        if min(grid_shape) >= 80:
+            return PaperDeconv(2 * dof, grid_shape, **kw)
+        return PaperFC(2 * dof, voxels, **kw)
+    if name == "conv":
+        return ConvDecoder(2 * dof, grid_shape, **kw)
+    raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")
+
+
+def probabilities(model: nn.Module, out: torch.Tensor) -> torch.Tensor:
+    """Occupancy in [0, 1] from a model's raw output (sigmoid of logits, else clamped)."""
+    inner = getattr(model, "module", model)  # DDP wraps the model
+    return torch.sigmoid(out) if getattr(inner, "logits", False) else out.clamp(0.0, 1.0)
