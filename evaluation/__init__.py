@@ -1,1 +1,9 @@
-"""The paper's metrics, tables and figures on arrays (issue 6: not built yet)."""
+"""The paper's metrics, tables and figures, on arrays (no store or checkpoint knowledge)."""
+
+from .distance import ErrorDistances, error_distances, surface
+from .metrics import TAUS, ThresholdCounts, best_f1, conservative, counts_numpy, metrics_from_counts, tau_balance
+from .report import comparison_table, summary_row, write_report
+
+__all__ = ["ErrorDistances", "error_distances", "surface", "TAUS", "ThresholdCounts", "best_f1",
+           "conservative", "counts_numpy", "metrics_from_counts", "tau_balance", "comparison_table",
+           "summary_row", "write_report"]

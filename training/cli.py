@@ -30,8 +30,18 @@ def _stem(path: str) -> str:
     return name[:-5] if name.endswith(".zarr") else name
 
 
+def _cmd_evaluate(a):
+    from .evaluate import evaluate
+
+    row = evaluate(a.checkpoint, a.dataset, out=a.out, device=a.device, batch=a.batch,
+                   distance_samples=a.distance_samples, timing=not a.no_timing,
+                   fn_max=a.fn_max, progress=not a.no_progress)
+    print(f"{row['report']}/report.md: best F1 {row['best_f1_pct']:.2f} % at tau "
+          f"{row['tau_best_f1']:.2f}, tau_c {row['tau_c']:.3f}")
+
+
 def register(sub) -> None:
-    """Add ``train`` to the ``factory`` subcommands."""
+    """Add ``train`` and ``evaluate`` to the ``factory`` subcommands."""
     from .models import MODELS
     from .trainer import LOSSES
 
@@ -65,3 +75,21 @@ def register(sub) -> None:
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser(
+        "evaluate", help="metrics, tables and figures of a trained model (the paper's Sec. V)",
+        description="Predict DATASET's eval split (default: the store the checkpoint was trained "
+                    "on) and write a report folder: accuracy/F1/FP/FN against tau, tau_c, error "
+                    "distances, timing, and the paper's numbers beside ours.")
+    e.add_argument("checkpoint", help="a run folder (its best.pt) or a .pt file")
+    e.add_argument("dataset", nargs="?", help="a store (default: the training store)")
+    e.add_argument("--out", help="report folder (default <run>/eval)")
+    e.add_argument("--device", default="auto")
+    e.add_argument("--batch", type=int, default=256)
+    e.add_argument("--distance-samples", type=int, default=None,
+                   help="error distances from the first N eval samples (default all)")
+    e.add_argument("--fn-max", type=float, default=0.001,
+                   help="conservative operating point: FN at most this fraction of the volume")
+    e.add_argument("--no-timing", action="store_true")
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(func=_cmd_evaluate)

@@ -1,0 +1,113 @@
+"""Metrics against hand-made grids, EDT distances on a hand-built case, tau_c, torch == numpy,
+and a report from a tiny trained checkpoint."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from evaluation import (
+    ErrorDistances,
+    ThresholdCounts,
+    best_f1,
+    conservative,
+    counts_numpy,
+    error_distances,
+    metrics_from_counts,
+    surface,
+    tau_balance,
+)
+
+
+def test_known_answer_metrics():
+    truth = np.array([[1, 1, 1, 1, 0, 0, 0, 0, 0, 0]], bool)
+    pred = np.array([[0.9, 0.8, 0.6, 0.2, 0.7, 0.1, 0.0, 0.0, 0.3, 0.0]], np.float32)
+    c = ThresholdCounts(taus=[0.25, 0.5, 0.75])
+    c.update(pred, truth)
+    m = c.metrics()
+    # tau 0.5: on = {0,1,2,4}: TP 3, FP 1, FN 1, TN 5
+    np.testing.assert_array_equal(m["tp"], [3, 3, 2])
+    np.testing.assert_array_equal(m["fp"], [2, 1, 0])
+    np.testing.assert_array_equal(m["fn"], [1, 1, 2])
+    assert m["accuracy"][1] == 0.8 and m["precision"][1] == 0.75 and m["recall"][1] == 0.75
+    assert m["f1"][1] == pytest.approx(0.75)
+    assert m["fp_rel"][0] == 0.5 and m["fn_rel"][2] == 0.5 and m["volume_error_rel"][2] == -0.5
+    assert best_f1(m) == (pytest.approx(0.75), 0.5)
+
+
+def test_torch_path_equals_numpy_reference(rng, device):
+    dev = "cuda" if device.startswith("cuda") else "cpu"
+    truth = rng.random((7, 333)) < 0.3
+    pred = np.clip(truth * 0.6 + rng.normal(0.2, 0.25, truth.shape), 0, 1).astype(np.float32)
+    pred[0, :20] = 0.5  # values exactly on a tau
+    pred[1, :20] = 0.0
+    a = ThresholdCounts()
+    a.update(torch.from_numpy(pred).to(dev), torch.from_numpy(truth).to(dev))
+    ref = counts_numpy(pred, truth)
+    for k in ("tp", "fp", "fn", "tn"):
+        np.testing.assert_array_equal(a.counts()[k], ref[k], err_msg=k)
+
+
+def test_tau_c_on_constructed_data():
+    tau = np.linspace(0, 1, 11)
+    m = {"tau": tau, "fp_rel": 0.8 - 0.8 * tau, "fn_rel": 0.2 * tau}  # equal at tau = 0.8
+    assert tau_balance(m) == pytest.approx(0.8)
+    m = {"tau": tau, "fp_rel": np.maximum(0.45 - tau, 0), "fn_rel": np.full(11, 0.05)}
+    assert tau_balance(m) == pytest.approx(0.4)
+    assert math.isnan(tau_balance({"tau": tau, "fp_rel": tau + 1, "fn_rel": tau * 0}))
+
+
+def test_conservative_point():
+    c = {"tp": np.array([1000, 999, 990]), "fn": np.array([0, 1, 10]),
+         "fp": np.array([500, 100, 10]), "tn": np.array([0, 400, 490])}
+    m = metrics_from_counts(c, [0.1, 0.3, 0.5])
+    r = conservative(m, fn_max=0.001)
+    assert r["tau"] == 0.3 and r["precision"] == pytest.approx(999 / 1099)
+    assert conservative(metrics_from_counts({**c, "fn": np.array([5, 6, 10])}, [0.1, 0.3, 0.5]))["tau"] is None
+
+
+def test_error_distances_hand_built():
+    truth = np.zeros((9, 9, 9), bool)
+    truth[2:7, 2:7, 2:7] = True  # a 5^3 cube: surface = its outer shell, centre (4,4,4) inside
+    s = surface(truth)
+    assert s.sum() == 5 ** 3 - 3 ** 3 and not s[4, 4, 4] and s[2, 4, 4]
+    pred = truth.copy()
+    pred[4, 4, 4] = False        # FN 2 voxels from the shell
+    pred[2, 2, 2] = False        # FN on the shell: 0
+    pred[4, 4, 8] = True         # FP: nearest shell voxel (4,4,6): 2
+    pred[8, 8, 8] = True         # FP: nearest (6,6,6): sqrt(12)
+    pred[7, 4, 4] = True         # FP touching: 1
+    fp, fn = error_distances(pred, truth)
+    np.testing.assert_allclose(sorted(fp), [1.0, 2.0, math.sqrt(12)])
+    np.testing.assert_allclose(sorted(fn), [0.0, 2.0])
+    d = ErrorDistances()
+    d.update(pred[None], truth[None])
+    s = d.summary()
+    assert s["fp"]["count"] == 3 and s["fp"]["within1_pct"] == pytest.approx(100 / 3)
+    assert s["fp"]["within3_pct"] == pytest.approx(200 / 3) and s["fp"]["max"] == pytest.approx(math.sqrt(12))
+    assert s["fn"]["within1_pct"] == 50.0 and s["fn"]["within3_pct"] == 100.0
+
+
+def test_report_from_tiny_checkpoint(tiny_store, tmp_path):
+    import matplotlib.image
+
+    from training import TrainConfig, train
+    from training.evaluate import evaluate
+
+    train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "run"), epochs=3, hidden=(32, 64),
+                      batch=8, lr=3e-3, device="cpu", progress=False))
+    row = evaluate(str(tmp_path / "run"), device="cpu", progress=False)
+    folder = tmp_path / "run" / "eval"
+    assert row["eval_samples"] == 12 and 0 <= row["best_f1_pct"] <= 100
+    text = (folder / "report.md").read_text()
+    assert "Ours beside the paper" in text and "error distance" in text.lower()
+    pngs = sorted(folder.glob("*.png"))
+    assert {p.name for p in pngs} >= {"f1.png", "accuracy.png", "fp_fn.png", "error_distance.png",
+                                      "examples.png"}
+    for p in pngs:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        img = matplotlib.image.imread(p)
+        assert img.shape[0] > 100 and img[..., :3].std() > 0.01, p.name
+    lines = (folder / "metrics.csv").read_text().splitlines()
+    assert len(lines) == 102 and lines[0].startswith("tau,accuracy")

@@ -1,0 +1,100 @@
+"""Does the data path keep the GPU busy? Samples/s that each data path delivers (unpacked on
+the device) against samples/s that a training step consumes, and prediction timing.
+
+    python -m training.bench datasets/sawyer.zarr --device cuda --workers 4
+
+Prints a Markdown table; the ratio column is data samples/s over training samples/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
+from .evaluate import prediction_timing
+from .models import build_model
+from .trainer import TrainConfig, _loss
+
+__all__ = ["data_rates", "main"]
+
+
+def _sync(device):
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, workers: int = 4,
+               steps: int = 200) -> list[tuple[str, float]]:
+    ds = open_for_training(path)
+    shape = tuple(ds.grid_shape)
+    voxels = int(np.prod(shape))
+    dof = int(ds.attrs["robot"]["dof"])
+    rows = []
+    net = build_model(model, dof, shape).to(device)
+    cfg = TrainConfig(dataset=path, model=model)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+    x = torch.rand(batch, 2 * dof, device=device)
+    y = (torch.rand(batch, voxels, device=device) < 0.1).float()
+    for i in range(steps + 10):
+        if i == 10:
+            _sync(device)
+            t0 = time.perf_counter()
+        loss = _loss(cfg, net(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    _sync(device)
+    train_rate = steps * batch / (time.perf_counter() - t0)
+    rows.append((f"training step ({model}, batch {batch})", train_rate))
+
+    if DeviceSplit.fits(path, device):
+        split = DeviceSplit(path, "train", device)
+        n = 0
+        _sync(device)
+        t0 = time.perf_counter()
+        for xb, _yb, _ in split.batches(batch, epoch=0):
+            n += len(xb)
+        _sync(device)
+        rows.append(("in-memory device split (shuffled, unpacked on device)",
+                     n / (time.perf_counter() - t0)))
+    for w in sorted({0, workers}):
+        stream = StoreStream(path, "train")
+        loader = DataLoader(stream, batch_size=batch, num_workers=w, collate_fn=collate,
+                            pin_memory=torch.device(device).type == "cuda")
+        n, t0 = 0, time.perf_counter()
+        for xb, packed, _ in loader:
+            yb = unpack_bits_torch(packed.to(device, non_blocking=True), voxels)
+            n += len(xb)
+            if n >= 20_000:
+                break
+        _sync(device)
+        del yb
+        rows.append((f"Zarr stream, {w} DataLoader workers (unpacked on device)",
+                     n / (time.perf_counter() - t0)))
+    timing = prediction_timing(net.eval(), dof, device)
+    return rows, train_rate, timing
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("dataset")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--model", default="paper")
+    p.add_argument("--workers", type=int, default=4)
+    a = p.parse_args(argv)
+    rows, train_rate, timing = data_rates(a.dataset, a.device, a.model, workers=a.workers)
+    print("| path | samples/s | x training |")
+    print("|---|---:|---:|")
+    for name, rate in rows:
+        print(f"| {name} | {rate:,.0f} | {rate / train_rate:.1f} |")
+    for k, v in timing.items():
+        print(f"| prediction {k} | {v:,.4g} | |")
+
+
+if __name__ == "__main__":
+    main()

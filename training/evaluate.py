@@ -1,0 +1,154 @@
+"""``factory evaluate CHECKPOINT [DATASET]``: a trained model against a store's eval split.
+
+Ties ``evaluation`` (metrics on arrays) to checkpoints and stores: predicts the evaluation
+samples in batches on the device, accumulates the threshold counts there, measures error
+distances at tau 0.5 on the CPU, times prediction (one pair and batched, GPU and CPU), and
+writes a report folder (``report.md``, CSVs, PNGs) with the paper's numbers beside ours.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from evaluation import ErrorDistances, ThresholdCounts, write_report
+
+from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
+from .models import build_model, probabilities
+from .trainer import CheckpointError, load_checkpoint
+
+__all__ = ["load_model", "evaluate", "prediction_timing"]
+
+
+def load_model(checkpoint, device="cpu"):
+    """(model in eval mode, checkpoint dict) from a run folder (its best.pt) or a .pt file."""
+    ck = load_checkpoint(checkpoint, map_location=device)
+    c = ck["config"]
+    model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"))
+    model.load_state_dict(ck["model_state"])
+    return model.to(device).eval(), ck
+
+
+def _sync(device):
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.no_grad()
+def prediction_timing(model, dof: int, device, batch: int = 4096, repeats: int = 50) -> dict:
+    """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``."""
+    dev_type = torch.device(device).type
+    x1 = torch.zeros(1, 2 * dof, device=device)
+    xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
+    for _ in range(5):
+        model(x1)
+        model(xb)
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        probabilities(model, model(x1))
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    reps = max(3, repeats // 10)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        probabilities(model, model(xb))
+    _sync(device)
+    rate = reps * batch / (time.perf_counter() - t0)
+    return {f"latency_ms_{dev_type}": 1e3 * float(np.median(times)),
+            f"pairs_per_s_{dev_type}": rate}
+
+
+def _batches(path, device, batch):
+    if DeviceSplit.fits(path, device):
+        yield from DeviceSplit(path, "eval", device).batches(batch)
+        return
+    voxels = int(np.prod(open_for_training(path).grid_shape))
+    loader = torch.utils.data.DataLoader(StoreStream(path, "eval", shuffle=False),
+                                         batch_size=batch, collate_fn=collate)
+    for x, packed, rows in loader:
+        yield x.to(device), unpack_bits_torch(packed.to(device), voxels), rows
+
+
+@torch.no_grad()
+def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, device: str = "auto",
+             batch: int = 256, distance_samples: int | None = None, examples: int = 4,
+             timing: bool = True, fn_max: float = 0.001, progress: bool = True) -> dict:
+    """Evaluate ``checkpoint`` on ``dataset``'s eval split (default: the store it was trained
+    on). Returns the summary row; writes the report into ``out`` (default
+    ``<run folder>/eval``)."""
+    from tqdm import tqdm
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    model, ck = load_model(checkpoint, device)
+    path = dataset or ck["dataset"]["path"]
+    ds = open_for_training(path)
+    shape = tuple(ds.grid_shape)
+    if list(shape) != list(ck["config"]["grid_shape"]) or ds.attrs["robot"]["dof"] != ck["config"]["dof"]:
+        raise CheckpointError(f"{checkpoint}: trained for {ck['config']['dof']} joints and grid "
+                              f"{ck['config']['grid_shape']}; {path} has {ds.attrs['robot']['dof']} "
+                              f"and {list(shape)}")
+    run = Path(checkpoint if Path(checkpoint).is_dir() else Path(checkpoint).parent)
+    out = Path(out) if out else run / "eval"
+    counts, dists = ThresholdCounts(), ErrorDistances()
+    n_eval = len(ds.split()[1])
+    limit = n_eval if distance_samples is None else min(distance_samples, n_eval)
+    seen, shown = 0, None
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_eval, unit="samples", disable=not progress, desc="evaluate")
+    for x, y, _ in _batches(path, device, batch):
+        prob = probabilities(model, model(x))
+        counts.update(prob, y)
+        if seen < limit:
+            k = min(len(x), limit - seen)
+            p_on = (prob[:k] > 0.5).cpu().numpy().reshape(k, *shape)
+            dists.update(p_on, y[:k].bool().cpu().numpy().reshape(k, *shape))
+        if shown is None and examples:
+            k = min(examples, len(x))
+            shown = (prob[:k].cpu().numpy().reshape(k, *shape),
+                     y[:k].bool().cpu().numpy().reshape(k, *shape), 0.5)
+        seen += len(x)
+        bar.update(len(x))
+    bar.close()
+    eval_seconds = time.perf_counter() - t0
+    timings = {}
+    if timing:
+        dof = int(ck["config"]["dof"])
+        timings.update(prediction_timing(model, dof, device))
+        if torch.device(device).type != "cpu":
+            timings.update(prediction_timing(model.cpu(), dof, "cpu", batch=256, repeats=20))
+    rec = ds.records()
+    per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
+    timings["generation_ms_per_sample"] = 1e3 * float(np.mean(per)) if per else math.nan
+    timings["evaluation_seconds"] = eval_seconds
+    hist = ck.get("history") or []
+    if hist:
+        best = ck.get("best_epoch", -1)
+        upto = [h for h in hist if h["epoch"] <= best] or hist
+        timings["training_seconds_to_best"] = upto[-1]["elapsed_seconds"]
+        timings["training_seconds"] = hist[-1]["elapsed_seconds"]
+    spec = ds.spec
+    header = (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
+              f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
+              f"samples, {n_eval} evaluated, {spec.semantics}); device {_device_name(device)}.")
+    row = write_report(out, spec.robot, counts.metrics(), dists.summary(), shown, timings,
+                       ds.space_usage(), header, fn_max)
+    row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
+                "eval_samples": n_eval})
+    (out / "summary.json").write_text(json.dumps(row, indent=2, default=str))
+    return row
+
+
+def _device_name(device) -> str:
+    if torch.device(device).type == "cuda":
+        return f"{device} ({torch.cuda.get_device_name(torch.device(device))})"
+    import platform
+
+    return f"cpu ({platform.processor() or platform.machine()})"
