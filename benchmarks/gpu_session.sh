@@ -25,10 +25,10 @@ B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"
   python -m factory.bench --dt-study --device cuda --samples 128 2>&1 | grep "|" | tee "$OUT/dt_study.txt"
   ;;
-C)  # training on the sawyer store of A (same warm machine), time-budgeted
+C)  # training on the sawyer store of A (same warm machine), time-budgeted: C paper, then C conv
   M=${MINUTES:-5}
-  python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
-  for model in paper conv; do
+  [ "${2:-paper}" = paper ] && python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
+  for model in ${2:-paper}; do
     python -m factory train /tmp/sawyer.zarr --model $model --out /tmp/runs/sawyer-$model --max-minutes $M \
         --save-every 25 --no-progress --overwrite > "$OUT/train_$model.txt" 2>&1
     tail -16 "$OUT/train_$model.txt"
