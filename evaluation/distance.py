@@ -78,8 +78,8 @@ class ErrorDistances:
     def summary(self) -> dict:
         out = {}
         for k in ("fp", "fn"):
-            n = max(self.count[k], 1)
-            out[k] = {"count": self.count[k], "within1_pct": 100.0 * self.within1[k] / n,
-                      "within3_pct": 100.0 * self.within3[k] / n, "max": self.max[k],
-                      "hist": self.hist[k].tolist()}
+            n = self.count[k]  # no errors of a kind: its percentages are undefined (None)
+            out[k] = {"count": n, "within1_pct": 100.0 * self.within1[k] / n if n else None,
+                      "within3_pct": 100.0 * self.within3[k] / n if n else None,
+                      "max": self.max[k] if n else None, "hist": self.hist[k].tolist()}
         return out

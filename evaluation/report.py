@@ -220,8 +220,8 @@ def write_report(folder, name: str, m: dict, dist: dict | None, examples=None,
                   "| | count | within 1 % | within 3 % | max |", "|---|---:|---:|---:|---:|"]
         for k in ("fp", "fn"):
             d = dist[k]
-            lines.append(f"| {k.upper()} | {d['count']} | {d['within1_pct']:.1f} | "
-                         f"{d['within3_pct']:.1f} | {d['max']:.2f} |")
+            lines.append(f"| {k.upper()} | {d['count']} | {_fmt(d['within1_pct'])} | "
+                         f"{_fmt(d['within3_pct'])} | {_fmt(d['max'], '.2f')} |")
         lines.append("")
     if timing:
         lines += ["## Timing", "", "| measure | value |", "|---|---:|"]

@@ -144,3 +144,26 @@ def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
     assert summary["world_size"] == 2 and summary["epochs"] == 4
     h = load_checkpoint(out / "last.pt")["history"]
     assert h[-1]["train_loss"] < h[0]["train_loss"]
+
+
+@pytest.mark.parametrize("study", ["resolution", "robots"])
+def test_study_runs_end_to_end_and_resumes(tmp_path, study):
+    import subprocess
+    import sys
+
+    from training.study import STUDIES
+
+    out = tmp_path / study
+    cmd = [sys.executable, "-m", "factory", "study", study, "--samples", "10", "--steps", "3",
+           "--epochs", "2", "--hidden", "16", "32", "--device", "cpu", "--out", str(out),
+           "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    text = (out / "report.md").read_text()
+    for name in STUDIES[study]:
+        assert f"| {name} |" in text and (out / name / "report.md").exists()
+    assert (out / "f1.png").stat().st_size > 1000
+    stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert stamp == {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}, "finished steps are skipped"

@@ -36,6 +36,7 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
     dof = int(ds.attrs["robot"]["dof"])
     rows = []
     net = build_model(model, dof, shape).to(device)
+    net.grid_voxels = voxels
     cfg = TrainConfig(dataset=path, model=model)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     x = torch.rand(batch, 2 * dof, device=device)

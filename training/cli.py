@@ -40,8 +40,21 @@ def _cmd_evaluate(a):
           f"{row['tau_best_f1']:.2f}, tau_c {row['tau_c']:.3f}")
 
 
+def _cmd_study(a):
+    import shlex
+    import sys
+
+    from .study import run_study
+
+    run_study(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
+              steps=a.steps, max_minutes=a.max_minutes, patience=a.patience, epochs=a.epochs,
+              hidden=a.hidden, model=a.model, workers=a.workers,
+              command="factory " + shlex.join(sys.argv[1:]), progress=not a.no_progress)
+    print(f"{a.out or 'reports/' + a.study}/report.md")
+
+
 def register(sub) -> None:
-    """Add ``train`` and ``evaluate`` to the ``factory`` subcommands."""
+    """Add ``train``, ``evaluate`` and ``study`` to the ``factory`` subcommands."""
     from .models import MODELS
     from .trainer import LOSSES
 
@@ -93,3 +106,25 @@ def register(sub) -> None:
     e.add_argument("--no-timing", action="store_true")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
+
+    from .study import STUDIES
+
+    s = sub.add_parser(
+        "study", help="build, train and evaluate a robot set: the resolution study or the base set",
+        description="resolution: kuka10, kuka15, kuka20, kuka25, kuka30, kuka80 (Figs 7/8, Table "
+                    "III rows); robots: the base set (Tables I-III, Figs 4-6). Finished steps are "
+                    "skipped, so rerunning resumes.")
+    s.add_argument("study", choices=list(STUDIES))
+    s.add_argument("--samples", type=int, default=100_000, help="samples per robot (paper: 100000)")
+    s.add_argument("--out", help="report folder (default reports/<study>)")
+    s.add_argument("--robot", action="append", help="only these robots (repeat)")
+    s.add_argument("--device", default="auto")
+    s.add_argument("--model", choices=MODELS, default="paper")
+    s.add_argument("--steps", type=int, default=None, help="interpolation steps (default: Table II dt)")
+    s.add_argument("--max-minutes", type=float, default=None, help="training budget per robot")
+    s.add_argument("--patience", type=int, default=100)
+    s.add_argument("--epochs", type=int, default=100_000)
+    s.add_argument("--hidden", type=int, nargs="+", default=None)
+    s.add_argument("--workers", type=int, default=1, help="CPU build processes")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_cmd_study)

@@ -31,7 +31,15 @@ def load_model(checkpoint, device="cpu"):
     c = ck["config"]
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"))
     model.load_state_dict(ck["model_state"])
+    model.grid_voxels = int(np.prod(c["grid_shape"]))
     return model.to(device).eval(), ck
+
+
+def safe_batch(voxels: int, device, want: int) -> int:
+    """A batch whose activations fit: about 16 floats per voxel per sample (the decoders' widest
+    layer), within 4 GiB on a GPU and 256 MiB on a CPU."""
+    budget = (1 << 30) if torch.device(device).type == "cuda" else (1 << 26)
+    return max(1, min(want, budget // (16 * voxels)))
 
 
 def _sync(device):
@@ -43,6 +51,9 @@ def _sync(device):
 def prediction_timing(model, dof: int, device, batch: int = 4096, repeats: int = 50) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``."""
     dev_type = torch.device(device).type
+    voxels = getattr(model, "grid_voxels", None)
+    if voxels:
+        batch = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
     xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
     for _ in range(5):
@@ -62,7 +73,7 @@ def prediction_timing(model, dof: int, device, batch: int = 4096, repeats: int =
     _sync(device)
     rate = reps * batch / (time.perf_counter() - t0)
     return {f"latency_ms_{dev_type}": 1e3 * float(np.median(times)),
-            f"pairs_per_s_{dev_type}": rate}
+            f"pairs_per_s_{dev_type}": rate, f"batch_{dev_type}": batch}
 
 
 def _batches(path, device, batch):
@@ -98,6 +109,7 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     run = Path(checkpoint if Path(checkpoint).is_dir() else Path(checkpoint).parent)
     out = Path(out) if out else run / "eval"
     counts, dists = ThresholdCounts(), ErrorDistances()
+    batch = safe_batch(int(np.prod(shape)), device, batch)
     n_eval = len(ds.split()[1])
     limit = n_eval if distance_samples is None else min(distance_samples, n_eval)
     seen, shown = 0, None
