@@ -7,6 +7,12 @@ One writer per shard. On the GPU the device computes shard k+1 while a thread co
 writes shard k; on the CPU each worker process owns whole shards (Warp's CPU backend is one
 thread). Ctrl-C finishes the shards in flight and says how to resume; a killed build leaves at
 most unrecorded shards, which the next run recomputes.
+
+Under ``torchrun --nproc-per-node N -m factory build ...`` each rank owns whole shards (the
+shards still to do, dealt round robin) on its own GPU (``cuda:LOCAL_RANK``) or CPU; rank 0
+creates the store and holds its lock, and the ranks meet through a gloo process group for a
+few control messages only. Samples depend only on (seed, i), so the store equals a
+single-process build byte for byte.
 """
 
 from __future__ import annotations
@@ -172,7 +178,43 @@ def _compute_and_write(gen, ds: Dataset, k: int) -> dict:
 
 def _record(gen, n: int, seconds: float) -> dict:
     return {"seconds": seconds, "per_sample_seconds": seconds / n, "device": gen.device,
-            "host": socket.gethostname(), "finished_at": time.time()}
+            "host": socket.gethostname(), "rank": int(os.environ.get("RANK", "0")),
+            "finished_at": time.time()}
+
+
+# ------------------------------------------------------------------ distributed (torchrun)
+
+
+def _dist():
+    """(rank, world size, local rank); joins torchrun's process group (gloo) when N > 1."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _broadcast(obj, world: int):
+    """Rank 0's ``obj`` on every rank (an exception on rank 0 is re-raised on all)."""
+    if world <= 1:
+        return obj
+    import torch.distributed as dist
+
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def _rank_device(device: str, local: int, world: int) -> str:
+    if world > 1 and device in ("auto", "cuda"):
+        import torch
+
+        if torch.cuda.is_available():
+            return f"cuda:{local % torch.cuda.device_count()}"
+    return device
 
 
 # ------------------------------------------------------------------ driver
@@ -181,43 +223,70 @@ def _record(gen, n: int, seconds: float) -> dict:
 def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
     """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
-    from tqdm import tqdm
-
     from .pipeline import resolve_device
 
-    device = resolve_device(device)
+    rank, world, local = _dist()
+    device = resolve_device(_rank_device(device, local, world))
     if workers < 1:
         raise ValueError(f"Expected --workers >= 1. Got {workers}")
-    _check_writable(out)
-    ds = _open_or_create(spec, out, overwrite)
-    with _lock(out):
-        todo = _todo(ds)
-        done = spec.num_shards - len(todo)
-        bar = tqdm(total=spec.samples, initial=sum(_size(spec, k) for k in range(spec.num_shards)
-                                                   if k not in todo),
-                   unit="sample", disable=not progress, file=sys.stderr, smoothing=0.1,
-                   desc=f"{spec.robot} {device}")
-        stop = {"now": False}
+    with contextlib.ExitStack() as held:
+        error, todo = None, None
+        if rank == 0:
+            try:
+                _check_writable(out)
+                ds = _open_or_create(spec, out, overwrite)
+                held.enter_context(_lock(out))
+                todo = _todo(ds)
+            except Exception as exc:  # every rank fails with rank 0's message
+                error = exc
+        error, todo = _broadcast((error, todo), world)
+        if error is not None:
+            raise error
+        if rank > 0:
+            ds = open_dataset(out, mode="r+")
+        done = _run_rank(spec, ds, out, device, workers, todo[rank::world], progress, rank, world)
+        if world > 1:
+            import torch.distributed as dist
 
-        def on_sigint(signum, frame):
-            if stop["now"]:
-                raise KeyboardInterrupt
-            stop["now"] = True
-            bar.write("interrupt: finishing the shards in flight (Ctrl-C again to abort)")
-
-        old = signal.signal(signal.SIGINT, on_sigint)
-        try:
-            if device == "cpu" and workers > 1:
-                done += _run_workers(spec, ds, out, device, workers, todo, bar, stop)
-            else:
-                done += _run_local(spec, ds, device, todo, bar, stop)
-        finally:
-            signal.signal(signal.SIGINT, old)
-            bar.close()
+            dist.barrier()
+            done = len(ds.complete_shards())
+        else:
+            done += spec.num_shards - len(todo)
     if done < spec.num_shards:
         raise BuildInterrupted(f"stopped with {done}/{spec.num_shards} shards complete; "
                                f"resume with: {resume_hint or 'the same command'}")
     return ds
+
+
+def _run_rank(spec, ds, out, device, workers, todo, progress, rank, world) -> int:
+    """Compute and write ``todo`` shards; returns how many completed."""
+    from tqdm import tqdm
+
+    done = 0
+    initial = 0 if world > 1 else sum(_size(spec, k) for k in range(spec.num_shards)
+                                      if k not in todo)
+    total = sum(_size(spec, k) for k in todo) if world > 1 else spec.samples
+    desc = f"{spec.robot} {device}" + (f" rank {rank}/{world}" if world > 1 else "")
+    bar = tqdm(total=total, initial=initial, unit="sample", disable=not progress or rank > 0,
+               file=sys.stderr, smoothing=0.1, desc=desc)
+    stop = {"now": False}
+
+    def on_sigint(signum, frame):
+        if stop["now"]:
+            raise KeyboardInterrupt
+        stop["now"] = True
+        bar.write("interrupt: finishing the shards in flight (Ctrl-C again to abort)")
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        if device == "cpu" and workers > 1:
+            done += _run_workers(spec, ds, out, device, workers, todo, bar, stop)
+        else:
+            done += _run_local(spec, ds, device, todo, bar, stop)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        bar.close()
+    return done
 
 
 def _size(spec: BuildSpec, k: int) -> int:

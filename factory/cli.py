@@ -92,7 +92,8 @@ def _cmd_build(a):
     hint = "factory " + " ".join(shlex.quote(x) for x in argv)
     ds = build(spec, out, device=a.device, workers=a.workers, overwrite=a.overwrite,
                progress=not a.no_progress, resume_hint=hint)
-    _print_info(ds)
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 reports
+        _print_info(ds)
 
 
 def _cmd_robots(a):

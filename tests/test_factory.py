@@ -246,3 +246,21 @@ def test_export_and_show_write_files(reference, tmp_path):
 def test_show_export_errors_are_one_line(reference, tmp_path, args, match):
     r = _cli(*[a.format(ref=reference.path) for a in args], cwd=tmp_path)
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and match in r.stderr, r.stderr
+
+
+def test_torchrun_build_equals_single_process(reference, tmp_path):
+    """Two gloo ranks, each owning whole shards, write the same store as one process."""
+    out = tmp_path / "ddp.zarr"
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                        "-m", "factory", "build", "--robot", ROBOT, "--samples", "12",
+                        "--shard-size", "4", "--steps", "9", "--device", "cpu", "--out", str(out),
+                        "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    # the CLI's chunk size defaults to 100, capped at the shard size; the reference used 2
+    a, b = open_dataset(reference.path), open_dataset(str(out))
+    assert b.is_complete
+    np.testing.assert_array_equal(a.c0[:], b.c0[:])
+    np.testing.assert_array_equal(a.occupancy[:], b.occupancy[:])
+    ra, rb = a.records(), b.records()
+    assert [ra[k]["sha256"] for k in range(3)] == [rb[k]["sha256"] for k in range(3)]
+    assert {rb[k]["rank"] for k in range(3)} == {0, 1}, "both ranks wrote shards"
