@@ -154,13 +154,18 @@ class Dataset:
         start, stop = self.spec.shard_range(k)
         if len(c0) != stop - start:
             raise ValueError(f"Expected {stop - start} samples for shard {k}. Got {len(c0)}")
-        self.c0[start:stop] = c0
-        self.c1[start:stop] = c1
-        self.occupancy[start:stop] = packed
-        self.group["shard_union"][k] = np.bitwise_or.reduce(packed, axis=0)
-        digest = shard_checksum(c0, c1, packed)
-        back = shard_checksum(self.c0[start:stop], self.c1[start:stop],
-                              self.occupancy[start:stop])
+        try:
+            self.c0[start:stop] = c0
+            self.c1[start:stop] = c1
+            self.occupancy[start:stop] = packed
+            self.group["shard_union"][k] = np.bitwise_or.reduce(packed, axis=0)
+            digest = shard_checksum(c0, c1, packed)
+            back = shard_checksum(self.c0[start:stop], self.c1[start:stop],
+                                  self.occupancy[start:stop])
+        except OSError as exc:  # full disk, lost permissions, a vanished mount
+            raise StoreError(f"{self.path}: writing shard {k} failed ({exc.strerror or exc}); it is "
+                             "not marked complete, completed shards are kept: make room and rerun "
+                             "to resume") from exc
         if back != digest:
             raise OSError(f"shard {k}: data read back does not match what was written")
         record = {"shard": k, "start": start, "stop": stop, "sha256": digest, **record}

@@ -264,3 +264,41 @@ def test_torchrun_build_equals_single_process(reference, tmp_path):
     ra, rb = a.records(), b.records()
     assert [ra[k]["sha256"] for k in range(3)] == [rb[k]["sha256"] for k in range(3)]
     assert {rb[k]["rank"] for k in range(3)} == {0, 1}, "both ranks wrote shards"
+
+
+def test_fsspec_url_store_equals_local(reference):
+    """An fsspec URL (here memory://) works like a local path."""
+    url = "memory://stores/ref.zarr"
+    build(_spec(), url, device="cpu", progress=False)
+    a, b = open_dataset(reference.path), open_dataset(url)
+    assert b.is_complete and b.records().keys() == a.records().keys()
+    np.testing.assert_array_equal(a.occupancy[:], b.occupancy[:])
+    assert verify(url) == []
+
+
+def test_full_disk_leaves_no_shard_marked_complete(reference, tmp_path):
+    """Files may not grow past 300 bytes (RLIMIT_FSIZE, as on a full disk): every shard write
+    fails, so no completion record is written; a rerun with room completes and matches."""
+    import resource
+
+    from factory.build import _open_or_create
+
+    out = tmp_path / "full.zarr"
+    _open_or_create(_spec(), str(out), False)  # metadata written while there is room
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (300, 300))
+
+    r = subprocess.run([sys.executable, "-m", "factory", "build", "--robot", ROBOT, "--samples", "12",
+                        "--shard-size", "4", "--chunk-size", "2", "--steps", "9", "--device", "cpu",
+                        "--out", str(out), "--no-progress"], capture_output=True, text=True,
+                       preexec_fn=limit, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
+    assert r.returncode == 1 and len(lines) == 1 and "writing shard" in lines[0], r.stderr
+    assert not (out / "records").exists() or not list((out / "records").glob("*.json"))
+    assert open_dataset(str(out)).complete_shards() == []
+    r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4", "--chunk-size", "2",
+             "--steps", "9", "--device", "cpu", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(open_dataset(str(out)).occupancy[:],
+                                  open_dataset(reference.path).occupancy[:])
