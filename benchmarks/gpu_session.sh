@@ -20,6 +20,14 @@ A)
   echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
   python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
   python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  # issue 8 on one GPU: torchrun world size 1 writes the same samples as the plain build
+  python -m torch.distributed.run --nproc-per-node 1 -m factory build --robot sawyer --samples 20000 --device cuda \
+      --out /tmp/sawyer_tr.zarr --no-progress 2>&1 | grep -E "progress|generation" | tee "$OUT/torchrun1.txt"
+  python -c "
+from factory.store import open_dataset; import numpy as np
+a, b = open_dataset('/tmp/sawyer.zarr'), open_dataset('/tmp/sawyer_tr.zarr')
+print('torchrun world 1 == plain build, first 20000 samples:', np.array_equal(a.occupancy[:20000], b.occupancy[:]) and np.array_equal(a.c0[:20000], b.c0[:]))
+" 2>&1 | tail -1 | tee -a "$OUT/torchrun1.txt"
   ;;
 B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"
