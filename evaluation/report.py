@@ -35,9 +35,13 @@ def plot_curves(results: dict[str, dict], key: str, out, ylabel: str, title: str
     fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
     for name, m in results.items():
         ax.plot(m["tau"], 100 * np.asarray(m[key]), label=name)
+    return _save_tau_axes(plt, fig, ax, out, ylabel, title, ncol=2)
+
+
+def _save_tau_axes(plt, fig, ax, out, ylabel: str, title: str, ncol: int = 1) -> str:
     ax.set(xlabel=r"threshold $\tau$", ylabel=ylabel, xlim=(0, 1), title=title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
+    ax.legend(fontsize=8, ncol=ncol)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return str(out)
@@ -54,12 +58,7 @@ def plot_fp_fn(m: dict, out, title: str = "") -> str:
     tc = tau_balance(m)
     if math.isfinite(tc):
         ax.axvline(tc, color="0.5", ls="--", lw=1, label=rf"$\tau_c$ = {tc:.2f}")
-    ax.set(xlabel=r"threshold $\tau$", ylabel="% of the true volume", xlim=(0, 1), title=title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return str(out)
+    return _save_tau_axes(plt, fig, ax, out, "% of the true volume", title)
 
 
 def plot_error_hist(dist: dict, out, title: str = "") -> str:

@@ -16,16 +16,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
-from .evaluate import prediction_timing
+from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .trainer import TrainConfig, _loss
 
 __all__ = ["data_rates", "main"]
-
-
-def _sync(device):
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, workers: int = 4,
