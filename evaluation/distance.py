@@ -48,38 +48,70 @@ def error_distances(pred_on: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     return d[fp[box]], d[fn[box]]
 
 
-class ErrorDistances:
-    """Accumulates error distances over grids; summary in the layout of Table III."""
+def _batch_stats(pred_on: np.ndarray, truth: np.ndarray, bins: int) -> dict:
+    """Error-distance statistics of a batch of grids (runs in worker processes too)."""
+    out = {k: {"count": 0, "within1": 0, "within3": 0, "max": 0.0,
+               "hist": np.zeros(bins + 1, np.int64)} for k in ("fp", "fn")}
+    for p, t in zip(pred_on, truth):
+        for key, d in zip(("fp", "fn"), error_distances(p, t)):
+            if not len(d):
+                continue
+            o = out[key]
+            o["count"] += len(d)
+            o["within1"] += int(np.sum(d <= 1.0 + 1e-9))
+            o["within3"] += int(np.sum(d <= 3.0 + 1e-9))
+            o["max"] = max(o["max"], float(d.max()))
+            o["hist"] += np.bincount(np.minimum(np.ceil(d - 1e-9), bins).astype(int),
+                                     minlength=bins + 1)
+    return out
 
-    def __init__(self, bins: int = 32):
+
+class ErrorDistances:
+    """Accumulates error distances over grids; summary in the layout of Table III.
+
+    ``workers > 1`` computes batches in that many processes while the caller goes on (the
+    distance transforms dominate at 80^3: about 70 ms per grid on one core)."""
+
+    def __init__(self, bins: int = 32, workers: int = 1):
         self.bins = bins
-        self.hist = {"fp": np.zeros(bins + 1, np.int64), "fn": np.zeros(bins + 1, np.int64)}
-        self.within1 = {"fp": 0, "fn": 0}
-        self.within3 = {"fp": 0, "fn": 0}
-        self.count = {"fp": 0, "fn": 0}
-        self.max = {"fp": 0.0, "fn": 0.0}
+        self.stats = {k: {"count": 0, "within1": 0, "within3": 0, "max": 0.0,
+                          "hist": np.zeros(bins + 1, np.int64)} for k in ("fp", "fn")}
+        self._pool = None
+        self._pending = []
+        if workers > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
 
     def update(self, pred_on: np.ndarray, truth: np.ndarray) -> None:
         pred_on, truth = np.asarray(pred_on, bool), np.asarray(truth, bool)
         if pred_on.shape != truth.shape or pred_on.ndim != 4:
             raise ValueError(f"Expected pred and truth (B, X, Y, Z) of one shape. Got "
                              f"{pred_on.shape} and {truth.shape}")
-        for p, t in zip(pred_on, truth):
-            for key, d in zip(("fp", "fn"), error_distances(p, t)):
-                if not len(d):
-                    continue
-                self.count[key] += len(d)
-                self.within1[key] += int(np.sum(d <= 1.0 + 1e-9))
-                self.within3[key] += int(np.sum(d <= 3.0 + 1e-9))
-                self.max[key] = max(self.max[key], float(d.max()))
-                self.hist[key] += np.bincount(np.minimum(np.ceil(d - 1e-9), self.bins).astype(int),
-                                              minlength=self.bins + 1)
+        if self._pool is None:
+            self._merge(_batch_stats(pred_on, truth, self.bins))
+        else:
+            self._pending.append(self._pool.submit(_batch_stats, pred_on, truth, self.bins))
+
+    def _merge(self, part: dict) -> None:
+        for k, o in part.items():
+            s = self.stats[k]
+            for f in ("count", "within1", "within3", "hist"):
+                s[f] = s[f] + o[f]
+            s["max"] = max(s["max"], o["max"])
 
     def summary(self) -> dict:
+        for f in self._pending:
+            self._merge(f.result())
+        self._pending = []
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
         out = {}
-        for k in ("fp", "fn"):
-            n = self.count[k]  # no errors of a kind: its percentages are undefined (None)
-            out[k] = {"count": n, "within1_pct": 100.0 * self.within1[k] / n if n else None,
-                      "within3_pct": 100.0 * self.within3[k] / n if n else None,
-                      "max": self.max[k] if n else None, "hist": self.hist[k].tolist()}
+        for k, s in self.stats.items():
+            n = s["count"]  # no errors of a kind: its percentages are undefined (None)
+            out[k] = {"count": n, "within1_pct": 100.0 * s["within1"] / n if n else None,
+                      "within3_pct": 100.0 * s["within3"] / n if n else None,
+                      "max": s["max"] if n else None, "hist": s["hist"].tolist()}
         return out

@@ -111,3 +111,15 @@ def test_report_from_tiny_checkpoint(tiny_store, tmp_path):
         assert img.shape[0] > 100 and img[..., :3].std() > 0.01, p.name
     lines = (folder / "metrics.csv").read_text().splitlines()
     assert len(lines) == 102 and lines[0].startswith("tau,accuracy")
+
+
+def test_error_distances_in_worker_processes_equal_serial(rng):
+    truth = np.zeros((6, 10, 9, 8), bool)
+    truth[:, 2:8, 2:7, 1:6] = True
+    pred = truth ^ (rng.random(truth.shape) < 0.08)
+    a, b = ErrorDistances(), ErrorDistances(workers=2)
+    for s in (slice(0, 3), slice(3, 6)):
+        a.update(pred[s], truth[s])
+        b.update(pred[s], truth[s])
+    assert a.summary() == b.summary()
+    assert a.summary()["fp"]["count"] == int((pred & ~truth).sum())

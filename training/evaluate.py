@@ -90,7 +90,8 @@ def _batches(path, device, batch):
 @torch.no_grad()
 def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, device: str = "auto",
              batch: int = 256, distance_samples: int | None = None, examples: int = 4,
-             timing: bool = True, fn_max: float = 0.001, progress: bool = True) -> dict:
+             timing: bool = True, fn_max: float = 0.001, progress: bool = True,
+             distance_workers: int | None = None) -> dict:
     """Evaluate ``checkpoint`` on ``dataset``'s eval split (default: the store it was trained
     on). Returns the summary row; writes the report into ``out`` (default
     ``<run folder>/eval``)."""
@@ -108,10 +109,15 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
                               f"and {list(shape)}")
     run = Path(checkpoint if Path(checkpoint).is_dir() else Path(checkpoint).parent)
     out = Path(out) if out else run / "eval"
-    counts, dists = ThresholdCounts(), ErrorDistances()
     batch = safe_batch(int(np.prod(shape)), device, batch)
     n_eval = len(ds.split()[1])
     limit = n_eval if distance_samples is None else min(distance_samples, n_eval)
+    if distance_workers is None:  # processes pay off once the transforms dominate
+        import os
+
+        big = limit * int(np.prod(shape)) > 50_000_000
+        distance_workers = max(1, min(8, (os.cpu_count() or 1) - 1)) if big else 1
+    counts, dists = ThresholdCounts(), ErrorDistances(workers=distance_workers)
     seen, shown = 0, None
     t0 = time.perf_counter()
     bar = tqdm(total=n_eval, unit="samples", disable=not progress, desc="evaluate")
