@@ -33,16 +33,12 @@ B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"
   python -m factory.bench --dt-study --device cuda --samples 128 2>&1 | grep "|" | tee "$OUT/dt_study.txt"
   ;;
-C)  # training on the sawyer store of A (same warm machine), time-budgeted: C paper, then C conv
+C)  # training on the sawyer store of A (same warm machine), same budget per model:
+    #   C paper; C conv; C conv-conservative   (one call each: a call may run 10 min)
   M=${MINUTES:-5}
   [ "${2:-paper}" = paper ] && python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
-  for model in ${2:-paper}; do
-    python -m factory train /tmp/sawyer.zarr --model $model --out /tmp/runs/sawyer-$model --max-minutes $M \
-        --save-every 25 --no-progress --overwrite > "$OUT/train_$model.txt" 2>&1
-    tail -16 "$OUT/train_$model.txt"
-    mkdir -p "$OUT/sawyer-$model"
-    cp /tmp/runs/sawyer-$model/{log.csv,curve.png,summary.json} "$OUT/sawyer-$model/"
-    python -m factory evaluate /tmp/runs/sawyer-$model --out "$OUT/sawyer-$model/eval" --no-progress 2>&1 | tail -2
-  done
+  python -m training.compare /tmp/sawyer.zarr --minutes $M --out /tmp/compare-sawyer --device cuda \
+      --variant ${2:-paper} --no-progress 2>&1 | grep "|" | tee "$OUT/compare.txt"
+  mkdir -p "$OUT/compare-sawyer" && cp -r /tmp/compare-sawyer/* "$OUT/compare-sawyer/" && rm -rf "$OUT"/compare-sawyer/runs/*/*.pt
   ;;
 esac

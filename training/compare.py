@@ -33,8 +33,12 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", patience
                               patience=patience, save_every=10, resume=(run / "last.pt").exists(),
                               progress=progress, **VARIANTS[name]))
         s = json.loads((run / "summary.json").read_text())
-        r = evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
-        rows.append({"variant": name, **s, **r})
+        if not (root / name / "summary.json").exists():
+            evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
+        rows.append({"variant": name, **s})
+    done = [v for v in VARIANTS if v not in variants and (root / v / "summary.json").exists()]
+    for name in done:  # earlier calls' variants stay in the table
+        rows.append({"variant": name, **json.loads((root / "runs" / name / "summary.json").read_text())})
     lines = [f"# Same data, same budget: `{store}`, {minutes} min of training each", "",
              "| model | epochs | stopped | best F1 % (tau) | F1 at 0.5 % | tau_c | FN % at tau 0.5 "
              "| conservative tau (FN <= 0.1 %) | precision there % | 1 pair ms | pairs/s |",
