@@ -39,6 +39,6 @@ C)  # training on the sawyer store of A (same warm machine), same budget per mod
   [ "${2:-paper}" = paper ] && python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
   python -m training.compare /tmp/sawyer.zarr --minutes $M --out /tmp/compare-sawyer --device cuda \
       --variant ${2:-paper} --no-progress 2>&1 | grep "|" | tee "$OUT/compare.txt"
-  mkdir -p "$OUT/compare-sawyer" && cp -r /tmp/compare-sawyer/* "$OUT/compare-sawyer/" && rm -rf "$OUT"/compare-sawyer/runs/*/*.pt
+  python -c "import shutil, os; shutil.copytree('/tmp/compare-sawyer', os.environ['OUT'] + '/compare-sawyer', ignore=shutil.ignore_patterns('*.pt', 'tb'), dirs_exist_ok=True)"
   ;;
 esac
