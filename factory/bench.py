@@ -23,7 +23,7 @@ from kernels import pack_bits, swept_occupancy
 from .pipeline import Generator
 from .spec import BuildSpec
 
-__all__ = ["bench", "kernel_rate", "naive_rate", "dt_study", "space_usage"]
+__all__ = ["bench", "kernel_rate", "processes_rate", "naive_rate", "dt_study", "space_usage"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -60,6 +60,40 @@ def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, n
     return samples / best, packed
 
 
+def _proc_worker(name: str, start: int, samples: int, barrier, queue) -> None:
+    torch.set_num_threads(1)
+    from robots import sample_pairs
+
+    gen = Generator(BuildSpec(robot=name, samples=1), "cpu")
+    c0, c1 = sample_pairs(gen.robot, gen.spec.seed, start, samples)
+    batches = [gen.poses(c0[b:b + gen.batch], c1[b:b + gen.batch])
+               for b in range(0, samples, gen.batch)]
+    swept_occupancy(gen.meshes, batches[0][0][:1], gen.grid)  # warm-up
+    barrier.wait()  # all processes time the same stretch of wall clock
+    t0 = time.perf_counter()
+    for P, pad in batches:
+        pack_bits(swept_occupancy(gen.meshes, P, gen.grid, gen.spec.semantics, pad=pad))
+    queue.put(time.perf_counter() - t0)
+
+
+def processes_rate(name: str, samples: int, procs: int) -> float:
+    """Kernel samples/s of ``procs`` CPU processes at once, each on its own ``samples``
+    (Warp's CPU backend is one thread: CPU parallelism is processes). Start-up and FK are
+    outside the timed stretch, as in :func:`kernel_rate`."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(procs), ctx.Queue()
+    ps = [ctx.Process(target=_proc_worker, args=(name, i * samples, samples, barrier, queue))
+          for i in range(procs)]
+    for p in ps:
+        p.start()
+    times = [queue.get() for _ in ps]
+    for p in ps:
+        p.join()
+    return procs * samples / max(times)
+
+
 def naive_rate(gen: Generator, samples: int) -> float:
     """Samples/s of a per-pose trimesh voxelizer (centre semantics, ray tests)."""
     from robots import link_poses, sample_pairs
@@ -83,7 +117,8 @@ def naive_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
-def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | None = None):
+def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | None = None,
+          workers: int = 1):
     robots = robots or ["sawyer"]
     if devices is None:
         wp.init()
@@ -104,6 +139,12 @@ def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | No
             rows.append((name, gen.device, n, rate, agree, _card(gen.device)))
             print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  "
                   f"agrees with {ref[0]}: {agree}", file=sys.stderr)
+            if gen.device == "cpu" and workers > 1:
+                prate = processes_rate(name, n, workers)
+                rows.append((name, f"cpu x {workers} processes", workers * n, prate, "-",
+                             _card("cpu")))
+                print(f"{name:8} cpu x{workers} {workers * n:6d} samples  {prate:12.1f} samples/s",
+                      file=sys.stderr)
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
             rate = naive_rate(gen, naive)

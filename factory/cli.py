@@ -148,7 +148,7 @@ def _cmd_verify(a):
 def _cmd_bench(a):
     from .bench import bench
 
-    bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out)
+    bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers)
 
 
 def _cmd_show(a):
@@ -186,6 +186,8 @@ def _build_parser():
     b.add_argument("--device", action="append", help="device(s); default: cpu and cuda if present")
     b.add_argument("--samples", type=int, default=None, help="samples per measurement")
     b.add_argument("--naive", type=int, default=2, help="samples for the naive reference (0: skip)")
+    b.add_argument("--workers", type=int, default=1,
+                   help="also time this many CPU processes at once (CPU parallelism is processes)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.set_defaults(func=_cmd_bench)
     s = sub.add_parser("show", help="a PNG of one swept volume: 3D voxels, the robot at c0 and "
