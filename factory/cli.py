@@ -27,7 +27,9 @@ def _add_build(sub):
         "build", help="sample configuration pairs and write their swept volumes to a store",
         description="Build (or resume) a sharded Zarr v3 swept-volume dataset. Sample i depends "
                     "only on (--seed, i): the same command gives the same data on any shard "
-                    "size or worker count. Rerunning a stopped build resumes it.",
+                    "size or worker count. Rerunning a stopped build resumes it. Under "
+                    "'torchrun --nproc-per-node N -m factory build ...' each rank (one GPU each) "
+                    "owns whole shards and the store is the same as from one process.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--robot", help="a preset (see 'factory robots')")
