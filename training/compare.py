@@ -2,8 +2,8 @@
 
     python -m training.compare datasets/ur3.zarr --minutes 5 --out reports/compare-ur3
 
-Trains ``paper`` (MSE), ``conv`` (BCE + Dice) and ``conv --loss conservative`` for the same
-wall-clock budget each (and the paper's patience), evaluates each on the store's eval split and
+Trains ``paper`` (MSE, lr 1e-4), ``conv`` (BCE + Dice, lr 1e-3) and ``conv --loss
+conservative`` (lr 1e-3) for the same wall-clock budget each (and the paper's patience), evaluates each on the store's eval split and
 writes ``comparison.md`` with one row per model.
 """
 
@@ -18,8 +18,9 @@ from .trainer import TrainConfig, train
 
 __all__ = ["VARIANTS", "compare"]
 
-VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_dice"),
-            "conv-conservative": dict(model="conv", loss="conservative")}
+# The paper's network keeps the paper's optimiser (Adam, lr 1e-4); ours use lr 1e-3.
+VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
+            "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 
 
 def compare(store: str, minutes: float, out: str, device: str = "auto", patience: int = 100,
