@@ -8,7 +8,12 @@
   every step, as the paper does. The loop is a URDF tree (three serial legs) for FK; it stays
   closed because the joints always come from IK.
 
-Dimensions were tuned so the reachable fraction of each grid is near Table I (see README).
+Dimensions were tuned so the reachable fraction of each grid is near Table I (see README):
+measured with ``python -m factory.bench --space-usage``, planar 42.3 % (Table I 42.3), pr
+69.0 % (68.5), cl 92.6 % (93.8). ``cl`` needs wide links (0.5 m) and a platform disc to cover
+93 % of its grid; its elbows are mirrored (legs 2, 3) so they stay inside x in [-2.05, 2.05],
+though the platform disc pokes up to 0.4 m past the x bounds in about 1 % of poses (the grid
+size is the paper's).
 """
 
 from __future__ import annotations
