@@ -45,7 +45,9 @@ def _add_build(sub):
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (work unit)")
-    p.add_argument("--chunk-size", type=int, default=100, help="samples per chunk (read unit)")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="samples per chunk, the read unit; it divides the shard size "
+                        "(default: the largest divisor of --shard-size up to 100)")
     t = p.add_mutually_exclusive_group()
     t.add_argument("--dt", type=float, help="interpolation step on t in [0, 1] (default: Table II)")
     t.add_argument("--steps", type=int, help="number of poses, both ends included")
@@ -80,9 +82,15 @@ def _spec_from_args(a):
         if a.robot not in PRESETS:
             raise ValueError(f"unknown robot {a.robot!r}; presets: {', '.join(PRESETS)}")
     return BuildSpec(robot=name, samples=a.samples, seed=a.seed, shard_size=a.shard_size,
-                     chunk_size=min(a.chunk_size, a.shard_size), dt=a.dt, steps=a.steps,
+                     chunk_size=a.chunk_size or _default_chunk(a.shard_size), dt=a.dt, steps=a.steps,
                      certified=a.certified, semantics=a.semantics, geometry=a.geometry,
                      eval_fraction=a.eval_fraction, urdf=urdf)
+
+
+def _default_chunk(shard_size: int) -> int:
+    if shard_size < 1:
+        return 1  # BuildSpec rejects the shard size with its own message
+    return max(c for c in range(1, min(100, shard_size) + 1) if shard_size % c == 0)
 
 
 def _cmd_build(a):

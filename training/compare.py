@@ -3,8 +3,8 @@
     python -m training.compare datasets/ur3.zarr --minutes 5 --out reports/compare-ur3
 
 Trains ``paper`` (MSE, lr 1e-4), ``conv`` (BCE + Dice, lr 1e-3) and ``conv --loss
-conservative`` (lr 1e-3) for the same wall-clock budget each (and the paper's patience), evaluates each on the store's eval split and
-writes ``comparison.md`` with one row per model.
+conservative`` (lr 1e-3) for the same wall-clock budget each (and the paper's patience),
+evaluates each on the store's eval split and writes ``comparison.md`` with one row per model.
 """
 
 from __future__ import annotations
