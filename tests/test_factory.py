@@ -302,3 +302,9 @@ def test_full_disk_leaves_no_shard_marked_complete(reference, tmp_path):
     assert r.returncode == 0, r.stderr
     np.testing.assert_array_equal(open_dataset(str(out)).occupancy[:],
                                   open_dataset(reference.path).occupancy[:])
+
+
+def test_default_chunk_divides_the_shard():
+    from factory.cli import _default_chunk
+
+    assert [_default_chunk(n) for n in (1000, 250, 7, 101, 96)] == [100, 50, 7, 1, 96]
