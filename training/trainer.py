@@ -310,7 +310,7 @@ def train(cfg: TrainConfig) -> dict:
         tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
         with torch.no_grad():
             for x, y, _ in eval_batches():
-                tot += _loss(cfg, net(x), y) * len(x)
+                tot += _loss(cfg, model(x), y) * len(x)  # no DDP collectives: ranks may differ in count
                 cnt += len(x)
         eval_loss = _all_mean(tot, cnt, world)
         secs = time.perf_counter() - t0
