@@ -64,7 +64,7 @@ def _add_build(sub):
 
 
 def _spec_from_args(a):
-    from .spec import BuildSpec
+    from .spec import BuildSpec, default_chunk_size
 
     urdf = None
     name = a.robot
@@ -82,15 +82,9 @@ def _spec_from_args(a):
         if a.robot not in PRESETS:
             raise ValueError(f"unknown robot {a.robot!r}; presets: {', '.join(PRESETS)}")
     return BuildSpec(robot=name, samples=a.samples, seed=a.seed, shard_size=a.shard_size,
-                     chunk_size=a.chunk_size or _default_chunk(a.shard_size), dt=a.dt, steps=a.steps,
+                     chunk_size=a.chunk_size or default_chunk_size(a.shard_size), dt=a.dt, steps=a.steps,
                      certified=a.certified, semantics=a.semantics, geometry=a.geometry,
                      eval_fraction=a.eval_fraction, urdf=urdf)
-
-
-def _default_chunk(shard_size: int) -> int:
-    if shard_size < 1:
-        return 1  # BuildSpec rejects the shard size with its own message
-    return max(c for c in range(1, min(100, shard_size) + 1) if shard_size % c == 0)
 
 
 def _cmd_build(a):

@@ -32,10 +32,10 @@ def _sample(ds: Dataset, index: int) -> np.ndarray:
     if not -n <= index < n:
         raise ValueError(f"--index {index}: the store holds samples 0..{n - 1}")
     index %= n
-    start, _ = ds.spec.shard_range(ds.spec.shard_of(index))
-    if ds.spec.shard_of(index) not in ds.complete_shards():
-        raise ValueError(f"--index {index}: its shard {ds.spec.shard_of(index)} is not built yet "
-                         f"({len(ds.complete_shards())} of {ds.spec.num_shards} shards done)")
+    shard, done = ds.spec.shard_of(index), ds.complete_shards()
+    if shard not in done:
+        raise ValueError(f"--index {index}: its shard {shard} is not built yet "
+                         f"({len(done)} of {ds.spec.num_shards} shards done)")
     return ds.occupancy_grids(index)[0]
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES"]
+__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES", "default_chunk_size"]
 
 SEMANTICS = ("overlap", "center")
 GEOMETRIES = ("visual", "collision")
@@ -33,6 +33,13 @@ def _parse_choice(name: str, value, choices) -> str:
     if value not in choices:
         raise ValueError(f"Expected {name} in {', '.join(choices)}. Got {value!r}")
     return value
+
+
+def default_chunk_size(shard_size: int) -> int:
+    """The largest divisor of ``shard_size`` up to 100 (a chunk must divide its shard)."""
+    if shard_size < 1:
+        return 1  # BuildSpec rejects the shard size with its own message
+    return max(c for c in range(1, min(100, shard_size) + 1) if shard_size % c == 0)
 
 
 @dataclass(frozen=True)

@@ -305,6 +305,6 @@ def test_full_disk_leaves_no_shard_marked_complete(reference, tmp_path):
 
 
 def test_default_chunk_divides_the_shard():
-    from factory.cli import _default_chunk
+    from factory.spec import default_chunk_size
 
-    assert [_default_chunk(n) for n in (1000, 250, 7, 101, 96)] == [100, 50, 7, 1, 96]
+    assert [default_chunk_size(n) for n in (1000, 250, 7, 101, 96)] == [100, 50, 7, 1, 96]

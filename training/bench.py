@@ -13,9 +13,8 @@ import time
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
-from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
+from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .trainer import TrainConfig, _loss
@@ -31,7 +30,6 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
     dof = int(ds.attrs["robot"]["dof"])
     rows = []
     net = build_model(model, dof, shape).to(device)
-    net.grid_voxels = voxels
     cfg = TrainConfig(dataset=path, model=model)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     x = torch.rand(batch, 2 * dof, device=device)
@@ -59,20 +57,15 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
         rows.append(("in-memory device split (shuffled, unpacked on device)",
                      n / (time.perf_counter() - t0)))
     for w in sorted({0, workers}):
-        stream = StoreStream(path, "train")
-        loader = DataLoader(stream, batch_size=batch, num_workers=w, collate_fn=collate,
-                            pin_memory=torch.device(device).type == "cuda")
         n, t0 = 0, time.perf_counter()
-        for xb, packed, _ in loader:
-            yb = unpack_bits_torch(packed.to(device, non_blocking=True), voxels)
+        for xb, _yb, _ in StoreStream(path, "train").device_batches(device, batch, w):
             n += len(xb)
             if n >= 20_000:
                 break
         _sync(device)
-        del yb
         rows.append((f"Zarr stream, {w} DataLoader workers (unpacked on device)",
                      n / (time.perf_counter() - t0)))
-    timing = prediction_timing(net.eval(), dof, device)
+    timing = prediction_timing(net.eval(), dof, voxels, device)
     return rows, train_rate, timing
 
 

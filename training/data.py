@@ -134,6 +134,19 @@ class StoreStream(IterableDataset):
                 yield torch.from_numpy(x[i]), torch.from_numpy(occ[i]), int(rows[i])
 
 
+    def device_batches(self, device, batch: int, workers: int = 0):
+        """``(x, y, rows)`` batches of this epoch through a DataLoader with ``workers``
+        processes: ``x (B, 2*dof)`` and ``y (B, V)`` float32 unpacked on ``device``."""
+        from torch.utils.data import DataLoader
+
+        cuda = torch.device(device).type == "cuda"
+        loader = DataLoader(self, batch_size=batch, num_workers=workers, collate_fn=collate,
+                            pin_memory=cuda)
+        for x, packed, rows in loader:
+            yield (x.to(device, non_blocking=True),
+                   unpack_bits_torch(packed.to(device, non_blocking=True), self.voxels), rows)
+
+
 def collate(items):
     x, occ, rows = zip(*items)
     return torch.stack(x), torch.stack(occ), torch.as_tensor(rows)

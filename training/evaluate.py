@@ -18,9 +18,9 @@ import torch
 
 from evaluation import ErrorDistances, ThresholdCounts, write_report
 
-from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
+from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
-from .trainer import CheckpointError, load_checkpoint
+from .trainer import CheckpointError, load_checkpoint, resolve_device
 
 __all__ = ["load_model", "evaluate", "prediction_timing"]
 
@@ -31,7 +31,6 @@ def load_model(checkpoint, device="cpu"):
     c = ck["config"]
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"))
     model.load_state_dict(ck["model_state"])
-    model.grid_voxels = int(np.prod(c["grid_shape"]))
     return model.to(device).eval(), ck
 
 
@@ -48,12 +47,12 @@ def _sync(device):
 
 
 @torch.no_grad()
-def prediction_timing(model, dof: int, device, batch: int = 4096, repeats: int = 50) -> dict:
-    """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``."""
+def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
+                      repeats: int = 50) -> dict:
+    """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
+    batch is capped by :func:`safe_batch` for the model's ``voxels``."""
     dev_type = torch.device(device).type
-    voxels = getattr(model, "grid_voxels", None)
-    if voxels:
-        batch = safe_batch(voxels, device, batch)
+    batch = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
     xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
     for _ in range(5):
@@ -78,13 +77,8 @@ def prediction_timing(model, dof: int, device, batch: int = 4096, repeats: int =
 
 def _batches(path, device, batch):
     if DeviceSplit.fits(path, device):
-        yield from DeviceSplit(path, "eval", device).batches(batch)
-        return
-    voxels = int(np.prod(open_for_training(path).grid_shape))
-    loader = torch.utils.data.DataLoader(StoreStream(path, "eval", shuffle=False),
-                                         batch_size=batch, collate_fn=collate)
-    for x, packed, rows in loader:
-        yield x.to(device), unpack_bits_torch(packed.to(device), voxels), rows
+        return DeviceSplit(path, "eval", device).batches(batch)
+    return StoreStream(path, "eval", shuffle=False).device_batches(device, batch)
 
 
 @torch.no_grad()
@@ -97,8 +91,7 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     ``<run folder>/eval``)."""
     from tqdm import tqdm
 
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
@@ -139,9 +132,10 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     timings = {}
     if timing:
         dof = int(ck["config"]["dof"])
-        timings.update(prediction_timing(model, dof, device))
+        voxels = int(np.prod(shape))
+        timings.update(prediction_timing(model, dof, voxels, device))
         if torch.device(device).type != "cpu":
-            timings.update(prediction_timing(model.cpu(), dof, "cpu", batch=256, repeats=20))
+            timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))
     rec = ds.records()
     per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
     timings["generation_ms_per_sample"] = 1e3 * float(np.mean(per)) if per else math.nan

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,45 +38,31 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _card(device: str) -> str:
-    import torch
-
-    if device != "cpu" and torch.cuda.is_available():
-        return torch.cuda.get_device_name(0)
-    return f"CPU {platform.processor() or platform.machine()}"
-
-
 def run_study(study: str, samples: int = 100_000, out: str | None = None, device: str = "auto",
               robots: list[str] | None = None, steps: int | None = None, max_minutes: float | None = None,
               patience: int = 100, epochs: int = 100_000, hidden=None, model: str = "paper",
               shard_size: int | None = None, workers: int = 1, command: str = "",
               progress: bool = True) -> dict:
     """Run (or resume) one study. Returns ``{robot: summary row}`` and writes the report."""
-    import torch
-
     from factory.build import build
-    from factory.spec import BuildSpec
+    from factory.spec import BuildSpec, default_chunk_size
     from factory.store import open_dataset
 
     from .evaluate import evaluate
-    from .trainer import TrainConfig, train
+    from .trainer import TrainConfig, resolve_device, train
 
     if study not in STUDIES:
         raise ValueError(f"Expected a study among {', '.join(STUDIES)}. Got {study!r}")
     names = list(robots or STUDIES[study])
     root = Path(out or f"reports/{study}")
     (root / "data").mkdir(parents=True, exist_ok=True)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows, metrics, timings = {}, {}, {}
+    device = resolve_device(device)
+    rows, metrics = {}, {}
     for name in names:
-        t0 = time.perf_counter()
         store = root / "data" / f"{name}.zarr"
         shard = shard_size or max(1, min(1000, samples // 8 or 1))
-        chunk = max(1, min(100, shard))
-        while shard % chunk:
-            chunk -= 1
-        spec = BuildSpec(robot=name, samples=samples, shard_size=shard, chunk_size=chunk, steps=steps)
+        spec = BuildSpec(robot=name, samples=samples, shard_size=shard,
+                         chunk_size=default_chunk_size(shard), steps=steps)
         done = store.exists() and open_dataset(str(store)).is_complete
         if not done:
             build(spec, str(store), device=device, workers=workers, progress=progress)
@@ -95,7 +79,6 @@ def run_study(study: str, samples: int = 100_000, out: str | None = None, device
         rows[name] = json.loads((report / "summary.json").read_text())
         m = np.genfromtxt(report / "metrics.csv", delimiter=",", names=True)
         metrics[name] = {k: m[k] for k in m.dtype.names}
-        timings[name] = time.perf_counter() - t0
     _write(study, root, rows, metrics, device, samples, command or f"factory study {study}", model)
     return rows
 
@@ -124,6 +107,8 @@ def _trend_lines(study: str, rows: dict) -> list[str]:
 
 
 def _write(study, root: Path, rows, metrics, device, samples, command, model):
+    from .evaluate import _device_name
+
     figs = []
     if metrics:
         which = "7" if study == "resolution" else "4"
@@ -138,7 +123,7 @@ def _write(study, root: Path, rows, metrics, device, samples, command, model):
                 figs.append(f"fp_fn_{n}.png")
     lines = [f"# Study: {study}", "",
              f"Command: `{command}`  ", f"Commit: `{_git_commit()}`  ",
-             f"Card: {_card(device)}  ", f"Samples per robot: {samples}", "",
+             f"Card: {_device_name(device)}  ", f"Samples per robot: {samples}", "",
              "## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), "",
              "## Training", "", "| robot | model | epochs | best epoch | stopped | training s (paper) "
              "| batched pairs/s |", "|---|---|---:|---:|---|---:|---:|"]

@@ -28,9 +28,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
 
-from .data import DeviceSplit, StoreStream, collate, open_for_training, unpack_bits_torch
+from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
@@ -123,7 +122,9 @@ def _setup_distributed(device: str):
     return dist.get_rank(), dist.get_world_size(), device
 
 
-def _resolve(device: str) -> str:
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; a ``cuda`` request without one
+    is an error."""
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -186,12 +187,11 @@ def _plot_curve(history: list[dict], out: Path, title: str) -> None:
 
 def train(cfg: TrainConfig) -> dict:
     """Train to early stop (or ``epochs``/``max_minutes``). Returns a summary dict."""
-    rank, world, device = _setup_distributed(_resolve(cfg.device))
+    rank, world, device = _setup_distributed(resolve_device(cfg.device))
     ds = open_for_training(cfg.dataset)
     spec = ds.spec
     robot = ds.attrs["robot"]
     grid_shape = tuple(robot["grid"]["shape"])
-    voxels = math.prod(grid_shape)
     out = Path(cfg.out)
     is_main = rank == 0
     if is_main:
@@ -238,20 +238,13 @@ def train(cfg: TrainConfig) -> dict:
     else:
         stream = StoreStream(cfg.dataset, "train", seed=cfg.seed)
         evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False)
-        kw = dict(batch_size=cfg.batch, num_workers=cfg.workers, collate_fn=collate,
-                  pin_memory=device.startswith("cuda"), persistent_workers=False)
-
-        def _dev(loader):
-            for x, packed, rows in loader:
-                x = x.to(device, non_blocking=True)
-                yield x, unpack_bits_torch(packed.to(device, non_blocking=True), voxels), rows
 
         def train_batches(epoch):
             stream.set_epoch(epoch)
-            return _dev(DataLoader(stream, **kw))
+            return stream.device_batches(device, cfg.batch, cfg.workers)
 
         def eval_batches():
-            return _dev(DataLoader(evals, **kw))
+            return evals.device_batches(device, cfg.batch, cfg.workers)
         n_train = len(stream)
 
     tb = None
