@@ -32,15 +32,20 @@ def _default_samples(gen: Generator) -> int:
     return 16 if gen.grid.size < 50_000 else 4
 
 
+def _pose_batches(gen: Generator, start: int, samples: int) -> list:
+    """Poses (and certified pads) of samples ``start ..`` in the generator's batches."""
+    from robots import sample_pairs
+
+    c0, c1 = sample_pairs(gen.robot, gen.spec.seed, start, samples)
+    return [gen.poses(c0[b:b + gen.batch], c1[b:b + gen.batch])
+            for b in range(0, samples, gen.batch)]
+
+
 def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, np.ndarray]:
     """Samples/s of the occupancy kernels (overlap by default) on precomputed poses.
 
     Returns (rate, packed result of the last repeat)."""
-    from robots import sample_pairs
-
-    c0, c1 = sample_pairs(gen.robot, gen.spec.seed, 0, samples)
-    batches = [gen.poses(c0[b:b + gen.batch], c1[b:b + gen.batch])
-               for b in range(0, samples, gen.batch)]
+    batches = _pose_batches(gen, 0, samples)
     dev = gen.device
     occ = swept_occupancy(gen.meshes, batches[0][0][:1], gen.grid, gen.spec.semantics,
                           pad=None if batches[0][1] is None else batches[0][1][:1])
@@ -62,12 +67,8 @@ def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, n
 
 def _proc_worker(name: str, start: int, samples: int, barrier, queue) -> None:
     torch.set_num_threads(1)
-    from robots import sample_pairs
-
     gen = Generator(BuildSpec(robot=name, samples=1), "cpu")
-    c0, c1 = sample_pairs(gen.robot, gen.spec.seed, start, samples)
-    batches = [gen.poses(c0[b:b + gen.batch], c1[b:b + gen.batch])
-               for b in range(0, samples, gen.batch)]
+    batches = _pose_batches(gen, start, samples)
     swept_occupancy(gen.meshes, batches[0][0][:1], gen.grid)  # warm-up
     barrier.wait()  # all processes time the same stretch of wall clock
     t0 = time.perf_counter()
