@@ -15,9 +15,12 @@ angle-weighted normal sign where they are. ``pad: (B, T)`` metres dilates every 
 (the ``certified`` time mode): a voxel is on when it lies within ``pad`` of the link.
 
 Two layouts compute the same function: ``sparse`` (default; one thread per voxel of each
-pose's culled link box, a prefix sum over (sample, step, link) items) and ``dense`` (one
-thread per sample and voxel, looping over steps and links). Both call the same per-voxel test,
-so they agree bit for bit; the tests check that, and CPU against CUDA.
+pose's culled link box, a prefix sum over (sample, step, link) items, launched in
+coarse-to-fine rounds of steps that skip voxels already on) and ``dense`` (one thread per
+sample and voxel, looping over steps and links). Both call the same per-voxel test, so they
+agree bit for bit; the tests check that, and CPU against CUDA. The per-voxel test first asks
+for an unsigned distance bounded to the cell's band, and a sign only where that does not
+decide.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 
 wp.config.quiet = True
+# no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
+# threshold decisions (distance against w/2, the separating axes) agree across devices
+wp.set_module_options({"fuse_fp": False})
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -79,6 +85,13 @@ def tri_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
     return True
 
 
+@wp.func_native("return wp::mesh_query_winding_number(mesh, p, accuracy);")
+def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
+    """Warp's generalized winding number (what ``mesh_query_point_sign_winding_number`` signs
+    by), without that query's nearest-point search."""
+    ...
+
+
 @wp.func
 def _cell_meets_surface(mesh: wp.uint64, R: wp.mat33, t: wp.vec3, c_local: wp.vec3,
                         c_world: wp.vec3, h: float):
@@ -119,21 +132,31 @@ def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33
     for a in range(3):
         if c_local[a] < lo[a] - reach or c_local[a] > hi[a] + reach:
             return False
+    # h: a surface closer than h decides "on" whatever the sign; band: beyond it an outside
+    # centre is "off"; between the two only the exact triangle-box test decides
+    h = 0.5 * w + pad
+    band = h * 1.7320508075688772
+    if overlap == 0:
+        h = pad
+        band = pad
+    d = float(1.0e30)
+    if h > 0.0:
+        # unsigned and bounded to the band: far cheaper than a signed query, and enough for
+        # most "on" voxels
+        qn = wp.mesh_query_point_no_sign(mesh, c_local, band + 1.0e-5)
+        if qn.result:
+            d = wp.length(c_local - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
+            if d <= h:
+                return True
+    inside = bool(False)
     if closed == 1:
         q = wp.mesh_query_point_sign_normal(mesh, c_local, 1.0e6)
+        inside = q.result and q.sign < 0.0
     else:
-        q = wp.mesh_query_point_sign_winding_number(mesh, c_local, 1.0e6)
-    if not q.result:
-        return False
-    if q.sign < 0.0:
+        inside = _winding_number(mesh, c_local, 2.0) > 0.5  # the signed query's threshold
+    if inside:
         return True
-    d = wp.length(c_local - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
-    if overlap == 0:
-        return d <= pad
-    h = 0.5 * w + pad
-    if d <= h:
-        return True
-    if d > h * 1.7320508075688772:
+    if overlap == 0 or d > band:
         return False
     return _cell_meets_surface(mesh, R, t, c_local, c_world, h)
 
@@ -188,8 +211,8 @@ def item_boxes(
 
 @wp.kernel
 def sweep_sparse(
-    offsets: wp.array(dtype=int),        # (n,) exclusive prefix sum of counts over items
-    item_base: int,                      # first item of this launch
+    offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
+    items: wp.array(dtype=int),          # (m,) the items (indices into poses)
     num_items: int,
     poses: wp.array(dtype=wp.mat44),
     pads: wp.array(dtype=float),
@@ -213,7 +236,7 @@ def sweep_sparse(
             lo = mid
         else:
             hi = mid - 1
-    item = item_base + lo
+    item = items[lo]
     k = tid - offsets[lo]
     blo = box_lo[item]
     bhi = box_hi[item]
@@ -306,10 +329,16 @@ class LinkMeshes:
 
     ``links``: ``[(vertices (V, 3), faces (F, 3), closed), ...]``; ``closed`` is True only for
     one watertight body (normal-sign inside tests); otherwise winding numbers are used.
+    ``bvh``: Warp's BVH builder, the same on every device (built on the host, then copied):
+    queries walk the tree and the winding number's far-field approximation depends on it, so
+    CPU and CUDA agree bit for bit only on one tree. CUDA's default LBVH caps its depth with
+    very large leaves on dense visual meshes, and its cap leaves no room in Warp's 32-entry
+    traversal stack.
     Keeps every ``wp.Mesh`` alive as long as this object lives."""
 
     links: list
     device: str = "cpu"
+    bvh: str = "sah"
     meshes: list = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -332,6 +361,7 @@ class LinkMeshes:
                 points=wp.array(v, dtype=wp.vec3, device=self.device),
                 indices=wp.array(f.reshape(-1), dtype=int, device=self.device),
                 support_winding_number=True,
+                bvh_constructor=self.bvh,
             ))
             lo.append(v.min(0))
             hi.append(v.max(0))
@@ -421,26 +451,50 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         wp.launch(sweep_dense, dim=B * grid.size,
                   inputs=[P, pads, box_lo, box_hi, *common, out], device=dev)
     else:
-        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev)
+        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L)
     return out.reshape((B, sx, sy, sz))
 
 
-def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev):
-    c = counts.numpy().astype(np.int64)  # host prefix sum in int64, split into int32 launches
-    ends = np.cumsum(c)
-    start, n = 0, len(c)
-    while start < n:
-        base = ends[start - 1] if start else 0
-        stop = int(np.searchsorted(ends, base + _MAX_THREADS, side="right"))
-        stop = max(stop, start + 1)
-        total = int(ends[stop - 1] - base)
-        if total > 0:
-            offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
-            offsets = wp.array(offs, dtype=int, device=dev)
-            wp.launch(sweep_sparse, dim=total,
-                      inputs=[offsets, start, stop - start, P, pads, box_lo, box_hi, *common, out],
-                      device=dev)
-        start = stop
+def step_rounds(steps: int, coarsest: int = 16) -> list[np.ndarray]:
+    """Steps in coarse-to-fine rounds: every 16th (and the last), then the 8ths between, ...
+
+    The sparse layout launches one round after another and skips voxels already on, so most
+    voxels of the sweep are found at a few poses and not tested again at their neighbours."""
+    s = np.arange(steps)
+    done = np.zeros(steps, bool)
+    rounds = []
+    stride = coarsest
+    while stride >= 1:
+        sel = (s % stride == 0) & ~done
+        if stride == coarsest:
+            sel[-1] = True
+        if sel.any():
+            rounds.append(s[sel])
+            done |= sel
+        stride //= 2
+    return rounds
+
+
+def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L):
+    c = counts.numpy().reshape(B, T, L)
+    links = np.arange(L)
+    for steps in step_rounds(T):
+        # items (b, s, l) of this round's steps, in memory order
+        items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
+        ends = np.cumsum(c[:, steps].reshape(-1), dtype=np.int64)  # int64 on the host, int32 launches
+        start, n = 0, len(items)
+        while start < n:
+            base = ends[start - 1] if start else 0
+            stop = max(int(np.searchsorted(ends, base + _MAX_THREADS, side="right")), start + 1)
+            total = int(ends[stop - 1] - base)
+            if total > 0:
+                offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
+                wp.launch(sweep_sparse, dim=total,
+                          inputs=[wp.array(offs, dtype=int, device=dev),
+                                  wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
+                                  stop - start, P, pads, box_lo, box_hi, *common, out],
+                          device=dev)
+            start = stop
 
 
 def pack_bits(occ: wp.array) -> wp.array:

@@ -7,6 +7,7 @@ import warp as wp
 from conftest import random_pose
 
 from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
+from kernels.occupancy import step_rounds
 
 GRID = Grid(origin=(-0.6, -0.55, -0.5), voxel=0.1, shape=(12, 11, 10))
 
@@ -132,13 +133,25 @@ def _robot_like_links(rng):
 
 def test_layouts_and_devices_agree_bit_for_bit(device, rng):
     links = _robot_like_links(rng)
-    poses = np.stack([random_pose(rng) for _ in range(3 * 5 * 3)]).reshape(3, 5, 3, 4, 4)
+    # 21 steps: the sparse layout's coarse-to-fine rounds (0, 16, 20 | 8 | 4, 12 | ...) skip
+    # voxels found on in earlier rounds; the dense layout tests every step of every voxel
+    poses = np.stack([random_pose(rng, spread=0.3) for _ in range(3 * 21 * 3)]).reshape(3, 21, 3, 4, 4)
     for sem in ("overlap", "center"):
         ref = _run(links, poses, device="cpu", layout="sparse", semantics=sem)
         assert ref.sum() > 0
         for layout in ("sparse", "dense"):
             got = _run(links, poses, device=device, layout=layout, semantics=sem)
             np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
+
+
+def test_step_rounds_partition_the_steps():
+    for steps in (1, 2, 5, 16, 17, 101, 201):
+        rounds = step_rounds(steps)
+        allsteps = np.concatenate(rounds)
+        np.testing.assert_array_equal(np.sort(allsteps), np.arange(steps))  # each step once
+        assert {0, steps - 1} <= set(rounds[0].tolist())
+        assert all(len(r) for r in rounds)
+    assert step_rounds(101)[0].tolist() == [0, 16, 32, 48, 64, 80, 96, 100]
 
 
 def test_pack_bits_round_trip(device, rng):

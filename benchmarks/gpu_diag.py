@@ -1,0 +1,39 @@
+"""Diagnostics for the CUDA occupancy path (one process per case so a CUDA fault stays local).
+
+    python benchmarks/gpu_diag.py ROBOT CASE SAMPLES
+"""
+import hashlib
+import sys
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from factory.bench import _pose_batches
+from factory.pipeline import Generator
+from factory.spec import BuildSpec
+from kernels import pack_bits, swept_occupancy
+from kernels.occupancy import LinkMeshes
+
+robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
+dev = sys.argv[4] if len(sys.argv) > 4 else "cuda:0"
+wp.config.verify_cuda = case == "verify"
+gen = Generator(BuildSpec(robot=robot, samples=1), dev, batch=samples)
+meshes = gen.meshes
+if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
+    meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in zip(gen.robot.meshes, gen.robot.closed)],
+                        device=gen.device, bvh=case)
+sem = "center" if case == "center" else gen.spec.semantics
+(P, pad), = _pose_batches(gen, 0, samples)
+torch.cuda.synchronize() if dev != "cpu" else None
+occ = swept_occupancy(meshes, P[:2], gen.grid, sem)
+wp.synchronize_device(gen.device)
+t0 = time.perf_counter()
+occ = swept_occupancy(meshes, P, gen.grid, sem, pad=pad)
+packed = pack_bits(occ).numpy()
+dt = time.perf_counter() - t0
+faces = [len(m.faces) for m in gen.robot.meshes]
+print(f"| {robot} | {case} | {samples} | {gen.steps} | {len(faces)} | {sum(faces)} | "
+      f"{sum(gen.robot.closed)} | {samples / dt:.1f} | {packed.sum()} | "
+      f"{hashlib.sha1(packed.tobytes()).hexdigest()[:12]} |", flush=True)
