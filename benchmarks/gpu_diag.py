@@ -6,7 +6,6 @@ import hashlib
 import sys
 import time
 
-import numpy as np
 import torch
 import warp as wp
 

@@ -7,10 +7,13 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee -a "$OUT/card.txt"
 git log -1 --format=%H 2>/dev/null | tee -a "$OUT/card.txt"
 case "${1:-A}" in
-A)
+A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
   python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
+  bash benchmarks/gpu_diag.sh 2>&1 | grep "^|" | tee "$OUT/diag.txt"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --device cpu --naive 0 \
-      2>&1 | tee "$OUT/bench.txt"
+      2>&1 | grep -v release_now | tail -8 | tee "$OUT/bench.txt"
+  ;;
+A2)
   rm -rf /tmp/sawyer.zarr
   t0=$(date +%s.%N)
   python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr --no-progress \
