@@ -131,12 +131,12 @@ def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | No
             gen = Generator(BuildSpec(robot=name, samples=1), dev)
             n = samples or _default_samples(gen)
             rate, packed = kernel_rate(gen, n)
-            k = min(len(packed), 8)
             if ref is None:
-                ref = (dev, packed[:k])
+                ref = (dev, packed[:8])
                 agree = "-"
-            else:
-                agree = "yes" if np.array_equal(ref[1], packed[:k]) else "NO"
+            else:  # the samples both devices computed (the first 8 at most)
+                k = min(len(ref[1]), len(packed))
+                agree = "yes" if np.array_equal(ref[1][:k], packed[:k]) else "NO"
             rows.append((name, gen.device, n, rate, agree, _card(gen.device)))
             print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  "
                   f"agrees with {ref[0]}: {agree}", file=sys.stderr)

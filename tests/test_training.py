@@ -36,6 +36,18 @@ def test_epoch_yields_each_training_sample_once(tiny_store, workers):
     assert rows == list(range(48, 60))
 
 
+@pytest.mark.parametrize("workers", [0, 2])
+def test_batched_stream_equals_collated_samples(tiny_store, workers):
+    """The batched stream yields exactly the batches a DataLoader collates from samples."""
+    s = StoreStream(tiny_store, "train", seed=5, buffer_chunks=1)
+    s.set_epoch(1)
+    want = list(DataLoader(s, batch_size=7, num_workers=workers, collate_fn=collate))
+    got = list(DataLoader(s.batched(7), batch_size=None, num_workers=workers))
+    assert len(got) == len(want) > 2
+    for (xw, pw, rw), (xg, pg, rg) in zip(want, got):
+        assert torch.equal(xw, xg) and torch.equal(pw, pg) and torch.equal(rw, rg)
+
+
 def test_inputs_are_the_stores_normalized_pairs(tiny_store):
     ds = open_dataset(tiny_store)
     x, packed, row = next(iter(StoreStream(tiny_store, "train", seed=0)))

@@ -57,10 +57,15 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
         rows.append(("in-memory device split (shuffled, unpacked on device)",
                      n / (time.perf_counter() - t0)))
     for w in sorted({0, workers}):
-        n, t0 = 0, time.perf_counter()
+        # timed from the first batch on: worker start-up is paid once per epoch, not per batch
+        n, t0 = -1, None
         for xb, _yb, _ in StoreStream(path, "train").device_batches(device, batch, w):
+            if t0 is None:
+                _sync(device)
+                n, t0 = 0, time.perf_counter()
+                continue
             n += len(xb)
-            if n >= 20_000:
+            if n >= 50_000:
                 break
         _sync(device)
         rows.append((f"Zarr stream, {w} DataLoader workers (unpacked on device)",

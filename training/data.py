@@ -21,6 +21,8 @@ with DDP's ``Join`` (uneven inputs).
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
@@ -88,6 +90,7 @@ class StoreStream(IterableDataset):
         r, w = _dist_rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
         self.epoch = 0
+        self.batch = None  # see batched()
         self._ds = None
 
     def set_epoch(self, epoch: int) -> None:
@@ -114,25 +117,56 @@ class StoreStream(IterableDataset):
     def __len__(self) -> int:
         return sum(b - a for a, b in self.rank_chunks(self.epoch))
 
-    def __iter__(self):
+    def _groups(self):
+        """This worker's samples as shuffled arrays, one buffer of chunks at a time."""
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         if self._ds is None:
             self._ds = open_dataset(self.path)
+            # the split's normalized inputs at once (a few MB): one Zarr call per chunk is
+            # then only the occupancy's, and a call costs more than its bytes
+            lo, hi = self.rows.start, self.rows.stop
+            c0, c1 = self._ds.c0[lo:hi], self._ds.c1[lo:hi]
+            self._x = np.concatenate([(c0 - self.offset) * self.scale,
+                                      (c1 - self.offset) * self.scale], 1)
         mine = self.rank_chunks(self.epoch)[wid::nw]
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
         step = max(1, self.buffer_chunks)
         for g in range(0, len(mine), step):
             group = mine[g:g + step]
-            c0 = np.concatenate([self._ds.c0[a:b] for a, b in group])
-            c1 = np.concatenate([self._ds.c1[a:b] for a, b in group])
             occ = np.concatenate([self._ds.occupancy[a:b] for a, b in group])
-            x = np.concatenate([(c0 - self.offset) * self.scale, (c1 - self.offset) * self.scale], 1)
-            order = rng.permutation(len(x)) if self.shuffle else np.arange(len(x))
             rows = np.concatenate([np.arange(a, b) for a, b in group])
-            for i in order:
-                yield torch.from_numpy(x[i]), torch.from_numpy(occ[i]), int(rows[i])
+            x = self._x[rows - self.rows.start]
+            if self.shuffle:
+                order = rng.permutation(len(x))
+                x, occ, rows = x[order], occ[order], rows[order]
+            yield x, occ, rows
 
+    def __iter__(self):
+        if self.batch is None:
+            for x, occ, rows in self._groups():
+                for i in range(len(x)):
+                    yield torch.from_numpy(x[i]), torch.from_numpy(occ[i]), int(rows[i])
+            return
+        # whole batches of consecutive samples (what a DataLoader would collate), without a
+        # Python object per sample; the rest of a buffer opens the next batch
+        B, rest = self.batch, None
+        for group in self._groups():
+            if rest is not None:
+                group = tuple(np.concatenate([r, g]) for r, g in zip(rest, group))
+            full = len(group[0]) // B * B
+            for i in range(0, full, B):
+                yield tuple(torch.from_numpy(a[i:i + B]) for a in group)
+            rest = tuple(a[full:] for a in group)
+        if rest is not None and len(rest[0]):
+            yield tuple(torch.from_numpy(a) for a in rest)
+
+    def batched(self, batch: int) -> StoreStream:
+        """The same stream yielding ``(x, packed, rows)`` batches of ``batch`` samples: the
+        batches a ``DataLoader(stream, batch_size=batch)`` makes, much faster."""
+        other = copy.copy(self)
+        other.batch = batch
+        return other
 
     def device_batches(self, device, batch: int, workers: int = 0):
         """``(x, y, rows)`` batches of this epoch through a DataLoader with ``workers``
@@ -140,7 +174,7 @@ class StoreStream(IterableDataset):
         from torch.utils.data import DataLoader
 
         cuda = torch.device(device).type == "cuda"
-        loader = DataLoader(self, batch_size=batch, num_workers=workers, collate_fn=collate,
+        loader = DataLoader(self.batched(batch), batch_size=None, num_workers=workers,
                             pin_memory=cuda)
         for x, packed, rows in loader:
             yield (x.to(device, non_blocking=True),
