@@ -1,6 +1,9 @@
 """Diagnostics for the CUDA occupancy path (one process per case so a CUDA fault stays local).
 
-    python benchmarks/gpu_diag.py ROBOT CASE SAMPLES
+    python benchmarks/gpu_diag.py ROBOT CASE SAMPLES [DEVICE]
+
+CASE: base (overlap), center, median / lbvh (another BVH builder), bd64 / bd128 (CUDA block
+size of the sparse sweep), profile (base, then Warp's per-kernel CUDA timings).
 """
 import hashlib
 import sys
@@ -13,6 +16,7 @@ from factory.bench import _pose_batches
 from factory.pipeline import Generator
 from factory.spec import BuildSpec
 from kernels import pack_bits, swept_occupancy
+import kernels.occupancy
 from kernels.occupancy import LinkMeshes
 
 robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -23,15 +27,21 @@ meshes = gen.meshes
 if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
     meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in zip(gen.robot.meshes, gen.robot.closed)],
                         device=gen.device, bvh=case)
+if case.startswith("bd"):
+    kernels.occupancy._BLOCK_DIM = int(case[2:])
 sem = "center" if case == "center" else gen.spec.semantics
 (P, pad), = _pose_batches(gen, 0, samples)
 torch.cuda.synchronize() if dev != "cpu" else None
 occ = swept_occupancy(meshes, P[:2], gen.grid, sem)
 wp.synchronize_device(gen.device)
+if case == "profile":
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
 t0 = time.perf_counter()
 occ = swept_occupancy(meshes, P, gen.grid, sem, pad=pad)
 packed = pack_bits(occ).numpy()
 dt = time.perf_counter() - t0
+if case == "profile":
+    wp.timing_print(wp.timing_end())
 faces = [len(m.faces) for m in gen.robot.meshes]
 print(f"| {robot} | {case} | {samples} | {gen.steps} | {len(faces)} | {sum(faces)} | "
       f"{sum(gen.robot.closed)} | {samples / dt:.1f} | {packed.sum()} | "

@@ -294,27 +294,46 @@ def _size(spec: BuildSpec, k: int) -> int:
     return b - a
 
 
+def _shard_groups(spec: BuildSpec, todo: list[int], batch: int) -> list[list[int]]:
+    """Runs of consecutive shards of ``todo``, each up to ``batch`` samples (one device
+    batch; at least one shard): a GPU computes several small shards at its large-batch rate."""
+    groups, n = [], 0
+    for k in todo:
+        size = _size(spec, k)
+        if groups and k == groups[-1][-1] + 1 and n + size <= batch:
+            groups[-1].append(k)
+            n += size
+        else:
+            groups.append([k])
+            n = size
+    return groups
+
+
 def _run_local(spec, ds, device, todo, bar, stop) -> int:
     from .pipeline import Generator
 
     gen = Generator(spec, device)
     slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
     done = 0
-    # compute on the device in this thread; compress and write in a thread, one shard each
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    # compute on the device in this thread; compress and write in threads, one shard each
+    with ThreadPoolExecutor(max_workers=4) as pool:
         pending = set()
-        for k in todo:
+        for group in _shard_groups(spec, todo, gen.batch):
             if stop["now"]:
                 break
-            start, end = spec.shard_range(k)
+            start, end = spec.shard_range(group[0])[0], spec.shard_range(group[-1])[1]
             t0 = time.perf_counter()
             c0, c1, packed = gen.compute(start, end - start)
-            rec = _record(gen, end - start, time.perf_counter() - t0)
-            time.sleep(slow)
-            while len(pending) >= 2:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                done += _collect(finished, bar)
-            pending.add(pool.submit(ds.write_shard, k, c0, c1, packed, rec))
+            seconds = time.perf_counter() - t0
+            for k in group:
+                time.sleep(slow)
+                a, b = spec.shard_range(k)
+                rec = _record(gen, b - a, seconds * (b - a) / (end - start))
+                while len(pending) >= 4:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    done += _collect(finished, bar)
+                part = slice(a - start, b - start)
+                pending.add(pool.submit(ds.write_shard, k, c0[part], c1[part], packed[part], rec))
         finished, _ = wait(pending)
         done += _collect(finished, bar)
     return done

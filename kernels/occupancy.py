@@ -37,6 +37,7 @@ __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTI
 SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
+_BLOCK_DIM = 256  # CUDA threads per block of the sparse sweep (benchmarks/gpu_diag.py varies it)
 
 wp.config.quiet = True
 # no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
@@ -455,8 +456,8 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     return out.reshape((B, sx, sy, sz))
 
 
-def step_rounds(steps: int, coarsest: int = 16) -> list[np.ndarray]:
-    """Steps in coarse-to-fine rounds: every 16th (and the last), then the 8ths between, ...
+def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
+    """Steps in coarse-to-fine rounds: every 64th (and the last), then the 32nds between, ...
 
     The sparse layout launches one round after another and skips voxels already on, so most
     voxels of the sweep are found at a few poses and not tested again at their neighbours."""
@@ -493,7 +494,7 @@ def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L):
                           inputs=[wp.array(offs, dtype=int, device=dev),
                                   wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
                                   stop - start, P, pads, box_lo, box_hi, *common, out],
-                          device=dev)
+                          device=dev, block_dim=_BLOCK_DIM)
             start = stop
 
 

@@ -67,6 +67,15 @@ def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
         np.testing.assert_array_equal(other.group[name][:], reference.group[name][:])
 
 
+def test_shard_groups_are_consecutive_runs_within_a_batch():
+    from factory.build import _shard_groups
+
+    spec = _spec(shard_size=4)  # 12 samples: shards 0, 1, 2 of 4
+    assert _shard_groups(spec, [0, 1, 2], batch=8) == [[0, 1], [2]]
+    assert _shard_groups(spec, [0, 2], batch=100) == [[0], [2]]  # never across a gap
+    assert _shard_groups(spec, [0, 1, 2], batch=1) == [[0], [1], [2]]  # at least one shard
+
+
 def test_same_command_twice_same_bytes(reference, tmp_path):
     again = build(_spec(), str(tmp_path / "again.zarr"), device="cpu", progress=False)
 

@@ -133,7 +133,7 @@ def _robot_like_links(rng):
 
 def test_layouts_and_devices_agree_bit_for_bit(device, rng):
     links = _robot_like_links(rng)
-    # 21 steps: the sparse layout's coarse-to-fine rounds (0, 16, 20 | 8 | 4, 12 | ...) skip
+    # 21 steps: the sparse layout's coarse-to-fine rounds (0, 20 | 16 | 8 | 4, 12 | ...) skip
     # voxels found on in earlier rounds; the dense layout tests every step of every voxel
     poses = np.stack([random_pose(rng, spread=0.3) for _ in range(3 * 21 * 3)]).reshape(3, 21, 3, 4, 4)
     for sem in ("overlap", "center"):
@@ -151,7 +151,8 @@ def test_step_rounds_partition_the_steps():
         np.testing.assert_array_equal(np.sort(allsteps), np.arange(steps))  # each step once
         assert {0, steps - 1} <= set(rounds[0].tolist())
         assert all(len(r) for r in rounds)
-    assert step_rounds(101)[0].tolist() == [0, 16, 32, 48, 64, 80, 96, 100]
+    assert [r.tolist() for r in step_rounds(101)[:2]] == [[0, 64, 100], [32, 96]]
+    assert [r.tolist() for r in step_rounds(21, 16)[:2]] == [[0, 16, 20], [8]]
 
 
 def test_pack_bits_round_trip(device, rng):
