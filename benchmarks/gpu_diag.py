@@ -12,11 +12,11 @@ import time
 import torch
 import warp as wp
 
+import kernels.occupancy
 from factory.bench import _pose_batches
 from factory.pipeline import Generator
 from factory.spec import BuildSpec
 from kernels import pack_bits, swept_occupancy
-import kernels.occupancy
 from kernels.occupancy import LinkMeshes
 
 robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
