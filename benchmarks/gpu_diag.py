@@ -2,8 +2,9 @@
 
     python benchmarks/gpu_diag.py ROBOT CASE SAMPLES [DEVICE]
 
-CASE: base (overlap), center, median / lbvh (another BVH builder), bd64 / bd128 (CUDA block
-size of the sparse sweep), profile (base, then Warp's per-kernel CUDA timings).
+CASE: base (overlap, default layout), sparse / compact (that layout), center, median / lbvh
+(another BVH builder), bd64 / bd128 (CUDA block size of the sparse sweeps), profile (base,
+then Warp's per-kernel CUDA timings).
 """
 import hashlib
 import sys
@@ -30,6 +31,7 @@ if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow
 if case.startswith("bd"):
     kernels.occupancy._BLOCK_DIM = int(case[2:])
 sem = "center" if case == "center" else gen.spec.semantics
+layout = case if case in ("sparse", "compact") else "auto"
 (P, pad), = _pose_batches(gen, 0, samples)
 torch.cuda.synchronize() if dev != "cpu" else None
 occ = swept_occupancy(meshes, P[:2], gen.grid, sem)
@@ -37,7 +39,7 @@ wp.synchronize_device(gen.device)
 if case == "profile":
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
 t0 = time.perf_counter()
-occ = swept_occupancy(meshes, P, gen.grid, sem, pad=pad)
+occ = swept_occupancy(meshes, P, gen.grid, sem, pad=pad, layout=layout)
 packed = pack_bits(occ).numpy()
 dt = time.perf_counter() - t0
 if case == "profile":

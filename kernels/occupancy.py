@@ -14,11 +14,13 @@ Inside tests use generalized winding numbers for meshes that are not one closed 
 angle-weighted normal sign where they are. ``pad: (B, T)`` metres dilates every pose's test
 (the ``certified`` time mode): a voxel is on when it lies within ``pad`` of the link.
 
-Two layouts compute the same function: ``sparse`` (default; one thread per voxel of each
-pose's culled link box, a prefix sum over (sample, step, link) items, launched in
-coarse-to-fine rounds of steps that skip voxels already on) and ``dense`` (one thread per
-sample and voxel, looping over steps and links). Both call the same per-voxel test, so they
-agree bit for bit; the tests check that, and CPU against CUDA. The per-voxel test first asks
+Three layouts compute the same function: ``sparse`` (the default; one thread per voxel of
+each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
+coarse-to-fine rounds of steps that skip voxels already on), ``compact`` (for CUDA, not yet
+timed there: the same threads only list the voxels that need mesh queries, and a second
+launch runs the list, so that a warp's lanes do not idle beside the few that query) and ``dense`` (one thread
+per sample and voxel, looping over steps and links). All call the same per-voxel test, so
+they agree bit for bit; the tests check that, and CPU against CUDA. The per-voxel test first asks
 for an unsigned distance bounded to the cell's band, and a sign only where that does not
 decide.
 """
@@ -35,8 +37,9 @@ from .grid import Grid
 __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
 
 SEMANTICS = ("overlap", "center")
-LAYOUTS = ("sparse", "dense")
+LAYOUTS = ("sparse", "dense", "compact")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
+_MAX_COMPACT = 1 << 26  # per compact launch: bounds its candidate list (2 x 256 MB)
 _BLOCK_DIM = 256  # CUDA threads per block of the sparse sweep (benchmarks/gpu_diag.py varies it)
 
 wp.config.quiet = True
@@ -119,6 +122,19 @@ def _cell_meets_surface(mesh: wp.uint64, R: wp.mat33, t: wp.vec3, c_local: wp.ve
 
 
 @wp.func
+def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: float, overlap: int):
+    """False when the centre (link frame) is too far from the link's own box to be on: farther
+    than the half diagonal (``overlap``) or than ``pad`` (``center``)."""
+    reach = 0.8660254037844386 * w + pad + 1.0e-5
+    if overlap == 0:
+        reach = pad + 1.0e-5
+    for a in range(3):
+        if c_local[a] < lo[a] - reach or c_local[a] > hi[a] + reach:
+            return False
+    return True
+
+
+@wp.func
 def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33, t: wp.vec3,
              c_world: wp.vec3, w: float, pad: float, overlap: int):
     """Whether the voxel centred at ``c_world`` (width w) is on for one link at one pose.
@@ -126,13 +142,8 @@ def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33
     ``R, t``: the link's pose (local -> world); ``lo, hi``: the link's local AABB;
     ``pad``: dilation radius (m)."""
     c_local = wp.transpose(R) * (c_world - t)
-    # a centre farther than the half diagonal from the link's own box cannot meet the link
-    reach = 0.8660254037844386 * w + pad + 1.0e-5
-    if overlap == 0:
-        reach = pad + 1.0e-5
-    for a in range(3):
-        if c_local[a] < lo[a] - reach or c_local[a] > hi[a] + reach:
-            return False
+    if not _near_link_box(c_local, lo, hi, w, pad, overlap):
+        return False
     # h: a surface closer than h decides "on" whatever the sign; band: beyond it an outside
     # centre is "off"; between the two only the exact triangle-box test decides
     h = 0.5 * w + pad
@@ -210,24 +221,10 @@ def item_boxes(
     counts[tid] = n
 
 
-@wp.kernel
-def sweep_sparse(
-    offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
-    items: wp.array(dtype=int),          # (m,) the items (indices into poses)
-    num_items: int,
-    poses: wp.array(dtype=wp.mat44),
-    pads: wp.array(dtype=float),
-    box_lo: wp.array(dtype=wp.vec3i),
-    box_hi: wp.array(dtype=wp.vec3i),
-    mesh_ids: wp.array(dtype=wp.uint64),
-    closed: wp.array(dtype=int),
-    lo_local: wp.array(dtype=wp.vec3),
-    hi_local: wp.array(dtype=wp.vec3),
-    num_links: int, steps: int,
-    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
-    occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
-):
-    tid = wp.tid()
+@wp.func
+def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=int), num_items: int,
+                  box_lo: wp.array(dtype=wp.vec3i), box_hi: wp.array(dtype=wp.vec3i), sy: int, sz: int):
+    """The (item, voxel index in the sample's grid) of sparse thread ``tid``."""
     # the item whose range holds tid: the last offset <= tid
     lo = int(0)
     hi = num_items - 1
@@ -246,14 +243,102 @@ def sweep_sparse(
     i = blo[0] + k / (ny * nz)
     j = blo[1] + (k / nz) % ny
     kk = blo[2] + k % nz
-    b = item / (steps * num_links)
-    cell = b * voxels + (i * sy + j) * sz + kk
+    return item, (i * sy + j) * sz + kk
+
+
+@wp.func
+def _centre(v: int, origin: wp.vec3, w: float, sy: int, sz: int):
+    i = v / (sy * sz)
+    j = (v / sz) % sy
+    kk = v % sz
+    return origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
+
+
+@wp.kernel
+def sweep_sparse(
+    offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
+    items: wp.array(dtype=int),          # (m,) the items (indices into poses)
+    num_items: int,
+    poses: wp.array(dtype=wp.mat44),
+    pads: wp.array(dtype=float),
+    box_lo: wp.array(dtype=wp.vec3i),
+    box_hi: wp.array(dtype=wp.vec3i),
+    mesh_ids: wp.array(dtype=wp.uint64),
+    closed: wp.array(dtype=int),
+    lo_local: wp.array(dtype=wp.vec3),
+    hi_local: wp.array(dtype=wp.vec3),
+    num_links: int, steps: int,
+    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
+):
+    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sy, sz)
+    cell = item / (steps * num_links) * voxels + v
     if occ[cell] != wp.uint8(0):
         return
     l = item % num_links
     R, t = _pose_parts(poses[item])
-    c = origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
+    c = _centre(v, origin, w, sy, sz)
     if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, c, w,
+                pads[item / num_links], overlap):
+        occ[cell] = wp.uint8(1)
+
+
+@wp.kernel
+def sweep_candidates(
+    offsets: wp.array(dtype=int),
+    items: wp.array(dtype=int),
+    num_items: int,
+    poses: wp.array(dtype=wp.mat44),
+    pads: wp.array(dtype=float),
+    box_lo: wp.array(dtype=wp.vec3i),
+    box_hi: wp.array(dtype=wp.vec3i),
+    lo_local: wp.array(dtype=wp.vec3),
+    hi_local: wp.array(dtype=wp.vec3),
+    num_links: int, steps: int,
+    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    occ: wp.array(dtype=wp.uint8),
+    count: wp.array(dtype=int),          # (1,) candidates appended
+    cand_item: wp.array(dtype=int),      # (capacity,)
+    cand_voxel: wp.array(dtype=int),
+):
+    """``compact`` pass 1: the sparse threads that need mesh queries (voxel not on yet, centre
+    near the link's box), appended to a list so that pass 2 runs them in full warps."""
+    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sy, sz)
+    if occ[item / (steps * num_links) * voxels + v] != wp.uint8(0):
+        return
+    l = item % num_links
+    R, t = _pose_parts(poses[item])
+    c_local = wp.transpose(R) * (_centre(v, origin, w, sy, sz) - t)
+    if _near_link_box(c_local, lo_local[l], hi_local[l], w, pads[item / num_links], overlap):
+        n = wp.atomic_add(count, 0, 1)
+        cand_item[n] = item
+        cand_voxel[n] = v
+
+
+@wp.kernel
+def sweep_listed(
+    cand_item: wp.array(dtype=int),
+    cand_voxel: wp.array(dtype=int),
+    poses: wp.array(dtype=wp.mat44),
+    pads: wp.array(dtype=float),
+    mesh_ids: wp.array(dtype=wp.uint64),
+    closed: wp.array(dtype=int),
+    lo_local: wp.array(dtype=wp.vec3),
+    hi_local: wp.array(dtype=wp.vec3),
+    num_links: int, steps: int,
+    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    occ: wp.array(dtype=wp.uint8),
+):
+    """``compact`` pass 2: the per-voxel test of each listed candidate."""
+    tid = wp.tid()
+    item = cand_item[tid]
+    v = cand_voxel[tid]
+    cell = item / (steps * num_links) * voxels + v
+    if occ[cell] != wp.uint8(0):
+        return
+    l = item % num_links
+    R, t = _pose_parts(poses[item])
+    if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, _centre(v, origin, w, sy, sz), w,
                 pads[item / num_links], overlap):
         occ[cell] = wp.uint8(1)
 
@@ -405,14 +490,18 @@ def _validate_poses(poses, meshes: LinkMeshes):
 
 
 def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "overlap",
-                    pad=None, layout: str = "sparse", out: wp.array | None = None,
+                    pad=None, layout: str = "auto", out: wp.array | None = None,
                     check: bool = True) -> wp.array:
     """Swept occupancy of B motions. Returns a ``wp.array`` uint8 ``(B, X, Y, Z)`` on
     ``meshes.device`` (1 = on).
 
     ``poses: (B, T, L, 4, 4)`` float32 link-to-world (numpy, or any DLPack tensor on the
     device); ``pad: (B, T)`` metres of dilation per pose (None: 0); ``check``: reject NaN and
-    non-rigid poses with ``ValueError`` (one device reduction)."""
+    non-rigid poses with ``ValueError`` (one device reduction); ``layout``: every layout
+    gives the same result; ``auto`` is ``sparse`` (``compact`` becomes the CUDA default once
+    it is timed faster there: ``benchmarks/gpu_diag.sh``)."""
+    if layout == "auto":
+        layout = "sparse"
     if semantics not in SEMANTICS:
         raise ValueError(f"Expected semantics in {SEMANTICS}. Got {semantics!r}")
     if layout not in LAYOUTS:
@@ -452,7 +541,8 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         wp.launch(sweep_dense, dim=B * grid.size,
                   inputs=[P, pads, box_lo, box_hi, *common, out], device=dev)
     else:
-        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L)
+        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L,
+                       compact=layout == "compact")
     return out.reshape((B, sx, sy, sz))
 
 
@@ -476,9 +566,11 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L):
+def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L, compact=False):
     c = counts.numpy().reshape(B, T, L)
     links = np.arange(L)
+    limit = _MAX_COMPACT if compact else _MAX_THREADS
+    cand = None
     for steps in step_rounds(T):
         # items (b, s, l) of this round's steps, in memory order
         items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
@@ -486,16 +578,37 @@ def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L):
         start, n = 0, len(items)
         while start < n:
             base = ends[start - 1] if start else 0
-            stop = max(int(np.searchsorted(ends, base + _MAX_THREADS, side="right")), start + 1)
+            stop = max(int(np.searchsorted(ends, base + limit, side="right")), start + 1)
             total = int(ends[stop - 1] - base)
             if total > 0:
                 offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
-                wp.launch(sweep_sparse, dim=total,
-                          inputs=[wp.array(offs, dtype=int, device=dev),
-                                  wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
-                                  stop - start, P, pads, box_lo, box_hi, *common, out],
-                          device=dev, block_dim=_BLOCK_DIM)
+                mapping = [wp.array(offs, dtype=int, device=dev),
+                           wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
+                           stop - start, P, pads, box_lo, box_hi]
+                if compact:
+                    cand = _launch_compact(mapping, total, common, out, dev, cand)
+                else:
+                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, *common, out],
+                              device=dev, block_dim=_BLOCK_DIM)
             start = stop
+
+
+def _launch_compact(mapping, total, common, out, dev, cand):
+    """Pass 1 lists the threads that need mesh queries; pass 2 runs only those. Returns the
+    candidate buffers (reused while large enough)."""
+    if cand is None or cand[1].shape[0] < total:
+        cand = (wp.zeros(1, dtype=int, device=dev), wp.empty(total, dtype=int, device=dev),
+                wp.empty(total, dtype=int, device=dev))
+    count, cand_item, cand_voxel = cand
+    count.zero_()
+    mesh_ids, closed, lo, hi, *grid = common
+    wp.launch(sweep_candidates, dim=total, inputs=[*mapping, lo, hi, *grid, out, count, cand_item, cand_voxel],
+              device=dev, block_dim=_BLOCK_DIM)
+    m = int(count.numpy()[0])
+    if m:
+        wp.launch(sweep_listed, dim=m, inputs=[cand_item, cand_voxel, *mapping[3:5], mesh_ids, closed, lo, hi,
+                                              *grid, out], device=dev, block_dim=_BLOCK_DIM)
+    return cand
 
 
 def pack_bits(occ: wp.array) -> wp.array:
