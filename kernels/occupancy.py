@@ -221,6 +221,26 @@ def item_boxes(
     counts[tid] = n
 
 
+@wp.struct
+class Sweep:
+    """What every sweep kernel reads besides its own thread map: poses, links, grid."""
+
+    poses: wp.array(dtype=wp.mat44)      # (B*T*L,) local -> world
+    pads: wp.array(dtype=float)          # (B*T,) dilation (m)
+    mesh_ids: wp.array(dtype=wp.uint64)  # (L,)
+    closed: wp.array(dtype=int)          # (L,) 1: normal-sign inside test, 0: winding number
+    lo_local: wp.array(dtype=wp.vec3)    # (L,) link AABB in its frame
+    hi_local: wp.array(dtype=wp.vec3)
+    num_links: int
+    steps: int
+    origin: wp.vec3
+    w: float
+    sy: int
+    sz: int
+    voxels: int                          # X*Y*Z
+    overlap: int                         # 1: overlap semantics, 0: center
+
+
 @wp.func
 def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=int), num_items: int,
                   box_lo: wp.array(dtype=wp.vec3i), box_hi: wp.array(dtype=wp.vec3i), sy: int, sz: int):
@@ -247,11 +267,26 @@ def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=
 
 
 @wp.func
-def _centre(v: int, origin: wp.vec3, w: float, sy: int, sz: int):
-    i = v / (sy * sz)
-    j = (v / sz) % sy
-    kk = v % sz
-    return origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
+def _centre(sw: Sweep, v: int):
+    i = v / (sw.sy * sw.sz)
+    j = (v / sw.sz) % sw.sy
+    kk = v % sw.sz
+    return sw.origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * sw.w
+
+
+@wp.func
+def _cell(sw: Sweep, item: int, v: int):
+    """Index into the (B * X * Y * Z,) occupancy of voxel ``v`` of item ``item``'s sample."""
+    return item / (sw.steps * sw.num_links) * sw.voxels + v
+
+
+@wp.func
+def _item_voxel_on(sw: Sweep, item: int, v: int):
+    """The per-voxel test of voxel ``v`` against item ``item`` (sample, step, link)."""
+    l = item % sw.num_links
+    R, t = _pose_parts(sw.poses[item])
+    return voxel_on(sw.mesh_ids[l], sw.closed[l], sw.lo_local[l], sw.hi_local[l], R, t,
+                    _centre(sw, v), sw.w, sw.pads[item / sw.num_links], sw.overlap)
 
 
 @wp.kernel
@@ -259,27 +294,16 @@ def sweep_sparse(
     offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
     items: wp.array(dtype=int),          # (m,) the items (indices into poses)
     num_items: int,
-    poses: wp.array(dtype=wp.mat44),
-    pads: wp.array(dtype=float),
-    box_lo: wp.array(dtype=wp.vec3i),
+    box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) culled voxel ranges, inclusive
     box_hi: wp.array(dtype=wp.vec3i),
-    mesh_ids: wp.array(dtype=wp.uint64),
-    closed: wp.array(dtype=int),
-    lo_local: wp.array(dtype=wp.vec3),
-    hi_local: wp.array(dtype=wp.vec3),
-    num_links: int, steps: int,
-    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    sw: Sweep,
     occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
 ):
-    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sy, sz)
-    cell = item / (steps * num_links) * voxels + v
+    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sw.sy, sw.sz)
+    cell = _cell(sw, item, v)
     if occ[cell] != wp.uint8(0):
         return
-    l = item % num_links
-    R, t = _pose_parts(poses[item])
-    c = _centre(v, origin, w, sy, sz)
-    if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, c, w,
-                pads[item / num_links], overlap):
+    if _item_voxel_on(sw, item, v):
         occ[cell] = wp.uint8(1)
 
 
@@ -288,14 +312,9 @@ def sweep_candidates(
     offsets: wp.array(dtype=int),
     items: wp.array(dtype=int),
     num_items: int,
-    poses: wp.array(dtype=wp.mat44),
-    pads: wp.array(dtype=float),
     box_lo: wp.array(dtype=wp.vec3i),
     box_hi: wp.array(dtype=wp.vec3i),
-    lo_local: wp.array(dtype=wp.vec3),
-    hi_local: wp.array(dtype=wp.vec3),
-    num_links: int, steps: int,
-    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    sw: Sweep,
     occ: wp.array(dtype=wp.uint8),
     count: wp.array(dtype=int),          # (1,) candidates appended
     cand_item: wp.array(dtype=int),      # (capacity,)
@@ -303,13 +322,14 @@ def sweep_candidates(
 ):
     """``compact`` pass 1: the sparse threads that need mesh queries (voxel not on yet, centre
     near the link's box), appended to a list so that pass 2 runs them in full warps."""
-    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sy, sz)
-    if occ[item / (steps * num_links) * voxels + v] != wp.uint8(0):
+    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sw.sy, sw.sz)
+    if occ[_cell(sw, item, v)] != wp.uint8(0):
         return
-    l = item % num_links
-    R, t = _pose_parts(poses[item])
-    c_local = wp.transpose(R) * (_centre(v, origin, w, sy, sz) - t)
-    if _near_link_box(c_local, lo_local[l], hi_local[l], w, pads[item / num_links], overlap):
+    l = item % sw.num_links
+    R, t = _pose_parts(sw.poses[item])
+    c_local = wp.transpose(R) * (_centre(sw, v) - t)
+    if _near_link_box(c_local, sw.lo_local[l], sw.hi_local[l], sw.w, sw.pads[item / sw.num_links],
+                      sw.overlap):
         n = wp.atomic_add(count, 0, 1)
         cand_item[n] = item
         cand_voxel[n] = v
@@ -319,60 +339,40 @@ def sweep_candidates(
 def sweep_listed(
     cand_item: wp.array(dtype=int),
     cand_voxel: wp.array(dtype=int),
-    poses: wp.array(dtype=wp.mat44),
-    pads: wp.array(dtype=float),
-    mesh_ids: wp.array(dtype=wp.uint64),
-    closed: wp.array(dtype=int),
-    lo_local: wp.array(dtype=wp.vec3),
-    hi_local: wp.array(dtype=wp.vec3),
-    num_links: int, steps: int,
-    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    sw: Sweep,
     occ: wp.array(dtype=wp.uint8),
 ):
     """``compact`` pass 2: the per-voxel test of each listed candidate."""
     tid = wp.tid()
     item = cand_item[tid]
     v = cand_voxel[tid]
-    cell = item / (steps * num_links) * voxels + v
+    cell = _cell(sw, item, v)
     if occ[cell] != wp.uint8(0):
         return
-    l = item % num_links
-    R, t = _pose_parts(poses[item])
-    if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, _centre(v, origin, w, sy, sz), w,
-                pads[item / num_links], overlap):
+    if _item_voxel_on(sw, item, v):
         occ[cell] = wp.uint8(1)
 
 
 @wp.kernel
 def sweep_dense(
-    poses: wp.array(dtype=wp.mat44),
-    pads: wp.array(dtype=float),
     box_lo: wp.array(dtype=wp.vec3i),
     box_hi: wp.array(dtype=wp.vec3i),
-    mesh_ids: wp.array(dtype=wp.uint64),
-    closed: wp.array(dtype=int),
-    lo_local: wp.array(dtype=wp.vec3),
-    hi_local: wp.array(dtype=wp.vec3),
-    num_links: int, steps: int,
-    origin: wp.vec3, w: float, sy: int, sz: int, voxels: int, overlap: int,
+    sw: Sweep,
     occ: wp.array(dtype=wp.uint8),
 ):
     tid = wp.tid()
-    b = tid / voxels
-    v = tid % voxels
-    i = v / (sy * sz)
-    j = (v / sz) % sy
-    kk = v % sz
-    c = origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * w
-    for s in range(steps):
-        for l in range(num_links):
-            item = (b * steps + s) * num_links + l
+    b = tid / sw.voxels
+    v = tid % sw.voxels
+    i = v / (sw.sy * sw.sz)
+    j = (v / sw.sz) % sw.sy
+    kk = v % sw.sz
+    for s in range(sw.steps):
+        for l in range(sw.num_links):
+            item = (b * sw.steps + s) * sw.num_links + l
             blo = box_lo[item]
             bhi = box_hi[item]
             if i >= blo[0] and i <= bhi[0] and j >= blo[1] and j <= bhi[1] and kk >= blo[2] and kk <= bhi[2]:
-                R, t = _pose_parts(poses[item])
-                if voxel_on(mesh_ids[l], closed[l], lo_local[l], hi_local[l], R, t, c, w,
-                pads[item / num_links], overlap):
+                if _item_voxel_on(sw, item, v):
                     occ[tid] = wp.uint8(1)
                     return
 
@@ -535,14 +535,16 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         out = wp.zeros(B * grid.size, dtype=wp.uint8, device=dev)
     else:
         out.zero_()
-    overlap = 1 if semantics == "overlap" else 0
-    common = [meshes.ids, meshes.closed, meshes.lo, meshes.hi, L, T, origin, grid.voxel, sy, sz, grid.size, overlap]
+    sw = Sweep()
+    sw.poses, sw.pads = P, pads
+    sw.mesh_ids, sw.closed, sw.lo_local, sw.hi_local = meshes.ids, meshes.closed, meshes.lo, meshes.hi
+    sw.num_links, sw.steps = L, T
+    sw.origin, sw.w, sw.sy, sw.sz, sw.voxels = origin, grid.voxel, sy, sz, grid.size
+    sw.overlap = 1 if semantics == "overlap" else 0
     if layout == "dense":
-        wp.launch(sweep_dense, dim=B * grid.size,
-                  inputs=[P, pads, box_lo, box_hi, *common, out], device=dev)
+        wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L,
-                       compact=layout == "compact")
+        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, compact=layout == "compact")
     return out.reshape((B, sx, sy, sz))
 
 
@@ -566,7 +568,7 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L, compact=False):
+def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, compact=False):
     c = counts.numpy().reshape(B, T, L)
     links = np.arange(L)
     limit = _MAX_COMPACT if compact else _MAX_THREADS
@@ -584,16 +586,16 @@ def _launch_sparse(counts, P, pads, box_lo, box_hi, common, out, dev, B, T, L, c
                 offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
                 mapping = [wp.array(offs, dtype=int, device=dev),
                            wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
-                           stop - start, P, pads, box_lo, box_hi]
+                           stop - start, box_lo, box_hi, sw]
                 if compact:
-                    cand = _launch_compact(mapping, total, common, out, dev, cand)
+                    cand = _launch_compact(mapping, total, out, dev, cand)
                 else:
-                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, *common, out],
-                              device=dev, block_dim=_BLOCK_DIM)
+                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, out], device=dev,
+                              block_dim=_BLOCK_DIM)
             start = stop
 
 
-def _launch_compact(mapping, total, common, out, dev, cand):
+def _launch_compact(mapping, total, out, dev, cand):
     """Pass 1 lists the threads that need mesh queries; pass 2 runs only those. Returns the
     candidate buffers (reused while large enough)."""
     if cand is None or cand[1].shape[0] < total:
@@ -601,13 +603,12 @@ def _launch_compact(mapping, total, common, out, dev, cand):
                 wp.empty(total, dtype=int, device=dev))
     count, cand_item, cand_voxel = cand
     count.zero_()
-    mesh_ids, closed, lo, hi, *grid = common
-    wp.launch(sweep_candidates, dim=total, inputs=[*mapping, lo, hi, *grid, out, count, cand_item, cand_voxel],
+    wp.launch(sweep_candidates, dim=total, inputs=[*mapping, out, count, cand_item, cand_voxel],
               device=dev, block_dim=_BLOCK_DIM)
     m = int(count.numpy()[0])
     if m:
-        wp.launch(sweep_listed, dim=m, inputs=[cand_item, cand_voxel, *mapping[3:5], mesh_ids, closed, lo, hi,
-                                              *grid, out], device=dev, block_dim=_BLOCK_DIM)
+        wp.launch(sweep_listed, dim=m, inputs=[cand_item, cand_voxel, mapping[-1], out], device=dev,
+                  block_dim=_BLOCK_DIM)
     return cand
 
 
