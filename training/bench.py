@@ -17,7 +17,7 @@ import torch
 from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
-from .trainer import TrainConfig, _loss
+from .trainer import TrainConfig, _loss, make_optimizer
 
 __all__ = ["data_rates", "main"]
 
@@ -31,7 +31,7 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
     rows = []
     net = build_model(model, dof, shape).to(device)
     cfg = TrainConfig(dataset=path, model=model)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+    opt = make_optimizer(cfg, net, device)
     x = torch.rand(batch, 2 * dof, device=device)
     y = (torch.rand(batch, voxels, device=device) < 0.1).float()
     for i in range(steps + 10):

@@ -17,7 +17,7 @@ def _cmd_train(a):
                       batch=a.batch, lr=a.lr, seed=a.seed, device=a.device, workers=a.workers,
                       in_memory=a.in_memory, max_minutes=a.max_minutes, pos_weight=a.pos_weight,
                       hidden=a.hidden, save_every=a.save_every, resume=a.resume,
-                      overwrite=a.overwrite, progress=not a.no_progress)
+                      overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32)
     summary = train(cfg)
     if summary["rank"] == 0:
         print(json.dumps(summary, indent=2))
@@ -84,6 +84,8 @@ def register(sub) -> None:
     t.add_argument("--pos-weight", type=float, default=20.0)
     t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs")
+    t.add_argument("--no-tf32", action="store_true",
+                   help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     t.add_argument("--no-progress", action="store_true")

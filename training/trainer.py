@@ -61,6 +61,7 @@ class TrainConfig:
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     save_every: int = 1             # write last.pt every this many epochs (best.pt always)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
+    tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
     resume: bool = False
     overwrite: bool = False         # replace a finished or partial run in ``out``
     progress: bool = True
@@ -87,6 +88,16 @@ class TrainConfig:
         """What must match for a resume to continue the same run."""
         return {k: getattr(self, k) for k in ("model", "loss", "batch", "lr", "betas", "eps",
                                                "seed", "pos_weight", "hidden")}
+
+
+def make_optimizer(cfg: TrainConfig, model: torch.nn.Module, device) -> torch.optim.Optimizer:
+    """The paper's Adam; on CUDA the fused implementation (one kernel for all parameters) and,
+    unless ``cfg.tf32`` is off, TF32 matmuls and convolutions."""
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
+        torch.backends.cudnn.allow_tf32 = cfg.tf32
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, fused=cuda)
 
 
 def _loss(cfg: TrainConfig, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -199,7 +210,7 @@ def train(cfg: TrainConfig) -> dict:
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.model, int(robot["dof"]), grid_shape, cfg.hidden).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps)
+    opt = make_optimizer(cfg, model, device)
     history: list[dict] = []
     start_epoch, step, best_loss, best_epoch = 0, 0, math.inf, -1
     if cfg.resume and (out / "last.pt").exists():
