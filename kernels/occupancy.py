@@ -18,11 +18,11 @@ Three layouts compute the same function: ``sparse`` (the default; one thread per
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
 coarse-to-fine rounds of steps that skip voxels already on), ``compact`` (for CUDA, not yet
 timed there: the same threads only list the voxels that need mesh queries, and a second
-launch runs the list, so that a warp's lanes do not idle beside the few that query) and ``dense`` (one thread
-per sample and voxel, looping over steps and links). All call the same per-voxel test, so
-they agree bit for bit; the tests check that, and CPU against CUDA. The per-voxel test first asks
-for an unsigned distance bounded to the cell's band, and a sign only where that does not
-decide.
+launch runs the list, so that a warp's lanes do not idle beside the few that query) and
+``dense`` (one thread per sample and voxel, looping over steps and links). All call the same
+per-voxel test, so they agree bit for bit; the tests check that, and CPU against CUDA. The
+per-voxel test first asks for an unsigned distance bounded to the cell's band, and for a
+sign only where that does not decide.
 """
 
 from __future__ import annotations
