@@ -12,6 +12,8 @@ A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
   bash benchmarks/gpu_diag.sh 2>&1 | grep "^|" | tee "$OUT/diag.txt"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --device cpu --naive 0 \
       2>&1 | grep -v release_now | tail -8 | tee "$OUT/bench.txt"
+  python -m factory bench --robot sawyer --robot kuka80 --device cuda:0 --naive 0 --layout compact \
+      2>&1 | grep "^|" | tee -a "$OUT/bench.txt"
   ;;
 A2)
   rm -rf /tmp/sawyer.zarr

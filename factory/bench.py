@@ -41,7 +41,8 @@ def _pose_batches(gen: Generator, start: int, samples: int) -> list:
             for b in range(0, samples, gen.batch)]
 
 
-def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, np.ndarray]:
+def kernel_rate(gen: Generator, samples: int, repeat: int = 2,
+                layout: str = "auto") -> tuple[float, np.ndarray]:
     """Samples/s of the occupancy kernels (overlap by default) on precomputed poses.
 
     Returns (rate, packed result of the last repeat)."""
@@ -57,7 +58,7 @@ def kernel_rate(gen: Generator, samples: int, repeat: int = 2) -> tuple[float, n
         t0 = time.perf_counter()
         outs = []
         for P, pad in batches:
-            occ = swept_occupancy(gen.meshes, P, gen.grid, gen.spec.semantics, pad=pad)
+            occ = swept_occupancy(gen.meshes, P, gen.grid, gen.spec.semantics, pad=pad, layout=layout)
             outs.append(pack_bits(occ))
         wp.synchronize_device(dev)
         best = min(best, time.perf_counter() - t0)
@@ -119,7 +120,7 @@ def naive_rate(gen: Generator, samples: int) -> float:
 
 
 def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | None = None,
-          workers: int = 1):
+          workers: int = 1, layout: str = "auto"):
     robots = robots or ["sawyer"]
     if devices is None:
         wp.init()
@@ -130,14 +131,15 @@ def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | No
         for dev in devices:
             gen = Generator(BuildSpec(robot=name, samples=1), dev)
             n = samples or _default_samples(gen)
-            rate, packed = kernel_rate(gen, n)
+            rate, packed = kernel_rate(gen, n, layout=layout)
             if ref is None:
                 ref = (dev, packed[:8])
                 agree = "-"
             else:  # the samples both devices computed (the first 8 at most)
                 k = min(len(ref[1]), len(packed))
                 agree = "yes" if np.array_equal(ref[1][:k], packed[:k]) else "NO"
-            rows.append((name, gen.device, n, rate, agree, _card(gen.device)))
+            label = gen.device if layout == "auto" else f"{gen.device} ({layout})"
+            rows.append((name, label, n, rate, agree, _card(gen.device)))
             print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  "
                   f"agrees with {ref[0]}: {agree}", file=sys.stderr)
             if gen.device == "cpu" and workers > 1:

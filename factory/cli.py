@@ -152,7 +152,8 @@ def _cmd_verify(a):
 def _cmd_bench(a):
     from .bench import bench
 
-    bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers)
+    bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers,
+          layout=a.layout)
 
 
 def _cmd_show(a):
@@ -192,6 +193,8 @@ def _build_parser():
     b.add_argument("--naive", type=int, default=2, help="samples for the naive reference (0: skip)")
     b.add_argument("--workers", type=int, default=1,
                    help="also time this many CPU processes at once (CPU parallelism is processes)")
+    b.add_argument("--layout", choices=("auto", "sparse", "compact", "dense"), default="auto",
+                   help="kernel layout (all give the same voxels; auto: the default)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.set_defaults(func=_cmd_bench)
     s = sub.add_parser("show", help="a PNG of one swept volume: 3D voxels, the robot at c0 and "

@@ -317,3 +317,13 @@ def test_default_chunk_divides_the_shard():
     from factory.spec import default_chunk_size
 
     assert [default_chunk_size(n) for n in (1000, 250, 7, 101, 96)] == [100, 50, 7, 1, 96]
+
+
+def test_bench_offers_every_kernel_layout(capsys):
+    from factory.cli import _build_parser
+    from kernels import LAYOUTS
+
+    for layout in ("auto", *LAYOUTS):
+        assert _build_parser().parse_args(["bench", "--layout", layout]).layout == layout
+    with pytest.raises(SystemExit):
+        _build_parser().parse_args(["bench", "--layout", "nope"])
