@@ -289,6 +289,15 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
                     _centre(sw, v), sw.w, sw.pads[item / sw.num_links], sw.overlap)
 
 
+@wp.func
+def _test_and_set(sw: Sweep, item: int, v: int, occ: wp.array(dtype=wp.uint8)):
+    """Sets voxel ``v`` of item ``item``'s sample on when it is not on yet and the test says so."""
+    cell = _cell(sw, item, v)
+    if occ[cell] == wp.uint8(0):
+        if _item_voxel_on(sw, item, v):
+            occ[cell] = wp.uint8(1)
+
+
 @wp.kernel
 def sweep_sparse(
     offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
@@ -300,11 +309,7 @@ def sweep_sparse(
     occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
 ):
     item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sw.sy, sw.sz)
-    cell = _cell(sw, item, v)
-    if occ[cell] != wp.uint8(0):
-        return
-    if _item_voxel_on(sw, item, v):
-        occ[cell] = wp.uint8(1)
+    _test_and_set(sw, item, v, occ)
 
 
 @wp.kernel
@@ -344,13 +349,7 @@ def sweep_listed(
 ):
     """``compact`` pass 2: the per-voxel test of each listed candidate."""
     tid = wp.tid()
-    item = cand_item[tid]
-    v = cand_voxel[tid]
-    cell = _cell(sw, item, v)
-    if occ[cell] != wp.uint8(0):
-        return
-    if _item_voxel_on(sw, item, v):
-        occ[cell] = wp.uint8(1)
+    _test_and_set(sw, cand_item[tid], cand_voxel[tid], occ)
 
 
 @wp.kernel
