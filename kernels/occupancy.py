@@ -5,9 +5,11 @@
 
 A voxel is on when the robot occupies it at any of the T poses (the paper's Eq. 1):
 
-- ``overlap`` (default): some link's interior or surface meets the voxel *cell*. Exact: a
-  centre inside, or closer to the surface than w/2, is on; farther than the half diagonal
-  w*sqrt(3)/2 is off; in between an exact triangle-box separating-axis test decides.
+- ``overlap`` (default): some link's interior or surface meets the voxel *cell*. Exact: the
+  cell meets the surface when some triangle passes the exact triangle-box separating-axis
+  test, found by walking the link's own tree (``kernels/bvh.py``): a node separated from the
+  cell is passed, a node wholly inside it answers at once; otherwise the cell is on when its
+  centre is inside the link.
 - ``center``: the voxel's centre lies inside some link.
 
 Inside tests use generalized winding numbers for meshes that are not one closed body and the
@@ -20,9 +22,9 @@ coarse-to-fine rounds of steps that skip voxels already on), ``compact`` (for CU
 timed there: the same threads only list the voxels that need mesh queries, and a second
 launch runs the list, so that a warp's lanes do not idle beside the few that query) and
 ``dense`` (one thread per sample and voxel, looping over steps and links). All call the same
-per-voxel test, so they agree bit for bit; the tests check that, and CPU against CUDA. The
-per-voxel test first asks for an unsigned distance bounded to the cell's band, and for a
-sign only where that does not decide.
+per-voxel test, so they agree bit for bit; the tests check that, and CPU against CUDA. Every
+pose's surface part runs before any winding number, so that the costly sign of an open mesh
+is asked only of voxels that no surface reaches.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .bvh import build_bvh
 from .grid import Grid
 
 __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
@@ -97,27 +100,55 @@ def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
 
 
 @wp.func
-def _cell_meets_surface(mesh: wp.uint64, R: wp.mat33, t: wp.vec3, c_local: wp.vec3,
+def _surface_meets_cube(node_lo: wp.array(dtype=wp.vec3), node_hi: wp.array(dtype=wp.vec3),
+                        node_skip: wp.array(dtype=int), node_first: wp.array(dtype=int),
+                        node_count: wp.array(dtype=int), tri_a: wp.array(dtype=wp.vec3),
+                        tri_b: wp.array(dtype=wp.vec3), tri_c: wp.array(dtype=wp.vec3),
+                        first: int, stop: int, R: wp.mat33, t: wp.vec3, c_local: wp.vec3,
                         c_world: wp.vec3, h: float):
-    # candidate triangles: those whose boxes meet the local AABB of the (rotated) voxel cube
+    """Whether some triangle of one link's tree (nodes ``first..stop-1``) meets the world-axis
+    cube of half size ``h`` centred at ``c_world``. Walks the stackless tree: a node whose box
+    (as an oriented box in the world) is separated from the cube is passed, one wholly inside
+    it answers "yes" at once, a leaf's triangles take the exact triangle-box test."""
+    # the cube's box in the link frame: prunes on the link's axes
     ext = wp.vec3(
         h * (wp.abs(R[0, 0]) + wp.abs(R[1, 0]) + wp.abs(R[2, 0])),
         h * (wp.abs(R[0, 1]) + wp.abs(R[1, 1]) + wp.abs(R[2, 1])),
         h * (wp.abs(R[0, 2]) + wp.abs(R[1, 2]) + wp.abs(R[2, 2])),
     )
-    m = wp.mesh_get(mesh)
-    query = wp.mesh_query_aabb(mesh, c_local - ext, c_local + ext)
-    face = int(0)
-    while wp.mesh_query_aabb_next(query, face):
-        a = m.points[m.indices[3 * face + 0]]
-        b = m.points[m.indices[3 * face + 1]]
-        c = m.points[m.indices[3 * face + 2]]
-        # world frame, relative to the voxel centre (the cube is world-axis aligned)
-        va = R * a + t - c_world
-        vb = R * b + t - c_world
-        vc = R * c + t - c_world
-        if tri_box_overlap(va, vb, vc, h):
-            return True
+    qlo = c_local - ext
+    qhi = c_local + ext
+    i = first
+    while i < stop:
+        lo = node_lo[i]
+        hi = node_hi[i]
+        nxt = node_skip[i]
+        if lo[0] <= qhi[0] and lo[1] <= qhi[1] and lo[2] <= qhi[2] and hi[0] >= qlo[0] and hi[1] >= qlo[1] \
+                and hi[2] >= qlo[2]:
+            # the node box in the world, relative to the cube centre: the world axes
+            nh = 0.5 * (hi - lo)
+            cw = R * (0.5 * (lo + hi)) + t - c_world
+            ew = wp.vec3(
+                wp.abs(R[0, 0]) * nh[0] + wp.abs(R[0, 1]) * nh[1] + wp.abs(R[0, 2]) * nh[2],
+                wp.abs(R[1, 0]) * nh[0] + wp.abs(R[1, 1]) * nh[1] + wp.abs(R[1, 2]) * nh[2],
+                wp.abs(R[2, 0]) * nh[0] + wp.abs(R[2, 1]) * nh[1] + wp.abs(R[2, 2]) * nh[2],
+            )
+            if wp.abs(cw[0]) <= h + ew[0] and wp.abs(cw[1]) <= h + ew[1] and wp.abs(cw[2]) <= h + ew[2]:
+                if wp.abs(cw[0]) + ew[0] < h and wp.abs(cw[1]) + ew[1] < h and wp.abs(cw[2]) + ew[2] < h:
+                    return True  # every triangle below lies inside the cube
+                n = node_count[i]
+                if n == 0:
+                    nxt = i + 1  # descend
+                else:
+                    f = node_first[i]
+                    for k in range(n):
+                        # world frame, relative to the voxel centre, as the triangle-box test wants
+                        va = R * tri_a[f + k] + t - c_world
+                        vb = R * tri_b[f + k] + t - c_world
+                        vc = R * tri_c[f + k] + t - c_world
+                        if tri_box_overlap(va, vb, vc, h):
+                            return True
+        i = nxt
     return False
 
 
@@ -135,42 +166,13 @@ def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: fl
 
 
 @wp.func
-def voxel_on(mesh: wp.uint64, closed: int, lo: wp.vec3, hi: wp.vec3, R: wp.mat33, t: wp.vec3,
-             c_world: wp.vec3, w: float, pad: float, overlap: int):
-    """Whether the voxel centred at ``c_world`` (width w) is on for one link at one pose.
-
-    ``R, t``: the link's pose (local -> world); ``lo, hi``: the link's local AABB;
-    ``pad``: dilation radius (m)."""
-    c_local = wp.transpose(R) * (c_world - t)
-    if not _near_link_box(c_local, lo, hi, w, pad, overlap):
-        return False
-    # h: a surface closer than h decides "on" whatever the sign; band: beyond it an outside
-    # centre is "off"; between the two only the exact triangle-box test decides
-    h = 0.5 * w + pad
-    band = h * 1.7320508075688772
-    if overlap == 0:
-        h = pad
-        band = pad
-    d = float(1.0e30)
-    if h > 0.0:
-        # unsigned and bounded to the band: far cheaper than a signed query, and enough for
-        # most "on" voxels
-        qn = wp.mesh_query_point_no_sign(mesh, c_local, band + 1.0e-5)
-        if qn.result:
-            d = wp.length(c_local - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
-            if d <= h:
-                return True
-    inside = bool(False)
+def _inside(mesh: wp.uint64, closed: int, c_local: wp.vec3):
+    """Whether the centre (link frame) is inside the link: the normal sign for one closed body,
+    the generalized winding number otherwise."""
     if closed == 1:
         q = wp.mesh_query_point_sign_normal(mesh, c_local, 1.0e6)
-        inside = q.result and q.sign < 0.0
-    else:
-        inside = _winding_number(mesh, c_local, 2.0) > 0.5  # the signed query's threshold
-    if inside:
-        return True
-    if overlap == 0 or d > band:
-        return False
-    return _cell_meets_surface(mesh, R, t, c_local, c_world, h)
+        return q.result and q.sign < 0.0
+    return _winding_number(mesh, c_local, 2.0) > 0.5  # the signed query's threshold
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -231,6 +233,15 @@ class Sweep:
     closed: wp.array(dtype=int)          # (L,) 1: normal-sign inside test, 0: winding number
     lo_local: wp.array(dtype=wp.vec3)    # (L,) link AABB in its frame
     hi_local: wp.array(dtype=wp.vec3)
+    node_start: wp.array(dtype=int)      # (L + 1,) link l's tree: nodes node_start[l]..node_start[l+1]-1
+    node_lo: wp.array(dtype=wp.vec3)     # (N,) every link's tree, flat (kernels/bvh.py)
+    node_hi: wp.array(dtype=wp.vec3)
+    node_skip: wp.array(dtype=int)
+    node_first: wp.array(dtype=int)
+    node_count: wp.array(dtype=int)
+    tri_a: wp.array(dtype=wp.vec3)       # (F,) every link's triangles, in tree order, link frame
+    tri_b: wp.array(dtype=wp.vec3)
+    tri_c: wp.array(dtype=wp.vec3)
     num_links: int
     steps: int
     origin: wp.vec3
@@ -239,6 +250,7 @@ class Sweep:
     sz: int
     voxels: int                          # X*Y*Z
     overlap: int                         # 1: overlap semantics, 0: center
+    stage: int                           # which part of the test (_item_voxel_on)
 
 
 @wp.func
@@ -282,11 +294,43 @@ def _cell(sw: Sweep, item: int, v: int):
 
 @wp.func
 def _item_voxel_on(sw: Sweep, item: int, v: int):
-    """The per-voxel test of voxel ``v`` against item ``item`` (sample, step, link)."""
+    """One part of the per-voxel test of voxel ``v`` against item ``item`` (sample, step, link);
+    the voxel is on when either part says so.
+
+    ``sw.stage`` 0, the surface part: the cell, dilated by the pose's pad, meets the link's
+    surface (``center``: the centre lies within the pad of it), or, for a closed link (a cheap
+    sign), the centre is inside it. ``sw.stage`` 1, the inside part of the other links: the
+    centre is inside by the winding number; the sweeps run it after every pose's surface part,
+    so that it is asked only of voxels no surface reaches. ``sw.stage`` 2 (``center`` without
+    pad): the centre is inside the link."""
     l = item % sw.num_links
     R, t = _pose_parts(sw.poses[item])
-    return voxel_on(sw.mesh_ids[l], sw.closed[l], sw.lo_local[l], sw.hi_local[l], R, t,
-                    _centre(sw, v), sw.w, sw.pads[item / sw.num_links], sw.overlap)
+    pad = sw.pads[item / sw.num_links]
+    c_world = _centre(sw, v)
+    c_local = wp.transpose(R) * (c_world - t)
+    if not _near_link_box(c_local, sw.lo_local[l], sw.hi_local[l], sw.w, pad, sw.overlap):
+        return False
+    mesh = sw.mesh_ids[l]
+    closed = sw.closed[l]
+    if sw.stage == 2:
+        return _inside(mesh, closed, c_local)
+    if sw.stage == 1:
+        return closed == 0 and _inside(mesh, closed, c_local)
+    if closed == 1:
+        if _inside(mesh, closed, c_local):  # the cheap sign: asked at once
+            return True
+    if sw.overlap == 1:
+        # the cell (half size h) meets the surface: exact, through the link's own tree
+        return _surface_meets_cube(sw.node_lo, sw.node_hi, sw.node_skip, sw.node_first, sw.node_count,
+                                   sw.tri_a, sw.tri_b, sw.tri_c, sw.node_start[l], sw.node_start[l + 1],
+                                   R, t, c_local, c_world, 0.5 * sw.w + pad)
+    if pad <= 0.0:
+        return False
+    # center with a pad: the centre within pad of the surface (an unsigned, bounded query)
+    qn = wp.mesh_query_point_no_sign(mesh, c_local, pad + 1.0e-5)
+    if not qn.result:
+        return False
+    return wp.length(c_local - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v)) <= pad
 
 
 @wp.func
@@ -360,6 +404,8 @@ def sweep_dense(
     occ: wp.array(dtype=wp.uint8),
 ):
     tid = wp.tid()
+    if occ[tid] != wp.uint8(0):
+        return
     b = tid / sw.voxels
     v = tid % sw.voxels
     i = v / (sw.sy * sw.sz)
@@ -430,7 +476,7 @@ class LinkMeshes:
         if not self.links:
             raise ValueError("Expected at least one link mesh. Got none")
         self.device = str(wp.get_device(self.device))
-        self.meshes, lo, hi, closed = [], [], [], []
+        self.meshes, lo, hi, closed, trees, tris = [], [], [], [], [], []
         for n, (v, f, c) in enumerate(self.links):
             v = np.asarray(v, np.float32)
             f = np.asarray(f, np.int32)
@@ -451,12 +497,30 @@ class LinkMeshes:
             lo.append(v.min(0))
             hi.append(v.max(0))
             closed.append(1 if c else 0)
+            trees.append(build_bvh(v, f))
+            tris.append(v[f[trees[-1].order]])
         self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
         self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
         self.radius = np.array([np.linalg.norm(np.asarray(v, float), axis=1).max()
                                 for v, _, _ in self.links])
         self.ids = wp.array([m.id for m in self.meshes], dtype=wp.uint64, device=self.device)
         self.closed = wp.array(closed, dtype=int, device=self.device)
+        # the surface test's trees (kernels/bvh.py), every link's after the one before
+        sizes = np.array([len(tr) for tr in trees])
+        base = np.concatenate([[0], np.cumsum(sizes)])
+        tri_base = np.concatenate([[0], np.cumsum([len(x) for x in tris])])
+        cat = np.concatenate
+        self.node_start = wp.array(base.astype(np.int32), dtype=int, device=self.device)
+        self.node_lo = wp.array(cat([tr.lo for tr in trees]), dtype=wp.vec3, device=self.device)
+        self.node_hi = wp.array(cat([tr.hi for tr in trees]), dtype=wp.vec3, device=self.device)
+        self.node_skip = wp.array(cat([tr.skip + b for tr, b in zip(trees, base)]).astype(np.int32),
+                                  dtype=int, device=self.device)
+        self.node_first = wp.array(cat([tr.first + b for tr, b in zip(trees, tri_base)]).astype(np.int32),
+                                   dtype=int, device=self.device)
+        self.node_count = wp.array(cat([tr.count for tr in trees]), dtype=int, device=self.device)
+        corners = cat(tris)
+        self.tri_a, self.tri_b, self.tri_c = (wp.array(np.ascontiguousarray(corners[:, k]), dtype=wp.vec3,
+                                                       device=self.device) for k in range(3))
 
     def __len__(self) -> int:
         return len(self.meshes)
@@ -537,13 +601,23 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     sw = Sweep()
     sw.poses, sw.pads = P, pads
     sw.mesh_ids, sw.closed, sw.lo_local, sw.hi_local = meshes.ids, meshes.closed, meshes.lo, meshes.hi
+    sw.node_start, sw.node_lo, sw.node_hi = meshes.node_start, meshes.node_lo, meshes.node_hi
+    sw.node_skip, sw.node_first, sw.node_count = meshes.node_skip, meshes.node_first, meshes.node_count
+    sw.tri_a, sw.tri_b, sw.tri_c = meshes.tri_a, meshes.tri_b, meshes.tri_c
     sw.num_links, sw.steps = L, T
     sw.origin, sw.w, sw.sy, sw.sz, sw.voxels = origin, grid.voxel, sy, sz, grid.size
     sw.overlap = 1 if semantics == "overlap" else 0
+    # the surface part of every pose first, then the winding numbers of the voxels still off
+    open_links = np.nonzero(meshes.closed.numpy() == 0)[0]
+    stages = [2]
+    if semantics == "overlap" or pad is not None:
+        stages = [0, 1] if len(open_links) else [0]
     if layout == "dense":
-        wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
+        for sw.stage in stages:
+            wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, compact=layout == "compact")
+        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, open_links,
+                       compact=layout == "compact")
     return out.reshape((B, sx, sy, sz))
 
 
@@ -567,15 +641,28 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, compact=False):
+def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, open_links, compact=False):
     c = counts.numpy().reshape(B, T, L)
-    links = np.arange(L)
-    limit = _MAX_COMPACT if compact else _MAX_THREADS
     cand = None
+    for sw.stage in stages:
+        # stage 1 asks only the links whose sign is a winding number
+        for mapping, total in _round_launches(c, open_links if sw.stage == 1 else np.arange(L),
+                                              box_lo, box_hi, dev, _MAX_COMPACT if compact else _MAX_THREADS):
+            if compact:
+                cand = _launch_compact([*mapping, sw], total, out, dev, cand)
+            else:
+                wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev,
+                          block_dim=_BLOCK_DIM)
+
+
+def _round_launches(c, links, box_lo, box_hi, dev, limit):
+    """The sparse launches of items ``(b, s, l in links)``, round by round (:func:`step_rounds`),
+    each under ``limit`` threads: ``(thread map, threads)``."""
+    B, T, L = c.shape
     for steps in step_rounds(T):
         # items (b, s, l) of this round's steps, in memory order
         items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
-        ends = np.cumsum(c[:, steps].reshape(-1), dtype=np.int64)  # int64 on the host, int32 launches
+        ends = np.cumsum(c[:, steps][:, :, links].reshape(-1), dtype=np.int64)  # int64 host, int32 launches
         start, n = 0, len(items)
         while start < n:
             base = ends[start - 1] if start else 0
@@ -583,14 +670,9 @@ def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, compact=False)
             total = int(ends[stop - 1] - base)
             if total > 0:
                 offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
-                mapping = [wp.array(offs, dtype=int, device=dev),
-                           wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
-                           stop - start, box_lo, box_hi, sw]
-                if compact:
-                    cand = _launch_compact(mapping, total, out, dev, cand)
-                else:
-                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, out], device=dev,
-                              block_dim=_BLOCK_DIM)
+                yield ([wp.array(offs, dtype=int, device=dev),
+                        wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
+                        stop - start, box_lo, box_hi], total)
             start = stop
 
 

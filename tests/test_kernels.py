@@ -7,6 +7,7 @@ import warp as wp
 from conftest import random_pose
 
 from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
+from kernels.bvh import build_bvh
 from kernels.occupancy import step_rounds
 
 GRID = Grid(origin=(-0.6, -0.55, -0.5), voxel=0.1, shape=(12, 11, 10))
@@ -75,6 +76,67 @@ def test_sphere_bounds(device, rng):
         assert occ[dist < r_in - 1e-6].all()
         assert not occ[dist > r + 1e-6].any()
         assert occ.sum() > 0
+
+
+def _triangles_meet_cells(tri, centres, h):
+    """Independent reference: which cubes (half size h, axis aligned) meet any triangle
+    ``tri (F, 3, 3)``; numpy separating axis test over every cube and triangle."""
+    out = np.zeros(len(centres), bool)
+    e = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], 1)  # (F, 3, 3)
+    axes = [np.broadcast_to(np.eye(3)[a], (len(tri), 3)) for a in range(3)]
+    axes.append(np.cross(e[:, 0], e[:, 1]))
+    axes += [np.cross(np.eye(3)[a], e[:, k]) for a in range(3) for k in range(3)]
+    for start in range(0, len(centres), 64):
+        v = tri[None] - centres[start:start + 64, None, None]             # (C, F, 3, 3)
+        meets = np.ones(v.shape[:2], bool)
+        for ax in axes:
+            p = np.einsum("cfkd,fd->cfk", v, ax)
+            r = h * np.abs(ax).sum(1)
+            meets &= ~((p.min(2) > r) | (p.max(2) < -r))
+        out[start:start + 64] = meets.any(1)
+    return out
+
+
+def test_dense_mesh_matches_brute_force(device, rng):
+    # many small triangles (the visual-mesh case): the tree walk's early "node inside the
+    # cell" answers and its pruning must give what testing every triangle gives
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    c = GRID.centers().reshape(-1, 3)
+    for _ in range(4):
+        ell = sphere.copy()
+        ell.apply_scale(rng.uniform([0.12, 0.18, 0.25], [0.2, 0.3, 0.35]))
+        P = random_pose(rng)
+        tri_world = ell.triangles @ P[:3, :3].T + P[:3, 3]
+        local = (c - P[:3, 3]) @ P[:3, :3]
+        inside = (np.einsum("fd,cfd->cf", ell.face_normals, local[:, None] - ell.triangles[None, :, 0]) < 0).all(1)
+        want = _triangles_meet_cells(tri_world, c, GRID.voxel / 2) | inside
+        for link in [(ell.vertices, ell.faces, True), (ell.vertices, ell.faces, False)]:
+            # the normal sign and the winding number
+            got = _run([link], P[None, None, None], device=device)[0].reshape(-1)
+            np.testing.assert_array_equal(got, want)
+        assert 0 < inside.sum() < want.sum()
+
+
+def test_bvh_invariants(rng):
+    m = trimesh.creation.icosphere(subdivisions=3)
+    v = m.vertices + rng.normal(0, 0.01, m.vertices.shape)
+    bvh = build_bvh(v, m.faces, leaf_size=4)
+    tri = np.asarray(v, np.float32)[m.faces[bvh.order]]
+    assert sorted(bvh.order) == list(range(len(m.faces)))
+    seen = np.zeros(len(m.faces), int)
+    n = len(bvh)
+    assert bvh.skip[0] == n
+    for i in range(n):
+        below = slice(i, bvh.skip[i])                         # the subtree, in pre-order
+        assert (bvh.lo[below] >= bvh.lo[i]).all() and (bvh.hi[below] <= bvh.hi[i]).all()
+        if bvh.count[i]:
+            assert bvh.skip[i] == i + 1 and 1 <= bvh.count[i] <= 4
+            t = tri[bvh.first[i]:bvh.first[i] + bvh.count[i]]
+            assert (t.min((0, 1)) == bvh.lo[i]).all() and (t.max((0, 1)) == bvh.hi[i]).all()
+            seen[bvh.first[i]:bvh.first[i] + bvh.count[i]] += 1
+        else:  # two children: the first follows, the second starts where the first's subtree ends
+            assert i + 1 < bvh.skip[i + 1] < bvh.skip[i] and bvh.skip[bvh.skip[i + 1]] == bvh.skip[i]
+    assert (seen == 1).all()
 
 
 def test_sweep_is_or_of_single_poses_and_center_in_overlap(device, rng):
