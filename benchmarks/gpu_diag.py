@@ -22,7 +22,8 @@ from kernels.occupancy import LinkMeshes
 
 robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dev = sys.argv[4] if len(sys.argv) > 4 else "cuda:0"
-wp.config.verify_cuda = case == "verify"
+import os
+wp.config.verify_cuda = case == "verify" or bool(os.environ.get("VERIFY_CUDA"))
 gen = Generator(BuildSpec(robot=robot, samples=1), dev, batch=samples)
 meshes = gen.meshes
 if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
@@ -31,7 +32,7 @@ if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow
 if case.startswith("bd"):
     kernels.occupancy._BLOCK_DIM = int(case[2:])
 sem = "center" if case == "center" else gen.spec.semantics
-layout = case if case in ("sparse", "compact") else "auto"
+layout = case if case in ("sparse", "compact", "dense") else "auto"
 (P, pad), = _pose_batches(gen, 0, samples)
 torch.cuda.synchronize() if dev != "cpu" else None
 occ = swept_occupancy(meshes, P[:2], gen.grid, sem)

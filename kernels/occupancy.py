@@ -43,7 +43,7 @@ SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense", "compact")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _MAX_COMPACT = 1 << 26  # per compact launch: bounds its candidate list (2 x 256 MB)
-_BLOCK_DIM = 256  # CUDA threads per block of the sparse sweep (benchmarks/gpu_diag.py varies it)
+_BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100 (docs/benchmarks.md)
 
 wp.config.quiet = True
 # no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
