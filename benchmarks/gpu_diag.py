@@ -7,6 +7,7 @@ CASE: base (overlap, default layout), sparse / compact (that layout), center, me
 then Warp's per-kernel CUDA timings).
 """
 import hashlib
+import os
 import sys
 import time
 
@@ -22,7 +23,6 @@ from kernels.occupancy import LinkMeshes
 
 robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dev = sys.argv[4] if len(sys.argv) > 4 else "cuda:0"
-import os
 wp.config.verify_cuda = case == "verify" or bool(os.environ.get("VERIFY_CUDA"))
 gen = Generator(BuildSpec(robot=robot, samples=1), dev, batch=samples)
 meshes = gen.meshes

@@ -34,6 +34,19 @@ a, b = open_dataset('/tmp/sawyer.zarr'), open_dataset('/tmp/sawyer_tr.zarr')
 print('torchrun world 1 == plain build, first 20000 samples:', np.array_equal(a.occupancy[:20000], b.occupancy[:]) and np.array_equal(a.c0[:20000], b.c0[:]))
 " 2>&1 | tail -1 | tee -a "$OUT/torchrun1.txt"
   ;;
+A3) # the 100k build, its verification, and the compact layout's CUDA fault on kuka80 (checked launches)
+  rm -rf /tmp/sawyer.zarr
+  t0=$(date +%s.%N)
+  python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr --no-progress \
+      > "$OUT/build_sawyer_full.txt" 2>&1
+  t1=$(date +%s.%N)
+  tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
+  echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
+  python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
+  python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  CUDA_LAUNCH_BLOCKING=1 VERIFY_CUDA=1 timeout 120 python benchmarks/gpu_diag.py kuka80 compact 64 > "$OUT/dbg.txt" 2>&1
+  grep -v release_now "$OUT/dbg.txt" | grep -i -B3 "error" | head -12; grep "^|" "$OUT/dbg.txt"
+  ;;
 B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"
   python -m factory.bench --dt-study --device cuda --samples 128 2>&1 | grep "|" | tee "$OUT/dt_study.txt"
