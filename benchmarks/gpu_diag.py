@@ -27,8 +27,7 @@ wp.config.verify_cuda = case == "verify" or bool(os.environ.get("VERIFY_CUDA"))
 gen = Generator(BuildSpec(robot=robot, samples=1), dev, batch=samples)
 meshes = gen.meshes
 if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
-    meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in zip(gen.robot.meshes, gen.robot.closed)],
-                        device=gen.device, bvh=case)
+    meshes = LinkMeshes([(m.vertices, m.faces) for m in gen.robot.meshes], device=gen.device, bvh=case)
 if case.startswith("bd"):
     kernels.occupancy._BLOCK_DIM = int(case[2:])
 sem = "center" if case == "center" else gen.spec.semantics

@@ -73,8 +73,7 @@ class Generator:
         self.robot = robot_for(spec, "cpu" if self.device == "cpu" else self.device)
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
-        self.meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in
-                                  zip(self.robot.meshes, self.robot.closed)], device=self.device)
+        self.meshes = LinkMeshes([(m.vertices, m.faces) for m in self.robot.meshes], device=self.device)
         self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float32,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3

@@ -1,6 +1,6 @@
 """Swept-volume occupancy with NVIDIA Warp, on CUDA and CPU through the same kernels.
 
-    meshes = LinkMeshes([(V0, F0, closed0), ...], device="cuda")   # link frames, metres
+    meshes = LinkMeshes([(V0, F0), ...], device="cuda")   # link frames, metres
     occ = swept_occupancy(meshes, poses, grid)          # poses (B, T, L, 4, 4) -> (B, X, Y, Z)
 
 A voxel is on when the robot occupies it at any of the T poses (the paper's Eq. 1):
@@ -12,9 +12,9 @@ A voxel is on when the robot occupies it at any of the T poses (the paper's Eq. 
   centre is inside the link.
 - ``center``: the voxel's centre lies inside some link.
 
-Inside tests use generalized winding numbers for meshes that are not one closed body and the
-angle-weighted normal sign where they are. ``pad: (B, T)`` metres dilates every pose's test
-(the ``certified`` time mode): a voxel is on when it lies within ``pad`` of the link.
+Inside tests use generalized winding numbers, on every mesh (watertight or not), within the
+link's box. ``pad: (B, T)`` metres dilates every pose's test (the ``certified`` time mode): a
+voxel is on when it lies within ``pad`` of the link.
 
 Three layouts compute the same function: ``sparse`` (the default; one thread per voxel of
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
@@ -166,13 +166,20 @@ def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: fl
 
 
 @wp.func
-def _inside(mesh: wp.uint64, closed: int, c_local: wp.vec3):
-    """Whether the centre (link frame) is inside the link: the normal sign for one closed body,
-    the generalized winding number otherwise."""
-    if closed == 1:
-        q = wp.mesh_query_point_sign_normal(mesh, c_local, 1.0e6)
-        return q.result and q.sign < 0.0
-    return _winding_number(mesh, c_local, 2.0) > 0.5  # the signed query's threshold
+def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float):
+    """Whether the centre (link frame) is inside the link, for a centre farther than ``margin``
+    from the link's surface: deeper than ``margin`` inside the link's box ``lo, hi`` and, there,
+    by the generalized winding number (on every link: Warp's normal sign was wrong up to
+    5.6 cm inside Sawyer's one watertight link, and outside UR5's base box; docs/benchmarks.md).
+
+    For a closed mesh the box test is exact: a solid point farther than ``margin`` from its
+    surface has a ball of that radius inside the solid, so inside the box. For an open mesh it
+    is the definition: its winding number is not bounded by the surface, and what it would
+    call inside within ``margin`` of the box or outside it is not counted."""
+    for a in range(3):
+        if c_local[a] < lo[a] + margin or c_local[a] > hi[a] - margin:
+            return False
+    return _winding_number(mesh, c_local, 2.0) > 0.5  # Warp's signed query's threshold
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -230,7 +237,6 @@ class Sweep:
     poses: wp.array(dtype=wp.mat44)      # (B*T*L,) local -> world
     pads: wp.array(dtype=float)          # (B*T,) dilation (m)
     mesh_ids: wp.array(dtype=wp.uint64)  # (L,)
-    closed: wp.array(dtype=int)          # (L,) 1: normal-sign inside test, 0: winding number
     lo_local: wp.array(dtype=wp.vec3)    # (L,) link AABB in its frame
     hi_local: wp.array(dtype=wp.vec3)
     node_start: wp.array(dtype=int)      # (L + 1,) link l's tree: nodes node_start[l]..node_start[l+1]-1
@@ -298,27 +304,27 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
     the voxel is on when either part says so.
 
     ``sw.stage`` 0, the surface part: the cell, dilated by the pose's pad, meets the link's
-    surface (``center``: the centre lies within the pad of it), or, for a closed link (a cheap
-    sign), the centre is inside it. ``sw.stage`` 1, the inside part of the other links: the
-    centre is inside by the winding number; the sweeps run it after every pose's surface part,
-    so that it is asked only of voxels no surface reaches. ``sw.stage`` 2 (``center`` without
-    pad): the centre is inside the link."""
+    surface (``center``: the centre lies within the pad of it). ``sw.stage`` 1, the inside
+    part: the centre is inside the link. The sweeps run every pose's surface part before any
+    inside part, so that the costly winding number is asked only of voxels no surface
+    reaches."""
     l = item % sw.num_links
     R, t = _pose_parts(sw.poses[item])
     pad = sw.pads[item / sw.num_links]
     c_world = _centre(sw, v)
     c_local = wp.transpose(R) * (c_world - t)
-    if not _near_link_box(c_local, sw.lo_local[l], sw.hi_local[l], sw.w, pad, sw.overlap):
+    lo = sw.lo_local[l]
+    hi = sw.hi_local[l]
+    if not _near_link_box(c_local, lo, hi, sw.w, pad, sw.overlap):
         return False
     mesh = sw.mesh_ids[l]
-    closed = sw.closed[l]
-    if sw.stage == 2:
-        return _inside(mesh, closed, c_local)
     if sw.stage == 1:
-        return closed == 0 and _inside(mesh, closed, c_local)
-    if closed == 1:
-        if _inside(mesh, closed, c_local):  # the cheap sign: asked at once
-            return True
+        # after every pose's surface part: a voxel still off is farther than the surface
+        # part's reach (h, or the pad for center) from this link's surface at this pose
+        margin = pad
+        if sw.overlap == 1:
+            margin = 0.5 * sw.w + pad
+        return _inside(mesh, c_local, lo, hi, margin)
     if sw.overlap == 1:
         # the cell (half size h) meets the surface: exact, through the link's own tree
         return _surface_meets_cube(sw.node_lo, sw.node_hi, sw.node_skip, sw.node_first, sw.node_count,
@@ -458,8 +464,8 @@ def pack_kernel(occ: wp.array2d(dtype=wp.uint8), voxels: int, out: wp.array2d(dt
 class LinkMeshes:
     """Link meshes on one device, in their link frames (metres).
 
-    ``links``: ``[(vertices (V, 3), faces (F, 3), closed), ...]``; ``closed`` is True only for
-    one watertight body (normal-sign inside tests); otherwise winding numbers are used.
+    ``links``: ``[(vertices (V, 3), faces (F, 3)), ...]``, watertight or not: inside tests
+    use generalized winding numbers.
     ``bvh``: Warp's BVH builder, the same on every device (built on the host, then copied):
     queries walk the tree and the winding number's far-field approximation depends on it, so
     CPU and CUDA agree bit for bit only on one tree. CUDA's default LBVH caps its depth with
@@ -476,8 +482,8 @@ class LinkMeshes:
         if not self.links:
             raise ValueError("Expected at least one link mesh. Got none")
         self.device = str(wp.get_device(self.device))
-        self.meshes, lo, hi, closed, trees, tris = [], [], [], [], [], []
-        for n, (v, f, c) in enumerate(self.links):
+        self.meshes, lo, hi, trees, tris = [], [], [], [], []
+        for n, (v, f) in enumerate(self.links):
             v = np.asarray(v, np.float32)
             f = np.asarray(f, np.int32)
             if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
@@ -496,15 +502,13 @@ class LinkMeshes:
             ))
             lo.append(v.min(0))
             hi.append(v.max(0))
-            closed.append(1 if c else 0)
             trees.append(build_bvh(v, f))
             tris.append(v[f[trees[-1].order]])
         self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
         self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
         self.radius = np.array([np.linalg.norm(np.asarray(v, float), axis=1).max()
-                                for v, _, _ in self.links])
+                                for v, _ in self.links])
         self.ids = wp.array([m.id for m in self.meshes], dtype=wp.uint64, device=self.device)
-        self.closed = wp.array(closed, dtype=int, device=self.device)
         # the surface test's trees (kernels/bvh.py), every link's after the one before
         sizes = np.array([len(tr) for tr in trees])
         base = np.concatenate([[0], np.cumsum(sizes)])
@@ -600,24 +604,20 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         out.zero_()
     sw = Sweep()
     sw.poses, sw.pads = P, pads
-    sw.mesh_ids, sw.closed, sw.lo_local, sw.hi_local = meshes.ids, meshes.closed, meshes.lo, meshes.hi
+    sw.mesh_ids, sw.lo_local, sw.hi_local = meshes.ids, meshes.lo, meshes.hi
     sw.node_start, sw.node_lo, sw.node_hi = meshes.node_start, meshes.node_lo, meshes.node_hi
     sw.node_skip, sw.node_first, sw.node_count = meshes.node_skip, meshes.node_first, meshes.node_count
     sw.tri_a, sw.tri_b, sw.tri_c = meshes.tri_a, meshes.tri_b, meshes.tri_c
     sw.num_links, sw.steps = L, T
     sw.origin, sw.w, sw.sy, sw.sz, sw.voxels = origin, grid.voxel, sy, sz, grid.size
     sw.overlap = 1 if semantics == "overlap" else 0
-    # the surface part of every pose first, then the winding numbers of the voxels still off
-    open_links = np.nonzero(meshes.closed.numpy() == 0)[0]
-    stages = [2]
-    if semantics == "overlap" or pad is not None:
-        stages = [0, 1] if len(open_links) else [0]
+    # the surface part of every pose first, then the inside part of the voxels still off
+    stages = [0, 1] if semantics == "overlap" or pad is not None else [1]
     if layout == "dense":
         for sw.stage in stages:
             wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, open_links,
-                       compact=layout == "compact")
+        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, compact=layout == "compact")
     return out.reshape((B, sx, sy, sz))
 
 
@@ -641,13 +641,12 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, open_links, compact=False):
+def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, compact=False):
     c = counts.numpy().reshape(B, T, L)
+    launches = list(_round_launches(c, box_lo, box_hi, dev, _MAX_COMPACT if compact else _MAX_THREADS))
     cand = None
     for sw.stage in stages:
-        # stage 1 asks only the links whose sign is a winding number
-        for mapping, total in _round_launches(c, open_links if sw.stage == 1 else np.arange(L),
-                                              box_lo, box_hi, dev, _MAX_COMPACT if compact else _MAX_THREADS):
+        for mapping, total in launches:
             if compact:
                 cand = _launch_compact([*mapping, sw], total, out, dev, cand)
             else:
@@ -655,14 +654,15 @@ def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, open_l
                           block_dim=_BLOCK_DIM)
 
 
-def _round_launches(c, links, box_lo, box_hi, dev, limit):
-    """The sparse launches of items ``(b, s, l in links)``, round by round (:func:`step_rounds`),
+def _round_launches(c, box_lo, box_hi, dev, limit):
+    """The sparse launches of every item ``(b, s, l)``, round by round (:func:`step_rounds`),
     each under ``limit`` threads: ``(thread map, threads)``."""
     B, T, L = c.shape
+    links = np.arange(L)
     for steps in step_rounds(T):
         # items (b, s, l) of this round's steps, in memory order
         items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
-        ends = np.cumsum(c[:, steps][:, :, links].reshape(-1), dtype=np.int64)  # int64 host, int32 launches
+        ends = np.cumsum(c[:, steps].reshape(-1), dtype=np.int64)  # int64 on the host, int32 launches
         start, n = 0, len(items)
         while start < n:
             base = ends[start - 1] if start else 0

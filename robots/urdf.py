@@ -238,8 +238,8 @@ def link_geometry(tree: Tree, link: yu.Link, geometry: str,
     """One triangle mesh of ``link``'s visual or collision elements, in the link frame (m).
 
     Returns ``(mesh, single_closed_body)``; ``mesh`` is None for a link without geometry.
-    ``single_closed_body`` is True only for one watertight connected body, the case where a
-    closest-normal sign test is exact; everything else needs generalized winding numbers.
+    ``single_closed_body`` is True only for one watertight connected body (a description of
+    the model; the occupancy kernels test insides by winding numbers on every mesh).
     Geometry is scaled by ``tree.scale``.
     """
     elements = link.visuals if geometry == "visual" else link.collisions

@@ -48,8 +48,7 @@ def test_round_trip_matches_direct_computation(reference):
     np.testing.assert_array_equal(ds.c0[:], c0)
     np.testing.assert_array_equal(ds.c1[:], c1)
     # independent of the factory pipeline: FK + kernel by hand, one sample at a time
-    meshes = LinkMeshes([(m.vertices, m.faces, c) for m, c in zip(gen.robot.meshes,
-                                                                   gen.robot.closed)])
+    meshes = LinkMeshes([(m.vertices, m.faces) for m in gen.robot.meshes])
     for i in (0, 5, 11):
         q = gen.robot.interpolate(torch.from_numpy(c0[i:i + 1]), torch.from_numpy(c1[i:i + 1]), 9)
         occ = swept_occupancy(meshes, link_poses(gen.robot, q).numpy(), gen.grid).numpy()

@@ -52,8 +52,8 @@ def test_box_at_random_poses_matches_analytic(device, rng):
     for _ in range(6):
         P = random_pose(rng)
         poses = P[None, None, None]
-        over = _run([(box.vertices, box.faces, True)], poses, device=device)[0]
-        cent = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center")[0]
+        over = _run([(box.vertices, box.faces)], poses, device=device)[0]
+        cent = _run([(box.vertices, box.faces)], poses, device=device, semantics="center")[0]
         np.testing.assert_array_equal(cent, _centres_in_box(P, half, GRID))
         np.testing.assert_array_equal(over, _obb_meets_cells(P, half, GRID))
         assert over.sum() > cent.sum() > 0
@@ -71,7 +71,7 @@ def test_sphere_bounds(device, rng):
     h = GRID.voxel / 2
     dist_cell = np.linalg.norm(np.maximum(np.abs(grid_c) - h, 0), axis=1)
     for sem, dist in (("center", dist_c), ("overlap", dist_cell)):
-        occ = _run([(s.vertices, s.faces, True)], P[None, None, None], device=device,
+        occ = _run([(s.vertices, s.faces)], P[None, None, None], device=device,
                    semantics=sem)[0].reshape(-1)
         assert occ[dist < r_in - 1e-6].all()
         assert not occ[dist > r + 1e-6].any()
@@ -110,10 +110,8 @@ def test_dense_mesh_matches_brute_force(device, rng):
         local = (c - P[:3, 3]) @ P[:3, :3]
         inside = (np.einsum("fd,cfd->cf", ell.face_normals, local[:, None] - ell.triangles[None, :, 0]) < 0).all(1)
         want = _triangles_meet_cells(tri_world, c, GRID.voxel / 2) | inside
-        for link in [(ell.vertices, ell.faces, True), (ell.vertices, ell.faces, False)]:
-            # the normal sign and the winding number
-            got = _run([link], P[None, None, None], device=device)[0].reshape(-1)
-            np.testing.assert_array_equal(got, want)
+        got = _run([(ell.vertices, ell.faces)], P[None, None, None], device=device)[0].reshape(-1)
+        np.testing.assert_array_equal(got, want)
         assert 0 < inside.sum() < want.sum()
 
 
@@ -143,7 +141,7 @@ def test_sweep_is_or_of_single_poses_and_center_in_overlap(device, rng):
     mesh = trimesh.creation.capsule(height=0.35, radius=0.08, count=[12, 12])
     T = 7
     poses = np.stack([random_pose(rng) for _ in range(2 * T)]).reshape(2, T, 1, 4, 4)
-    links = [(mesh.vertices, mesh.faces, True)]
+    links = [(mesh.vertices, mesh.faces)]
     for sem in ("overlap", "center"):
         swept = _run(links, poses, device=device, semantics=sem)
         single = _run(links, poses.reshape(2 * T, 1, 1, 4, 4), device=device, semantics=sem)
@@ -161,7 +159,7 @@ def test_open_box_uses_winding_numbers(device, rng):
     open_box = trimesh.Trimesh(box.vertices, box.faces[keep], process=False)
     assert not open_box.is_watertight
     P = random_pose(rng, spread=0.05)
-    got = _run([(open_box.vertices, open_box.faces, False)], P[None, None, None], device=device,
+    got = _run([(open_box.vertices, open_box.faces)], P[None, None, None], device=device,
                semantics="center")[0]
     want = _centres_in_box(P, half, GRID)
     # away from the missing face the winding number is far from the 0.5 threshold
@@ -175,9 +173,9 @@ def test_pad_dilates(device, rng):
     box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
     P = random_pose(rng)
     poses = P[None, None, None]
-    base = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center")
+    base = _run([(box.vertices, box.faces)], poses, device=device, semantics="center")
     pad = np.full((1, 1), 0.12, np.float32)
-    dil = _run([(box.vertices, box.faces, True)], poses, device=device, semantics="center",
+    dil = _run([(box.vertices, box.faces)], poses, device=device, semantics="center",
                pad=pad)
     assert not (base & ~dil).any() and dil.sum() > base.sum()
     # the dilated centre test equals "distance from the box <= pad"
@@ -190,7 +188,7 @@ def _robot_like_links(rng):
     parts = [trimesh.creation.capsule(height=0.3, radius=0.06, count=[10, 10]),
              trimesh.creation.box(extents=(0.25, 0.1, 0.15)),
              trimesh.creation.torus(0.15, 0.04, major_sections=24, minor_sections=10)]
-    return [(p.vertices, p.faces, bool(p.is_watertight and p.body_count == 1)) for p in parts]
+    return [(p.vertices, p.faces) for p in parts]
 
 
 def test_layouts_and_devices_agree_bit_for_bit(device, rng):
@@ -234,15 +232,37 @@ def test_bad_poses(bad, match, rng):
     box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
     P = random_pose(rng)[None, None, None].astype(np.float32)
     with pytest.raises(ValueError, match=match):
-        _run([(box.vertices, box.faces, True)], bad(P))
+        _run([(box.vertices, box.faces)], bad(P))
 
 
 def test_bad_meshes_and_grids():
     with pytest.raises(ValueError, match="non-empty"):
-        LinkMeshes([(np.zeros((0, 3)), np.zeros((0, 3), int), True)])
+        LinkMeshes([(np.zeros((0, 3)), np.zeros((0, 3), int))])
     with pytest.raises(ValueError, match="at least one"):
         LinkMeshes([])
     with pytest.raises(ValueError, match="positive sizes"):
         Grid((0, 0, 0), 0.1, (4, 0, 4))
     with pytest.raises(ValueError, match="positive voxel"):
         Grid((0, 0, 0), -0.1, (4, 4, 4))
+
+
+@pytest.mark.parametrize("robot, link, voxel, margin", [("sawyer", "right_l1", 0.01, 0.03),
+                                                        ("ur5", "base_link", 0.008, 0.08)])
+def test_inside_on_real_watertight_links(robot, link, voxel, margin):
+    # Warp's closest-normal sign called points 5.6 cm deep in Sawyer's right_l1 outside, and
+    # points outside UR5's base box inside; the winding number inside the link's box does not
+    from robots import load_robot
+
+    r = load_robot(robot)
+    mesh = r.meshes[r.link_names.index(link)]
+    assert mesh.is_watertight
+    lo, hi = mesh.bounds
+    grid = Grid(origin=tuple(lo - margin), voxel=voxel,
+                shape=tuple(np.ceil((hi - lo + 2 * margin) / voxel).astype(int)))
+    got = _run([(mesh.vertices, mesh.faces)], np.eye(4)[None, None, None], grid=grid, semantics="center")[0]
+    c = grid.centers().reshape(-1, 3)
+    want = mesh.contains(c)
+    # away from the surface, where float rounding cannot decide
+    far = np.abs(trimesh.proximity.signed_distance(mesh, c)) > 1e-3
+    np.testing.assert_array_equal(got.reshape(-1)[far], want[far])
+    assert want[far].sum() > 100
