@@ -34,6 +34,15 @@ a, b = open_dataset('/tmp/sawyer.zarr'), open_dataset('/tmp/sawyer_tr.zarr')
 print('torchrun world 1 == plain build, first 20000 samples:', np.array_equal(a.occupancy[:20000], b.occupancy[:]) and np.array_equal(a.c0[:20000], b.c0[:]))
 " 2>&1 | tail -1 | tee -a "$OUT/torchrun1.txt"
   ;;
+Q)  # quick kernel pass: CUDA tests, hashes against the CPU's (gpu_diag.sh lists them), samples/s
+  python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
+  for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
+           "sawyer compact 4096" "kuka80 sparse 512"; do
+    timeout 120 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
+  done | tee "$OUT/diag.txt"
+  python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
+      | tee "$OUT/bench.txt"
+  ;;
 A3) # the 100k build, its verification, and the compact layout's CUDA fault on kuka80 (checked launches)
   rm -rf /tmp/sawyer.zarr
   t0=$(date +%s.%N)
