@@ -43,6 +43,19 @@ Q)  # quick kernel pass: CUDA tests, hashes against the CPU's (gpu_diag.sh lists
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
       | tee "$OUT/bench.txt"
   ;;
+Q2) # all that fits a short device window: hashes and samples/s, the 100k build, then CUDA tests
+  bash benchmarks/gpu_session.sh Q0
+  bash benchmarks/gpu_session.sh A3
+  python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
+  ;;
+Q0)
+  for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
+           "kuka80 sparse 512"; do
+    timeout 120 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
+  done | tee "$OUT/diag.txt"
+  python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
+      | tee "$OUT/bench.txt"
+  ;;
 A3) # the 100k build, its verification, and the compact layout's CUDA fault on kuka80 (checked launches)
   rm -rf /tmp/sawyer.zarr
   t0=$(date +%s.%N)
