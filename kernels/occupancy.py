@@ -505,6 +505,7 @@ class LinkMeshes:
             trees.append(build_bvh(v, f))
             tris.append(v[f[trees[-1].order]])
         self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
+        self.extent = np.array(hi) - np.array(lo)  # (L, 3) on the host
         self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
         self.radius = np.array([np.linalg.norm(np.asarray(v, float), axis=1).max()
                                 for v, _ in self.links])
@@ -613,11 +614,17 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     sw.overlap = 1 if semantics == "overlap" else 0
     # the surface part of every pose first, then the inside part of the voxels still off
     stages = [0, 1] if semantics == "overlap" or pad is not None else [1]
+    # links whose box is deeper than the inside part's least margin (w/2 for overlap, 0 for
+    # center) in every direction: the others cannot hold a voxel no surface reaches
+    margin = 0.5 * grid.voxel if semantics == "overlap" else 0.0
+    deep = np.nonzero((meshes.extent > 2.0 * margin).all(1))[0]
+    if not len(deep):
+        stages = stages[:1] if stages[0] == 0 else []
     if layout == "dense":
         for sw.stage in stages:
             wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, compact=layout == "compact")
+        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep, compact=layout == "compact")
     return out.reshape((B, sx, sy, sz))
 
 
@@ -641,12 +648,14 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, compact=False):
+def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep, compact=False):
     c = counts.numpy().reshape(B, T, L)
-    launches = list(_round_launches(c, box_lo, box_hi, dev, _MAX_COMPACT if compact else _MAX_THREADS))
+    limit = _MAX_COMPACT if compact else _MAX_THREADS
     cand = None
     for sw.stage in stages:
-        for mapping, total in launches:
+        # the inside part asks only links deep enough to hold a voxel no surface reaches
+        links = np.arange(L) if sw.stage == 0 else deep
+        for mapping, total in _round_launches(c, links, box_lo, box_hi, dev, limit):
             if compact:
                 cand = _launch_compact([*mapping, sw], total, out, dev, cand)
             else:
@@ -654,15 +663,14 @@ def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, compac
                           block_dim=_BLOCK_DIM)
 
 
-def _round_launches(c, box_lo, box_hi, dev, limit):
-    """The sparse launches of every item ``(b, s, l)``, round by round (:func:`step_rounds`),
-    each under ``limit`` threads: ``(thread map, threads)``."""
+def _round_launches(c, links, box_lo, box_hi, dev, limit):
+    """The sparse launches of the items ``(b, s, l in links)``, round by round
+    (:func:`step_rounds`), each under ``limit`` threads: ``(thread map, threads)``."""
     B, T, L = c.shape
-    links = np.arange(L)
     for steps in step_rounds(T):
         # items (b, s, l) of this round's steps, in memory order
         items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
-        ends = np.cumsum(c[:, steps].reshape(-1), dtype=np.int64)  # int64 on the host, int32 launches
+        ends = np.cumsum(c[:, steps][:, :, links].reshape(-1), dtype=np.int64)  # int64 host, int32 launches
         start, n = 0, len(items)
         while start < n:
             base = ends[start - 1] if start else 0
