@@ -8,7 +8,7 @@ from conftest import random_pose
 
 from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
 from kernels.bvh import build_bvh
-from kernels.occupancy import step_rounds
+from kernels.occupancy import _closed_surfaces, step_rounds
 
 GRID = Grid(origin=(-0.6, -0.55, -0.5), voxel=0.1, shape=(12, 11, 10))
 
@@ -266,3 +266,32 @@ def test_inside_on_real_watertight_links(robot, link, voxel, margin):
     far = np.abs(trimesh.proximity.signed_distance(mesh, c)) > 1e-3
     np.testing.assert_array_equal(got.reshape(-1)[far], want[far])
     assert want[far].sum() > 100
+
+
+def test_inside_gate_near_the_surface(device, rng):
+    # centres on a fine grid around a closed polyhedron, many of them in the gate's cells next
+    # to the surface: the gate may answer only where no surface crosses a cell
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    s.apply_scale(rng.uniform(0.7, 1.0, 3))
+    assert _closed_surfaces(np.asarray(s.vertices, np.float32), s.faces)
+    grid = Grid(origin=(-0.33, -0.33, -0.33), voxel=0.015, shape=(44, 44, 44))
+    c = grid.centers().reshape(-1, 3)
+    want = np.ones(len(c), bool)
+    for start in range(0, len(s.faces), 256):  # convex: inside every face's plane
+        n, v0 = s.face_normals[start:start + 256], s.triangles[start:start + 256, 0]
+        want &= ((c[:, None] - v0[None]) * n[None]).sum(2).max(1) < 0
+    got = _run([(s.vertices, s.faces)], np.eye(4)[None, None, None], grid=grid, device=device,
+               semantics="center")[0].reshape(-1)
+    np.testing.assert_array_equal(got, want)
+    assert 1000 < want.sum() < len(c) - 1000
+
+
+def test_closed_surfaces():
+    box = trimesh.creation.box()
+    v, f = np.asarray(box.vertices, np.float32), box.faces
+    assert _closed_surfaces(v, f)
+    assert not _closed_surfaces(v, f[1:])                                   # a hole
+    assert _closed_surfaces(np.concatenate([v, v + 0.5]), np.concatenate([f, f + 8]))  # two crossing bodies
+    assert _closed_surfaces(v, np.concatenate([f, [[0, 0, 3]]]))           # a face of no area
+    # split vertices (as STL stores them) merge by position
+    assert _closed_surfaces(v[f.reshape(-1)], np.arange(3 * len(f)).reshape(-1, 3))
