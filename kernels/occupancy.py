@@ -666,6 +666,9 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     B, T = _validate_poses(poses, meshes)
     L, dev = len(meshes), meshes.device
     n = B * T * L
+    if n >= 1 << 31:
+        raise ValueError(f"Expected fewer than 2^31 (sample, step, link) items per call. Got {n}: "
+                         f"pass fewer samples at a time")
     P, _keep_p = _as_warp(poses, wp.mat44, dev, n)
     if pad is None:
         pads, _keep_pad = wp.zeros(B * T, dtype=float, device=dev), None
@@ -755,19 +758,27 @@ def _round_launches(c, links, box_lo, box_hi, dev, limit):
     """The sparse launches of the items ``(b, s, l in links)``, round by round
     (:func:`step_rounds`), each under ``limit`` threads: ``(thread map, threads)``."""
     B, T, L = c.shape
+    # step-major (T, B, L'): a round's counts are whole planes; a launch's items run
+    # (step, sample, link), in any order the same voxels
+    c = np.ascontiguousarray(c.transpose(1, 0, 2)[:, :, links])
+    # int32 item indices (B*T*L < 2^31, checked by the caller); prefix sums in int32 where the
+    # round's total fits, else int64 on the host (the launches stay int32)
+    col = (np.arange(B, dtype=np.int32)[None, :, None] * T)
     for steps in step_rounds(T):
-        # items (b, s, l) of this round's steps, in memory order
-        items = ((np.arange(B)[:, None, None] * T + steps[None, :, None]) * L + links).reshape(-1)
-        ends = np.cumsum(c[:, steps][:, :, links].reshape(-1), dtype=np.int64)  # int64 host, int32 launches
+        items = ((col + steps.astype(np.int32)[:, None, None]) * L + links.astype(np.int32)).reshape(-1)
+        counts = c[steps].reshape(-1)
+        wide = int(counts.sum(dtype=np.int64)) >= 1 << 31
+        ends = np.cumsum(counts, dtype=np.int64 if wide else np.int32)
         start, n = 0, len(items)
         while start < n:
-            base = ends[start - 1] if start else 0
+            base = int(ends[start - 1]) if start else 0
             stop = max(int(np.searchsorted(ends, base + limit, side="right")), start + 1)
-            total = int(ends[stop - 1] - base)
+            total = int(ends[stop - 1]) - base
             if total > 0:
-                offs = (np.concatenate([[0], ends[start:stop - 1]]) - base).astype(np.int32)
-                yield ([wp.array(offs, dtype=int, device=dev),
-                        wp.array(items[start:stop].astype(np.int32), dtype=int, device=dev),
+                offs = np.empty(stop - start, np.int32)
+                offs[0] = 0
+                offs[1:] = ends[start:stop - 1] - base
+                yield ([wp.array(offs, dtype=int, device=dev), wp.array(items[start:stop], dtype=int, device=dev),
                         stop - start, box_lo, box_hi], total)
             start = stop
 
