@@ -49,17 +49,17 @@ Q2) # all that fits a short device window: hashes and samples/s, the 100k build,
   python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
   ;;
 Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about 3 minutes)
-  for c in "sawyer base 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"; do
-    timeout 90 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
+  for c in "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"; do
+    timeout 60 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
   done | tee "$OUT/diag.txt"
   rm -rf /tmp/sawyer.zarr
   t0=$(date +%s.%N)
-  timeout 150 python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr \
+  timeout 100 python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr \
       --no-progress > "$OUT/build_sawyer_full.txt" 2>&1
   t1=$(date +%s.%N)
   tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
   echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
-  timeout 60 python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  timeout 30 python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
   ;;
 Q0)
   for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
