@@ -61,6 +61,15 @@ Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about
   echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
   timeout 30 python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
   ;;
+T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable
+    # across calls: MINUTES is the run's cumulative budget (8, then 16, 24, ... one call each)
+  [ -d /tmp/sawyer.zarr ] || { echo "no /tmp/sawyer.zarr: run Q3 first"; exit 1; }
+  timeout 580 python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
+      --max-minutes "${MINUTES:-8}" --save-every 5 --no-progress >> "$OUT/train.log" 2>&1
+  echo "train rc $?"; grep -v release_now "$OUT/train.log" | tail -4
+  tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
+  cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
+  ;;
 Q0)
   for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
            "kuka80 sparse 512"; do
