@@ -43,7 +43,7 @@ SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense", "compact")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _MAX_COMPACT = 1 << 26  # per compact launch: bounds its candidate list (2 x 256 MB)
-_GATE_CELLS = 24  # cells along a closed link's longest side, in the inside part's gate
+_LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
 _BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100 (docs/benchmarks.md)
 
 wp.config.quiet = True
@@ -167,8 +167,18 @@ def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: fl
 
 
 @wp.func
+def _lookup(c_local: wp.vec3, lo: wp.vec3, start: int, dims: wp.vec3i, cell: float):
+    """The link's lookup cell nearest the centre (link frame): its index and its centre."""
+    i = wp.clamp(int(wp.floor((c_local[0] - lo[0]) / cell)), 0, dims[0] - 1)
+    j = wp.clamp(int(wp.floor((c_local[1] - lo[1]) / cell)), 0, dims[1] - 1)
+    k = wp.clamp(int(wp.floor((c_local[2] - lo[2]) / cell)), 0, dims[2] - 1)
+    q = lo + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5) * cell
+    return start + (i * dims[1] + j) * dims[2] + k, q
+
+
+@wp.func
 def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float,
-            gate_start: int, gate_dims: wp.vec3i, gate_cell: float, gate: wp.array(dtype=wp.uint8)):
+            start: int, dims: wp.vec3i, cell: float, dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
     """Whether the centre (link frame) is inside the link, for a centre farther than ``margin``
     from the link's surface: deeper than ``margin`` inside the link's box ``lo, hi`` and, there,
     by the generalized winding number (on every link: Warp's normal sign was wrong up to
@@ -179,37 +189,37 @@ def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin:
     is the definition: its winding number is not bounded by the surface, and what it would
     call inside within ``margin`` of the box or outside it is not counted.
 
-    A closed link (``gate_start >= 0``) first looks up its gate (:func:`gate_cells`): a cell
-    that no surface crosses is wholly outside (1) or inside (2), as its centre is."""
+    A closed link's lookup (:func:`lookup_cells`) answers first where it can: a centre nearer
+    a cell's centre than the cell's distance from the surface has the cell centre's sign."""
     for a in range(3):
         if c_local[a] < lo[a] + margin or c_local[a] > hi[a] - margin:
             return False
-    if gate_start >= 0:
-        i = wp.clamp(int(wp.floor((c_local[0] - lo[0]) / gate_cell)), 0, gate_dims[0] - 1)
-        j = wp.clamp(int(wp.floor((c_local[1] - lo[1]) / gate_cell)), 0, gate_dims[1] - 1)
-        k = wp.clamp(int(wp.floor((c_local[2] - lo[2]) / gate_cell)), 0, gate_dims[2] - 1)
-        g = gate[gate_start + (i * gate_dims[1] + j) * gate_dims[2] + k]
-        if g == wp.uint8(1):
-            return False
-        if g == wp.uint8(2):
-            return True
+    n, q = _lookup(c_local, lo, start, dims, cell)
+    g = sign[n]
+    if g != wp.uint8(0) and dist[n] > wp.length(c_local - q) * 1.00001 + 1.0e-7:
+        return g == wp.uint8(2)
     return _winding_number(mesh, c_local, 2.0) > 0.5  # Warp's signed query's threshold
 
 
 @wp.kernel
-def gate_cells(mesh: wp.uint64, lo: wp.vec3, cell: float, ny: int, nz: int, reach: float,
-               gate: wp.array(dtype=wp.uint8)):
-    """A closed link's gate: for each cell of its box, 1 (outside) or 2 (inside) when no surface
-    comes within ``reach`` (just over the half diagonal) of the cell's centre, else 0. Off its
-    surface a closed mesh's winding number is an integer, constant on such a cell."""
+def lookup_cells(mesh: wp.uint64, closed: int, lo: wp.vec3, cell: float, ny: int, nz: int,
+                 dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
+    """One link's lookup: for each cell of its box, the distance from the cell's centre to the
+    surface and, for a closed link, the centre's sign (1 outside, 2 inside; off a closed
+    surface the winding number is an integer, the same on the ball of that radius)."""
     tid = wp.tid()
     q = lo + wp.vec3(float(tid / (ny * nz)) + 0.5, float((tid / nz) % ny) + 0.5, float(tid % nz) + 0.5) * cell
+    qn = wp.mesh_query_point_no_sign(mesh, q, 1.0e6)
+    d = float(0.0)
+    if qn.result:
+        d = wp.length(q - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
+    dist[tid] = d
     g = wp.uint8(0)
-    if not wp.mesh_query_point_no_sign(mesh, q, reach).result:
+    if closed == 1 and d > 0.0:
         g = wp.uint8(1)
         if _winding_number(mesh, q, 2.0) > 0.5:
             g = wp.uint8(2)
-    gate[tid] = g
+    sign[tid] = g
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -287,10 +297,11 @@ class Sweep:
     voxels: int                          # X*Y*Z
     overlap: int                         # 1: overlap semantics, 0: center
     stage: int                           # which part of the test (_item_voxel_on)
-    gate_start: wp.array(dtype=int)      # (L,) a closed link's inside gate in ``gate``, -1 for none
-    gate_dims: wp.array(dtype=wp.vec3i)  # (L,) its cells per axis
-    gate_cell: wp.array(dtype=float)     # (L,) its cell size (m)
-    gate: wp.array(dtype=wp.uint8)       # every gate, flat
+    look_start: wp.array(dtype=int)      # (L,) link l's lookup cells in look_dist/look_sign
+    look_dims: wp.array(dtype=wp.vec3i)  # (L,) its cells per axis
+    look_cell: wp.array(dtype=float)     # (L,) its cell size (m)
+    look_dist: wp.array(dtype=float)     # every link's cells, flat: distance to the surface
+    look_sign: wp.array(dtype=wp.uint8)  # the same cells: 0 unknown (open link), 1 outside, 2 inside
 
 
 @wp.func
@@ -358,10 +369,23 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
         margin = pad
         if sw.overlap == 1:
             margin = 0.5 * sw.w + pad
-        return _inside(mesh, c_local, lo, hi, margin, sw.gate_start[l], sw.gate_dims[l], sw.gate_cell[l],
-                       sw.gate)
+        return _inside(mesh, c_local, lo, hi, margin, sw.look_start[l], sw.look_dims[l], sw.look_cell[l],
+                       sw.look_dist, sw.look_sign)
     if sw.overlap == 1:
-        # the cell (half size h) meets the surface: exact, through the link's own tree
+        # the cell (half size h) meets the surface: the lookup decides where the distance
+        # bounds do (the distance is 1-Lipschitz: d(c) lies within dq +- |c - q|), else exact,
+        # through the link's own tree
+        h = 0.5 * sw.w + pad
+        n, q = _lookup(c_local, lo, sw.look_start[l], sw.look_dims[l], sw.look_cell[l])
+        dq = sw.look_dist[n]
+        r = wp.length(c_local - q)
+        if dq + r < h * 0.99999:
+            return True  # a surface point within h of the centre, inside the cell
+        if dq - r > h * 1.7320508075688772 * 1.00001 + 1.0e-7:
+            # no surface within the cell's circumscribed ball: a closed link's sign answers the
+            # inside part too
+            g = sw.look_sign[n]
+            return g == wp.uint8(2) and dq > r * 1.00001 + 1.0e-7
         return _surface_meets_cube(sw.node_lo, sw.node_hi, sw.node_skip, sw.node_first, sw.node_count,
                                    sw.tri_a, sw.tri_b, sw.tri_c, sw.node_start[l], sw.node_start[l + 1],
                                    R, t, c_local, c_world, 0.5 * sw.w + pad)
@@ -512,7 +536,7 @@ class LinkMeshes:
     device: str = "cpu"
     bvh: str = "sah"
     meshes: list = field(init=False, repr=False)
-    _gates: tuple | None = field(default=None, init=False, repr=False)
+    _lookups: tuple | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         if not self.links:
@@ -566,48 +590,45 @@ class LinkMeshes:
     def __len__(self) -> int:
         return len(self.meshes)
 
-    def gates(self):
-        """The inside part's gates of the closed links (built once, on the host: every device
-        reads the same cells): ``(start, dims, cell, flags)`` device arrays."""
-        if self._gates is None:
-            start, dims, cells, flags, at = [], [], [], [], 0
+    def lookups(self):
+        """Every link's lookup cells (:func:`lookup_cells`; built once, on the host, so that
+        every device reads the same cells): ``(start, dims, cell, dist, sign)`` device arrays."""
+        if self._lookups is None:
+            start, dims, cells, dist, sign, at = [], [], [], [], [], 0
             for n, (v, f) in enumerate(self.links):
                 v = np.asarray(v, np.float32)
-                if not _closed_surfaces(v, np.asarray(f, np.int64)):
-                    start.append(-1)
-                    dims.append((1, 1, 1))
-                    cells.append(1.0)
-                    continue
+                closed = _closed_surfaces(v, np.asarray(f, np.int64))
                 lo, ext = v.min(0), self.extent[n]
-                cell = float(max(ext.max() / _GATE_CELLS, 1e-4))
+                cell = float(max(ext.max() / _LOOKUP_CELLS, 1e-4))
                 d = np.maximum(np.ceil(ext / cell).astype(int), 1)
                 mesh = self.meshes[n] if self.device == "cpu" else wp.Mesh(
                     points=wp.array(v, dtype=wp.vec3, device="cpu"),
                     indices=wp.array(np.asarray(f, np.int32).reshape(-1), dtype=int, device="cpu"),
                     support_winding_number=True, bvh_constructor=self.bvh)
-                g = wp.zeros(int(d.prod()), dtype=wp.uint8, device="cpu")
-                reach = 0.8660254037844386 * cell * 1.001 + 1.0e-6  # over the half diagonal
-                wp.launch(gate_cells, dim=g.shape[0], inputs=[mesh.id, wp.vec3(*lo), cell, int(d[1]), int(d[2]),
-                                                             reach, g], device="cpu")
-                flags.append(g.numpy())
+                m = int(d.prod())
+                dd, ss = wp.zeros(m, dtype=float, device="cpu"), wp.zeros(m, dtype=wp.uint8, device="cpu")
+                wp.launch(lookup_cells, dim=m, inputs=[mesh.id, int(closed), wp.vec3(*lo), cell, int(d[1]),
+                                                       int(d[2]), dd, ss], device="cpu")
+                dist.append(dd.numpy())
+                sign.append(ss.numpy())
                 start.append(at)
                 dims.append(tuple(int(x) for x in d))
                 cells.append(cell)
-                at += g.shape[0]
+                at += m
             dev = self.device
-            self._gates = (wp.array(np.array(start, np.int32), dtype=int, device=dev),
-                           wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=dev),
-                           wp.array(np.array(cells, np.float32), dtype=float, device=dev),
-                           wp.array(np.concatenate(flags) if flags else np.zeros(1, np.uint8),
-                                    dtype=wp.uint8, device=dev))
-        return self._gates
+            self._lookups = (wp.array(np.array(start, np.int32), dtype=int, device=dev),
+                             wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=dev),
+                             wp.array(np.array(cells, np.float32), dtype=float, device=dev),
+                             wp.array(np.concatenate(dist), dtype=float, device=dev),
+                             wp.array(np.concatenate(sign), dtype=wp.uint8, device=dev))
+        return self._lookups
 
 
 def _closed_surfaces(v: np.ndarray, f: np.ndarray) -> bool:
     """Whether the mesh (vertices merged by position) has no boundary: every directed edge is
     matched by as many reverse ones (a 2-cycle; faces with a repeated vertex, of no area, left
     out). Off such a surface the winding number is an integer, piecewise constant: what the
-    inside gate needs. Bodies that touch or cross still qualify."""
+    lookup's signs need. Bodies that touch or cross still qualify."""
     _, inv = np.unique(v, axis=0, return_inverse=True)
     g = inv.reshape(-1)[f]
     g = g[(g[:, 0] != g[:, 1]) & (g[:, 1] != g[:, 2]) & (g[:, 2] != g[:, 0])]
@@ -704,7 +725,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     sw.overlap = 1 if semantics == "overlap" else 0
     # the surface part of every pose first, then the inside part of the voxels still off
     stages = [0, 1] if semantics == "overlap" or pad is not None else [1]
-    sw.gate_start, sw.gate_dims, sw.gate_cell, sw.gate = meshes.gates()
+    sw.look_start, sw.look_dims, sw.look_cell, sw.look_dist, sw.look_sign = meshes.lookups()
     # links whose box is deeper than the inside part's least margin (w/2 for overlap, 0 for
     # center) in every direction: the others cannot hold a voxel no surface reaches
     margin = 0.5 * grid.voxel if semantics == "overlap" else 0.0
