@@ -381,11 +381,13 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
         r = wp.length(c_local - q)
         if dq + r < h * 0.99999:
             return True  # a surface point within h of the centre, inside the cell
+        g = sw.look_sign[n]
+        if g == wp.uint8(2) and dq > r * 1.00001 + 1.0e-7:
+            return True  # the centre is inside a closed link: its interior meets the cell
         if dq - r > h * 1.7320508075688772 * 1.00001 + 1.0e-7:
-            # no surface within the cell's circumscribed ball: a closed link's sign answers the
-            # inside part too
-            g = sw.look_sign[n]
-            return g == wp.uint8(2) and dq > r * 1.00001 + 1.0e-7
+            # no surface within the cell's circumscribed ball: a closed link's sign has answered
+            # the inside part too
+            return False
         return _surface_meets_cube(sw.node_lo, sw.node_hi, sw.node_skip, sw.node_first, sw.node_count,
                                    sw.tri_a, sw.tri_b, sw.tri_c, sw.node_start[l], sw.node_start[l + 1],
                                    R, t, c_local, c_world, 0.5 * sw.w + pad)
