@@ -352,7 +352,9 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
     surface (``center``: the centre lies within the pad of it). ``sw.stage`` 1, the inside
     part: the centre is inside the link. The sweeps run every pose's surface part before any
     inside part, so that the costly winding number is asked only of voxels no surface
-    reaches."""
+    reaches. Stage 0 answers from the link's lookup (:func:`lookup_cells`) where its bounds
+    decide (a closed link's lookup may answer "inside" there, which is on too), and walks the
+    link's tree elsewhere."""
     l = item % sw.num_links
     R, t = _pose_parts(sw.poses[item])
     pad = sw.pads[item / sw.num_links]
@@ -390,7 +392,7 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
             return False
         return _surface_meets_cube(sw.node_lo, sw.node_hi, sw.node_skip, sw.node_first, sw.node_count,
                                    sw.tri_a, sw.tri_b, sw.tri_c, sw.node_start[l], sw.node_start[l + 1],
-                                   R, t, c_local, c_world, 0.5 * sw.w + pad)
+                                   R, t, c_local, c_world, h)
     if pad <= 0.0:
         return False
     # center with a pad: the centre within pad of the surface (an unsigned, bounded query)
