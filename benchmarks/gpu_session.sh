@@ -1,11 +1,34 @@
 #!/bin/bash
 # One GPU session's measurements (run on the lent machine after .gpu setup; see docs/benchmarks.md).
-#   bash benchmarks/gpu_session.sh A|B   -> logs under $OUT
+#   bash benchmarks/gpu_session.sh A|A2|A3|Q0|Q2|Q3|T|B|C   -> logs under $OUT
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD FACTORY_ASSET_CACHE=/tmp/assets PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee -a "$OUT/card.txt"
 git log -1 --format=%H 2>/dev/null | tee -a "$OUT/card.txt"
+# gpu_diag.py cases, each under a time limit (s): diag LIMIT "robot case samples" ...
+diag() {
+  local limit=$1; shift
+  for c in "$@"; do
+    timeout "$limit" python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
+  done | tee "$OUT/diag.txt"
+}
+
+# the 100k sawyer build (issue 4), its wall time, info and verification: build_sawyer_100k BUILD_S VERIFY_S
+build_sawyer_100k() {
+  rm -rf /tmp/sawyer.zarr
+  local t0 t1
+  t0=$(date +%s.%N)
+  timeout "$1" python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr \
+      --no-progress > "$OUT/build_sawyer_full.txt" 2>&1
+  t1=$(date +%s.%N)
+  tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
+  echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
+  python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
+  timeout "$2" python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 \
+      | tee -a "$OUT/build_sawyer.txt"
+}
+
 case "${1:-A}" in
 A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
   python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
@@ -16,15 +39,7 @@ A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
       2>&1 | grep "^|" | tee -a "$OUT/bench.txt"
   ;;
 A2)
-  rm -rf /tmp/sawyer.zarr
-  t0=$(date +%s.%N)
-  python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr --no-progress \
-      > "$OUT/build_sawyer_full.txt" 2>&1
-  t1=$(date +%s.%N)
-  tail -5 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
-  echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
-  python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
-  python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  build_sawyer_100k 600 600
   # issue 8 on one GPU: torchrun world size 1 writes the same samples as the plain build
   python -m torch.distributed.run --nproc-per-node 1 -m factory build --robot sawyer --samples 20000 --device cuda \
       --out /tmp/sawyer_tr.zarr --no-progress 2>&1 | grep -E "progress|generation" | tee "$OUT/torchrun1.txt"
@@ -34,32 +49,14 @@ a, b = open_dataset('/tmp/sawyer.zarr'), open_dataset('/tmp/sawyer_tr.zarr')
 print('torchrun world 1 == plain build, first 20000 samples:', np.array_equal(a.occupancy[:20000], b.occupancy[:]) and np.array_equal(a.c0[:20000], b.c0[:]))
 " 2>&1 | tail -1 | tee -a "$OUT/torchrun1.txt"
   ;;
-Q)  # quick kernel pass: CUDA tests, hashes against the CPU's (gpu_diag.sh lists them), samples/s
-  python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
-  for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
-           "sawyer compact 4096" "kuka80 sparse 512"; do
-    timeout 120 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
-  done | tee "$OUT/diag.txt"
-  python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
-      | tee "$OUT/bench.txt"
-  ;;
 Q2) # all that fits a short device window: hashes and samples/s, the 100k build, then CUDA tests
   bash benchmarks/gpu_session.sh Q0
   bash benchmarks/gpu_session.sh A3
   python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
   ;;
 Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about 3 minutes)
-  for c in "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"; do
-    timeout 60 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
-  done | tee "$OUT/diag.txt"
-  rm -rf /tmp/sawyer.zarr
-  t0=$(date +%s.%N)
-  timeout 100 python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr \
-      --no-progress > "$OUT/build_sawyer_full.txt" 2>&1
-  t1=$(date +%s.%N)
-  tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
-  echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
-  timeout 30 python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  diag 60 "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"
+  build_sawyer_100k 100 30
   ;;
 T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable
     # across calls: MINUTES is the run's cumulative budget (8, then 16, 24, ... one call each)
@@ -71,23 +68,13 @@ T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to earl
   cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
   ;;
 Q0)
-  for c in "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
-           "kuka80 sparse 512"; do
-    timeout 120 python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
-  done | tee "$OUT/diag.txt"
+  diag 120 "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
+       "kuka80 sparse 512"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
       | tee "$OUT/bench.txt"
   ;;
 A3) # the 100k build, its verification, and the compact layout's CUDA fault on kuka80 (checked launches)
-  rm -rf /tmp/sawyer.zarr
-  t0=$(date +%s.%N)
-  python -m factory build --robot sawyer --samples 100000 --device cuda --out /tmp/sawyer.zarr --no-progress \
-      > "$OUT/build_sawyer_full.txt" 2>&1
-  t1=$(date +%s.%N)
-  tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
-  echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
-  python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
-  python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 | tee -a "$OUT/build_sawyer.txt"
+  build_sawyer_100k 600 600
   CUDA_LAUNCH_BLOCKING=1 VERIFY_CUDA=1 timeout 120 python benchmarks/gpu_diag.py kuka80 compact 64 > "$OUT/dbg.txt" 2>&1
   grep -v release_now "$OUT/dbg.txt" | grep -i -B3 "error" | head -12; grep "^|" "$OUT/dbg.txt"
   ;;
