@@ -2,9 +2,11 @@
 
     python benchmarks/gpu_diag.py ROBOT CASE SAMPLES [DEVICE]
 
-CASE: base (overlap, default layout), sparse / compact (that layout), center, median / lbvh
-(another BVH builder), bd64 / bd128 (CUDA block size of the sparse sweeps), profile (base,
-then Warp's per-kernel CUDA timings).
+CASE: base (overlap, default layout), sparse / compact / dense (that layout), center,
+certified / center-certified (the certified time mode), median / lbvh (another BVH builder),
+bd64 / bd128 (CUDA block size of the sparse sweeps), profile (base, then Warp's per-kernel
+CUDA timings). DEVICE cpu gives the CPU figures and hashes to compare with. The timing
+starts after a 2-sample warm-up (module load, the links' lookups).
 """
 import hashlib
 import os
@@ -24,13 +26,13 @@ from kernels.occupancy import LinkMeshes
 robot, case, samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dev = sys.argv[4] if len(sys.argv) > 4 else "cuda:0"
 wp.config.verify_cuda = case == "verify" or bool(os.environ.get("VERIFY_CUDA"))
-gen = Generator(BuildSpec(robot=robot, samples=1), dev, batch=samples)
+gen = Generator(BuildSpec(robot=robot, samples=1, certified=case.endswith("certified")), dev, batch=samples)
 meshes = gen.meshes
 if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
     meshes = LinkMeshes([(m.vertices, m.faces) for m in gen.robot.meshes], device=gen.device, bvh=case)
 if case.startswith("bd"):
     kernels.occupancy._BLOCK_DIM = int(case[2:])
-sem = "center" if case == "center" else gen.spec.semantics
+sem = "center" if case.startswith("center") else gen.spec.semantics
 layout = case if case in ("sparse", "compact", "dense") else "auto"
 (P, pad), = _pose_batches(gen, 0, samples)
 torch.cuda.synchronize() if dev != "cpu" else None
