@@ -177,6 +177,16 @@ def _lookup(c_local: wp.vec3, lo: wp.vec3, start: int, dims: wp.vec3i, cell: flo
 
 
 @wp.func
+def _sign_near(dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8), n: int, r: float):
+    """Lookup cell ``n``'s sign (1 outside, 2 inside) for a point ``r`` from its centre, where
+    it carries: nearer than the centre's distance from the surface; 0 elsewhere (and always for
+    an open link)."""
+    if dist[n] > r * 1.00001 + 1.0e-7:
+        return sign[n]
+    return wp.uint8(0)
+
+
+@wp.func
 def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float,
             start: int, dims: wp.vec3i, cell: float, dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
     """Whether the centre (link frame) is inside the link, for a centre farther than ``margin``
@@ -195,8 +205,8 @@ def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin:
         if c_local[a] < lo[a] + margin or c_local[a] > hi[a] - margin:
             return False
     n, q = _lookup(c_local, lo, start, dims, cell)
-    g = sign[n]
-    if g != wp.uint8(0) and dist[n] > wp.length(c_local - q) * 1.00001 + 1.0e-7:
+    g = _sign_near(dist, sign, n, wp.length(c_local - q))
+    if g != wp.uint8(0):
         return g == wp.uint8(2)
     return _winding_number(mesh, c_local, 2.0) > 0.5  # Warp's signed query's threshold
 
@@ -383,8 +393,7 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
         r = wp.length(c_local - q)
         if dq + r < h * 0.99999:
             return True  # a surface point within h of the centre, inside the cell
-        g = sw.look_sign[n]
-        if g == wp.uint8(2) and dq > r * 1.00001 + 1.0e-7:
+        if _sign_near(sw.look_dist, sw.look_sign, n, r) == wp.uint8(2):
             return True  # the centre is inside a closed link: its interior meets the cell
         if dq - r > h * 1.7320508075688772 * 1.00001 + 1.0e-7:
             # no surface within the cell's circumscribed ball: a closed link's sign has answered
