@@ -85,6 +85,25 @@ def test_loss_falls(tiny_store, tmp_path, model, in_memory):
     assert (tmp_path / model / "curve.png").stat().st_size > 1000
 
 
+
+def test_best_checkpoint_holds_the_best_epochs_parameters(tiny_store, tmp_path):
+    """best.pt is written with last.pt, not at each improvement: its parameters must still be the
+    best epoch's, i.e. give the best evaluation loss when recomputed from the store."""
+    s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "b"), epochs=10, lr=3e-2, save_every=4,
+                          in_memory="yes", **SMALL))
+    ck = load_checkpoint(tmp_path / "b")
+    assert ck["epoch"] == s["best_epoch"] < s["last_epoch"] and "optimizer_state" not in ck
+    model = build_model("paper", 2, (12, 12, 8), SMALL["hidden"])
+    model.load_state_dict(ck["model_state"])
+    tot = n = 0
+    with torch.no_grad():
+        for x, y, _ in DeviceSplit(tiny_store, "eval", "cpu", seed=0).batches(8):
+            tot += float(torch.nn.functional.mse_loss(model(x), y)) * len(x)
+            n += len(x)
+    assert n == 12 and tot / n == pytest.approx(s["best_eval_loss"], rel=1e-5)
+    last = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert last["epoch"] == 9 and "optimizer_state" in last
+
 def test_resume_equals_uninterrupted(tiny_store, tmp_path):
     full = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "full"), epochs=6, **SMALL))
     part = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), epochs=3, **SMALL))

@@ -7,8 +7,12 @@ Defaults are the paper's (Sec. IV-C): its network, MSE (Eq. 2), Adam (lr 1e-4, b
 0.999, eps 1e-8), batch 100, the store's train/eval split, and early stopping after 100 epochs
 without a lower evaluation loss, keeping the best parameters.
 
-The run folder holds ``best.pt`` and ``last.pt`` (model, optimizer, config, the dataset's
-spec, history), ``log.csv`` (one row per epoch), ``curve.png`` (Fig. 3's learning curve) and,
+The run folder holds ``last.pt`` (model, optimizer, config, the dataset's spec, history) and
+``best.pt`` (the best epoch's parameters, config and spec; no optimizer state). The best
+parameters are copied on the device at each improvement and written with ``last.pt`` (every
+``save_every`` epochs) and at the end, so an 80M-parameter network does not write a
+gigabyte per improving epoch; ``best.pt`` and ``last.pt`` on disk always agree. Also
+``log.csv`` (one row per epoch), ``curve.png`` (Fig. 3's learning curve) and,
 if TensorBoard is installed, its event files. ``resume=True`` continues from ``last.pt``:
 batch order depends only on (seed, epoch), so a resumed run ends where an uninterrupted one
 does. Under ``torchrun`` the same call trains with DDP (NCCL on GPUs, gloo on CPUs); rank 0
@@ -59,7 +63,7 @@ class TrainConfig:
     in_memory: str = "auto"         # auto | yes | no: load the packed split onto the device
     max_minutes: float | None = None  # wall-clock budget; stops after the epoch that passes it
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
-    save_every: int = 1             # write last.pt every this many epochs (best.pt always)
+    save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
     tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
     resume: bool = False
@@ -275,17 +279,28 @@ def train(cfg: TrainConfig) -> dict:
             w.writerow(fields)
             w.writerows([h[k] for k in fields] for h in history)
 
-    def checkpoint(name: str, epoch: int):
-        state = {"model_state": model.state_dict(), "optimizer_state": opt.state_dict(),
+    def checkpoint(name: str, epoch: int, model_state=None):
+        state = {"model_state": model.state_dict() if model_state is None else model_state,
                  "config": {**dataclasses.asdict(cfg), "model_key": json.loads(json.dumps(cfg.model_key())),
                             "grid_shape": list(grid_shape), "dof": int(robot["dof"])},
                  "dataset": {"path": cfg.dataset, "spec": spec.to_dict(),
                              "content_key": spec.content_key(), "robot": robot},
                  "epoch": epoch, "step": step, "best_loss": best_loss, "best_epoch": best_epoch,
                  "history": history}
+        if model_state is None:
+            state["optimizer_state"] = opt.state_dict()
         tmp = out / f".{name}.tmp"
         torch.save(state, tmp)
         os.replace(tmp, out / name)
+
+    best_state = None  # the best epoch's parameters, on the device, while not yet on disk
+
+    def save(epoch: int):
+        nonlocal best_state
+        if best_state is not None:
+            checkpoint("best.pt", best_epoch, best_state)
+            best_state = None
+        checkpoint("last.pt", epoch)
 
     from tqdm import tqdm
 
@@ -333,9 +348,9 @@ def train(cfg: TrainConfig) -> dict:
                 tb.add_scalar("loss/train", train_loss, epoch)
                 tb.add_scalar("loss/eval", eval_loss, epoch)
             if improved:
-                checkpoint("best.pt", epoch)
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             if (epoch + 1) % cfg.save_every == 0:
-                checkpoint("last.pt", epoch)
+                save(epoch)
             bar.update(1)
             bar.set_postfix(train=f"{train_loss:.4g}", eval=f"{eval_loss:.4g}", best=best_epoch)
         if epoch - best_epoch >= cfg.patience:
@@ -346,7 +361,7 @@ def train(cfg: TrainConfig) -> dict:
             break
     bar.close()
     if is_main and history and (epoch + 1) % cfg.save_every:
-        checkpoint("last.pt", epoch)
+        save(epoch)
     if tb is not None:
         tb.close()
     summary = {"run": str(out), "epochs": len(history), "last_epoch": epoch, "best_epoch": best_epoch,
