@@ -1,6 +1,6 @@
 #!/bin/bash
 # One GPU session's measurements (run on the lent machine after .gpu setup; see docs/benchmarks.md).
-#   bash benchmarks/gpu_session.sh A|A2|A3|Q0|Q2|Q3|T|B|C   -> logs under $OUT
+#   bash benchmarks/gpu_session.sh A|A2|A3|Q0|Q2|Q3|F|T|B|C   -> logs under $OUT
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD FACTORY_ASSET_CACHE=/tmp/assets PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -56,6 +56,10 @@ Q2) # all that fits a short device window: hashes and samples/s, the 100k build,
   ;;
 Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about 3 minutes)
   diag 60 "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"
+  build_sawyer_100k 100 30
+  ;;
+F)  # after the float64-FK fix: CUDA == CPU hashes on the case that differed, and the 100k build
+  diag 150 "kuka80 sparse 512" "sawyer sparse 4096"
   build_sawyer_100k 100 30
   ;;
 T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable

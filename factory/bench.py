@@ -218,7 +218,7 @@ def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample
         c0, c1 = sample_pairs(robot, gen.spec.seed, b, n)
         q = robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), gen.steps)
         q = q[:, idx.to(q.device)]
-        P = link_poses(robot, q).reshape(1, n * S, len(gen.meshes), 4, 4).contiguous()
+        P = link_poses(robot, q).float().reshape(1, n * S, len(gen.meshes), 4, 4).contiguous()
         if P.is_cuda:
             torch.cuda.synchronize(P.device)
         occ = swept_occupancy(gen.meshes, P, gen.grid).numpy()[0].astype(bool)

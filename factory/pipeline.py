@@ -70,11 +70,14 @@ class Generator:
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
         self.spec = spec
         self.device = resolve_device(device)
-        self.robot = robot_for(spec, "cpu" if self.device == "cpu" else self.device)
+        # FK in float64 on every device, rounded to float32 for the kernels: float32 FK differs
+        # in its last bits between devices (sin/cos, linspace), and that flipped voxels lying on
+        # a cell boundary (17 of 197M on kuka80, H100 against the CPU)
+        self.robot = robot_for(spec, "cpu").to(self.device, torch.float64)
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
         self.meshes = LinkMeshes([(m.vertices, m.faces) for m in self.robot.meshes], device=self.device)
-        self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float32,
+        self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float64,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3
         budget = (1 << 29) if self.device != "cpu" else (1 << 26)
@@ -82,8 +85,8 @@ class Generator:
 
     def poses(self, c0: np.ndarray, c1: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
         q = self.robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), self.steps)
-        P = link_poses(self.robot, q).contiguous()  # (B, T, L, 4, 4)
-        pad = certified_pad(q, self.levers).contiguous() if self.spec.certified else None
+        P = link_poses(self.robot, q).float().contiguous()  # (B, T, L, 4, 4)
+        pad = certified_pad(q, self.levers).float().contiguous() if self.spec.certified else None
         return P, pad
 
     def occupancy(self, c0: np.ndarray, c1: np.ndarray) -> wp.array:

@@ -150,15 +150,17 @@ class Robot:
         t = torch.linspace(0.0, 1.0, steps, dtype=self.dtype, device=self.device)
         return c0[:, None, :] + t[None, :, None] * (c1 - c0)[:, None, :]  # (B, T, dof)
 
-    def to(self, device) -> Robot:
+    def to(self, device=None, dtype: torch.dtype | None = None) -> Robot:
+        """Move the FK chain to ``device`` and/or ``dtype`` (in place; returns self)."""
         import copy
 
-        device = torch.device(device)
-        self.chain = copy.deepcopy(self.chain).to(device=device)  # presets share a CPU chain
-        self.mimic = self.mimic.to(device)
-        self.mimic_offset = self.mimic_offset.to(device)
+        device = self.device if device is None else torch.device(device)
+        dtype = dtype or self.dtype
+        self.chain = copy.deepcopy(self.chain).to(dtype=dtype, device=device)  # presets share a CPU chain
+        self.mimic = self.mimic.to(device, dtype)
+        self.mimic_offset = self.mimic_offset.to(device, dtype)
         self.frame_indices = self.frame_indices.to(device)
-        self.device = device
+        self.device, self.dtype = device, dtype
         return self
 
 
