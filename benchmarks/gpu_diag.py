@@ -2,7 +2,7 @@
 
     python benchmarks/gpu_diag.py ROBOT CASE SAMPLES [DEVICE]
 
-CASE: base (overlap, default layout), sparse / compact / dense (that layout), center,
+CASE: base (overlap, default layout), sparse / dense (that layout), center,
 certified / center-certified (the certified time mode), median / lbvh (another BVH builder),
 bd64 / bd128 (CUDA block size of the sparse sweeps), profile (base, then Warp's per-kernel
 CUDA timings). DEVICE cpu gives the CPU figures and hashes to compare with. The timing
@@ -33,7 +33,7 @@ if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow
 if case.startswith("bd"):
     kernels.occupancy._BLOCK_DIM = int(case[2:])
 sem = "center" if case.startswith("center") else gen.spec.semantics
-layout = case if case in ("sparse", "compact", "dense") else "auto"
+layout = case if case in ("sparse", "dense") else "auto"
 (P, pad), = _pose_batches(gen, 0, samples)
 torch.cuda.synchronize() if dev != "cpu" else None
 occ = swept_occupancy(meshes, P[:2], gen.grid, sem)

@@ -35,8 +35,6 @@ A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
   bash benchmarks/gpu_diag.sh 2>&1 | grep "^|" | tee "$OUT/diag.txt"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --device cpu --naive 0 \
       2>&1 | grep -v release_now | tail -8 | tee "$OUT/bench.txt"
-  python -m factory bench --robot sawyer --robot kuka80 --device cuda:0 --naive 0 --layout compact \
-      2>&1 | grep "^|" | tee -a "$OUT/bench.txt"
   ;;
 A2)
   build_sawyer_100k 600 600
@@ -58,8 +56,10 @@ Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about
   diag 60 "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"
   build_sawyer_100k 100 30
   ;;
-F)  # after the float64-FK fix: CUDA == CPU hashes on the case that differed, and the 100k build
+F)  # after the float64-FK fix: CUDA == CPU hashes on the case that differed, the CUDA tests
+    # (not run since the tree kernels' later steps), the 100k build
   diag 150 "kuka80 sparse 512" "sawyer sparse 4096"
+  python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -4 | tee "$OUT/pytest_cuda.txt"
   build_sawyer_100k 100 30
   ;;
 T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable
@@ -77,10 +77,8 @@ Q0)
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
       | tee "$OUT/bench.txt"
   ;;
-A3) # the 100k build, its verification, and the compact layout's CUDA fault on kuka80 (checked launches)
+A3) # the 100k build and its verification
   build_sawyer_100k 600 600
-  CUDA_LAUNCH_BLOCKING=1 VERIFY_CUDA=1 timeout 120 python benchmarks/gpu_diag.py kuka80 compact 64 > "$OUT/dbg.txt" 2>&1
-  grep -v release_now "$OUT/dbg.txt" | grep -i -B3 "error" | head -12; grep "^|" "$OUT/dbg.txt"
   ;;
 B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"

@@ -193,7 +193,7 @@ def _build_parser():
     b.add_argument("--naive", type=int, default=2, help="samples for the naive reference (0: skip)")
     b.add_argument("--workers", type=int, default=1,
                    help="also time this many CPU processes at once (CPU parallelism is processes)")
-    b.add_argument("--layout", choices=("auto", "sparse", "compact", "dense"), default="auto",
+    b.add_argument("--layout", choices=("auto", "sparse", "dense"), default="auto",
                    help="kernel layout (all give the same voxels; auto: the default)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.set_defaults(func=_cmd_bench)

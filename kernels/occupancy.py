@@ -16,12 +16,10 @@ Inside tests use generalized winding numbers, on every mesh (watertight or not),
 link's box. ``pad: (B, T)`` metres dilates every pose's test (the ``certified`` time mode): a
 voxel is on when it lies within ``pad`` of the link.
 
-Three layouts compute the same function: ``sparse`` (the default; one thread per voxel of
+Two layouts compute the same function: ``sparse`` (the default; one thread per voxel of
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
-coarse-to-fine rounds of steps that skip voxels already on), ``compact`` (for CUDA, not yet
-timed there: the same threads only list the voxels that need mesh queries, and a second
-launch runs the list, so that a warp's lanes do not idle beside the few that query) and
-``dense`` (one thread per sample and voxel, looping over steps and links). All call the same
+coarse-to-fine rounds of steps that skip voxels already on) and ``dense`` (one thread per
+sample and voxel, looping over steps and links). All call the same
 per-voxel test, so they agree bit for bit; the tests check that, and CPU against CUDA. Every
 pose's surface part runs before any winding number, so that the costly sign of an open mesh
 is asked only of voxels that no surface reaches.
@@ -40,9 +38,8 @@ from .grid import Grid
 __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
 
 SEMANTICS = ("overlap", "center")
-LAYOUTS = ("sparse", "dense", "compact")
+LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
-_MAX_COMPACT = 1 << 26  # per compact launch: bounds its candidate list (2 x 256 MB)
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
 _BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100 (docs/benchmarks.md)
 
@@ -435,46 +432,6 @@ def sweep_sparse(
 
 
 @wp.kernel
-def sweep_candidates(
-    offsets: wp.array(dtype=int),
-    items: wp.array(dtype=int),
-    num_items: int,
-    box_lo: wp.array(dtype=wp.vec3i),
-    box_hi: wp.array(dtype=wp.vec3i),
-    sw: Sweep,
-    occ: wp.array(dtype=wp.uint8),
-    count: wp.array(dtype=int),          # (1,) candidates appended
-    cand_item: wp.array(dtype=int),      # (capacity,)
-    cand_voxel: wp.array(dtype=int),
-):
-    """``compact`` pass 1: the sparse threads that need mesh queries (voxel not on yet, centre
-    near the link's box), appended to a list so that pass 2 runs them in full warps."""
-    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sw.sy, sw.sz)
-    if occ[_cell(sw, item, v)] != wp.uint8(0):
-        return
-    l = item % sw.num_links
-    R, t = _pose_parts(sw.poses[item])
-    c_local = wp.transpose(R) * (_centre(sw, v) - t)
-    if _near_link_box(c_local, sw.lo_local[l], sw.hi_local[l], sw.w, sw.pads[item / sw.num_links],
-                      sw.overlap):
-        n = wp.atomic_add(count, 0, 1)
-        cand_item[n] = item
-        cand_voxel[n] = v
-
-
-@wp.kernel
-def sweep_listed(
-    cand_item: wp.array(dtype=int),
-    cand_voxel: wp.array(dtype=int),
-    sw: Sweep,
-    occ: wp.array(dtype=wp.uint8),
-):
-    """``compact`` pass 2: the per-voxel test of each listed candidate."""
-    tid = wp.tid()
-    _test_and_set(sw, cand_item[tid], cand_voxel[tid], occ)
-
-
-@wp.kernel
 def sweep_dense(
     box_lo: wp.array(dtype=wp.vec3i),
     box_hi: wp.array(dtype=wp.vec3i),
@@ -686,9 +643,8 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
 
     ``poses: (B, T, L, 4, 4)`` float32 link-to-world (numpy, or any DLPack tensor on the
     device); ``pad: (B, T)`` metres of dilation per pose (None: 0); ``check``: reject NaN and
-    non-rigid poses with ``ValueError`` (one device reduction); ``layout``: every layout
-    gives the same result; ``auto`` is ``sparse`` (``compact`` becomes the CUDA default once
-    it is timed faster there: ``benchmarks/gpu_diag.sh``)."""
+    non-rigid poses with ``ValueError`` (one device reduction); ``layout``: both layouts
+    give the same result; ``auto`` is ``sparse`` (``dense`` is the simple reference)."""
     if layout == "auto":
         layout = "sparse"
     if semantics not in SEMANTICS:
@@ -749,7 +705,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         for sw.stage in stages:
             wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep, compact=layout == "compact")
+        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep)
     return out.reshape((B, sx, sy, sz))
 
 
@@ -773,19 +729,14 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep, compact=False):
+def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep):
     c = counts.numpy().reshape(B, T, L)
-    limit = _MAX_COMPACT if compact else _MAX_THREADS
-    cand = None
     for sw.stage in stages:
         # the inside part asks only links deep enough to hold a voxel no surface reaches
         links = np.arange(L) if sw.stage == 0 else deep
-        for mapping, total in _round_launches(c, links, box_lo, box_hi, dev, limit):
-            if compact:
-                cand = _launch_compact([*mapping, sw], total, out, dev, cand)
-            else:
-                wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev,
-                          block_dim=_BLOCK_DIM)
+        for mapping, total in _round_launches(c, links, box_lo, box_hi, dev, _MAX_THREADS):
+            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev,
+                      block_dim=_BLOCK_DIM)
 
 
 def _round_launches(c, links, box_lo, box_hi, dev, limit):
@@ -815,23 +766,6 @@ def _round_launches(c, links, box_lo, box_hi, dev, limit):
                 yield ([wp.array(offs, dtype=int, device=dev), wp.array(items[start:stop], dtype=int, device=dev),
                         stop - start, box_lo, box_hi], total)
             start = stop
-
-
-def _launch_compact(mapping, total, out, dev, cand):
-    """Pass 1 lists the threads that need mesh queries; pass 2 runs only those. Returns the
-    candidate buffers (reused while large enough)."""
-    if cand is None or cand[1].shape[0] < total:
-        cand = (wp.zeros(1, dtype=int, device=dev), wp.empty(total, dtype=int, device=dev),
-                wp.empty(total, dtype=int, device=dev))
-    count, cand_item, cand_voxel = cand
-    count.zero_()
-    wp.launch(sweep_candidates, dim=total, inputs=[*mapping, out, count, cand_item, cand_voxel],
-              device=dev, block_dim=_BLOCK_DIM)
-    m = int(count.numpy()[0])
-    if m:
-        wp.launch(sweep_listed, dim=m, inputs=[cand_item, cand_voxel, mapping[-1], out], device=dev,
-                  block_dim=_BLOCK_DIM)
-    return cand
 
 
 def pack_bits(occ: wp.array) -> wp.array:

@@ -199,7 +199,7 @@ def test_layouts_and_devices_agree_bit_for_bit(device, rng):
     for sem in ("overlap", "center"):
         ref = _run(links, poses, device="cpu", layout="sparse", semantics=sem)
         assert ref.sum() > 0
-        for layout in ("sparse", "compact", "dense"):
+        for layout in ("sparse", "dense"):
             got = _run(links, poses, device=device, layout=layout, semantics=sem)
             np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
 
