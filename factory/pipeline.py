@@ -15,7 +15,7 @@ import warp as wp
 from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy
 from robots import Robot, UserRobot, link_poses, load_robot, sample_pairs
 
-from .spec import BuildSpec
+from .spec import GENERATOR, BuildSpec
 
 __all__ = ["Generator", "resolve_device", "robot_for", "certified_pad", "kernel_grid"]
 
@@ -68,6 +68,9 @@ class Generator:
     """Computes samples of one spec on one device. Holds the robot and its Warp meshes."""
 
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
+        if spec.generator != GENERATOR:
+            raise ValueError(f"this spec is of generator revision {spec.generator}; this factory computes "
+                             f"revision {GENERATOR} (other voxels in rare cells): rebuild with --overwrite")
         self.spec = spec
         self.device = resolve_device(device)
         # FK in float64 on every device, rounded to float32 for the kernels: float32 FK differs

@@ -9,10 +9,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES", "default_chunk_size"]
+__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES", "GENERATOR", "default_chunk_size"]
 
 SEMANTICS = ("overlap", "center")
 GEOMETRIES = ("visual", "collision")
+# Revision of how a sample is computed, bumped whenever the same spec would give other voxels:
+# 1 = float32 forward kinematics on the generating device; 2 = float64 FK rounded to float32.
+# A store records its revision; resuming or recomputing it with another one is refused.
+GENERATOR = 2
 
 
 def _parse_int(name: str, value, lo: int, hi: int | None = None) -> int:
@@ -49,7 +53,8 @@ class BuildSpec:
 
     ``dt``/``steps``: the time discretisation (``None``: the robot's Table II dt);
     ``certified``: dilate each step by half the motion bound so the continuous sweep is
-    contained; ``urdf``: a user robot ``{path, base, tip, shape, voxel, origin}``."""
+    contained; ``urdf``: a user robot ``{path, base, tip, shape, voxel, origin}``;
+    ``generator``: the revision of the sample computation (:data:`GENERATOR`)."""
 
     robot: str
     samples: int
@@ -63,6 +68,7 @@ class BuildSpec:
     geometry: str = "visual"
     eval_fraction: float = 0.1     # the paper's 90k/10k split
     urdf: dict | None = field(default=None)
+    generator: int = GENERATOR
 
     def __post_init__(self):
         object.__setattr__(self, "samples", _parse_int("--samples", self.samples, 1))
@@ -110,7 +116,7 @@ class BuildSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> BuildSpec:
-        return cls(**d)
+        return cls(**{"generator": 1, **d})  # stores from before the field are revision 1
 
     def content_key(self) -> dict:
         """The fields that decide content (shard layout excluded: it changes no sample)."""

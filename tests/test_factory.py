@@ -165,6 +165,28 @@ def test_other_spec_refused_without_overwrite(reference, tmp_path):
     assert open_dataset(reference.path).is_complete  # nothing lost
 
 
+
+def test_store_of_an_older_generator_is_neither_resumed_nor_recomputed(reference, tmp_path):
+    """A store written before the float64-FK change (no ``generator`` in its spec) is revision 1:
+    resuming it would mix revisions in one store, recomputing it would report false corruption."""
+    import shutil
+
+    import zarr
+
+    old = str(tmp_path / "old.zarr")
+    shutil.copytree(reference.path, old)
+    g = zarr.open_group(old, mode="r+")
+    spec = dict(g.attrs["spec"])
+    assert spec.pop("generator") == 2
+    g.attrs["spec"] = spec
+    assert open_dataset(old).spec.generator == 1
+    r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4", "--chunk-size", "2",
+             "--steps", "9", "--device", "cpu", "--out", old)
+    assert r.returncode == 1 and "another spec" in r.stderr and "generator: 1 vs 2" in r.stderr
+    with pytest.raises(ValueError, match="generator revision 1"):
+        verify(old, recompute=1, device="cpu", quiet=True)
+    assert verify(reference.path, recompute=1, device="cpu", quiet=True) == []
+
 def test_certified_contains_finer_sweep():
     n = 6
     coarse = Generator(BuildSpec(robot="planar", samples=n, steps=6, certified=True), "cpu")
