@@ -19,10 +19,10 @@ voxel is on when it lies within ``pad`` of the link.
 Two layouts compute the same function: ``sparse`` (the default; one thread per voxel of
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
 coarse-to-fine rounds of steps that skip voxels already on) and ``dense`` (one thread per
-sample and voxel, looping over steps and links). All call the same
-per-voxel test, so they agree bit for bit; the tests check that, and CPU against CUDA. Every
-pose's surface part runs before any winding number, so that the costly sign of an open mesh
-is asked only of voxels that no surface reaches.
+sample and voxel, looping over steps and links). Both call the same per-voxel test, so they
+agree bit for bit; the tests check that, and CPU against CUDA. Every pose's surface part runs
+before any winding number, so that the costly sign of an open mesh is asked only of voxels
+that no surface reaches.
 """
 
 from __future__ import annotations
