@@ -63,9 +63,10 @@ F)  # after the float64-FK fix: CUDA == CPU hashes on the case that differed, th
   build_sawyer_100k 100 30
   ;;
 T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable
-    # across calls: MINUTES is the run's cumulative budget (8, then 16, 24, ... one call each)
+    # across calls: MINUTES is the run's cumulative budget (8, then 16, 24, ... one call each);
+    # TLIMIT (s, default 580) bounds this call, e.g. "F; MINUTES=4 TLIMIT=300 T" in one call
   [ -d /tmp/sawyer.zarr ] || { echo "no /tmp/sawyer.zarr: run Q3 first"; exit 1; }
-  timeout 580 python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
+  timeout "${TLIMIT:-580}" python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
       --max-minutes "${MINUTES:-8}" --save-every 5 --no-progress >> "$OUT/train.log" 2>&1
   echo "train rc $?"; grep -v release_now "$OUT/train.log" | tail -4
   tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
