@@ -71,6 +71,24 @@ def test_ranks_partition_the_split(tiny_store, world):
     assert sorted(d_rows[0] + d_rows[1]) == list(range(48))
 
 
+
+@pytest.mark.parametrize("batch", [3, 7])
+def test_device_split_blocks_give_the_per_batch_batches(tiny_store, batch):
+    """Gathering several batches per block changes no batch: equal to one block per batch, and
+    the targets are the store's grids of the rows served."""
+    ds = open_dataset(tiny_store)
+    one = DeviceSplit(tiny_store, "train", "cpu", seed=2)
+    one.block_bytes = 1  # a block per batch
+    many = DeviceSplit(tiny_store, "train", "cpu", seed=2)
+    many.block_bytes = 4 * 12 * 12 * 8 * 10  # blocks of 9 (batch 3) or 7 (batch 7) samples
+    a, b = list(one.batches(batch, epoch=1)), list(many.batches(batch, epoch=1))
+    assert len(a) == len(b) == -(-48 // batch)
+    for (xa, ya, ra), (xb, yb, rb) in zip(a, b):
+        assert torch.equal(xa, xb) and torch.equal(ya, yb) and torch.equal(ra, rb)
+        want = ds.occupancy_grids(ra.numpy()).reshape(len(ra), -1)
+        np.testing.assert_array_equal(yb.numpy().astype(bool), want)
+    assert sorted(torch.cat([r for _, _, r in b]).tolist()) == list(range(48))
+
 @pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no")])
 def test_loss_falls(tiny_store, tmp_path, model, in_memory):
     s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,

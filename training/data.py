@@ -205,6 +205,10 @@ class DeviceSplit:
         self.packed = torch.from_numpy(ds.occupancy[rows.start:rows.stop]).to(device)
         self.start = rows.start
         self.seed = seed
+        # unpacked float32 targets per gather, rounded down to whole batches: on CUDA a block
+        # of batches pays the launches of one (its rate: python -m training.bench); on the CPU
+        # one batch at a time measured 2x faster (a 64 MB block leaves the cache)
+        self.block_bytes = (64 << 20) if self.x.device.type == "cuda" else 0
         r, w = _dist_rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
 
@@ -219,9 +223,15 @@ class DeviceSplit:
             g = torch.Generator().manual_seed(int(self.seed) * 1_000_003 + int(epoch))
             order = torch.randperm(n, generator=g)
         mine = order[self.rank::self.world].to(self.x.device)
-        for b in range(0, len(mine), batch):
-            idx = mine[b:b + batch]
-            yield self.x[idx], unpack_bits_torch(self.packed[idx], self.voxels), idx + self.start
+        # gather and unpack several batches at once (a handful of launches per block, not per
+        # batch); blocks hold whole batches, so the batches are those of a per-batch loop
+        per = max(1, self.block_bytes // (4 * self.voxels) // batch) * batch
+        for s in range(0, len(mine), per):
+            blk = mine[s:s + per]
+            xs, ys = self.x[blk], unpack_bits_torch(self.packed[blk], self.voxels)
+            rows = blk + self.start
+            for b in range(0, len(blk), batch):
+                yield xs[b:b + batch], ys[b:b + batch], rows[b:b + batch]
 
     @staticmethod
     def fits(path: str, device, fraction: float = 0.25) -> bool:
