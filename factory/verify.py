@@ -33,7 +33,10 @@ def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
         pool = np.concatenate([np.arange(*spec.shard_range(k)) for k in done]) if done else []
         rng = np.random.default_rng(seed)
         picks = np.sort(rng.choice(pool, size=min(recompute, len(pool)), replace=False))
-        gen = Generator(spec, device)
+        try:
+            gen = Generator(spec, device)
+        except ValueError as exc:
+            raise ValueError(f"{path}: cannot recompute: {exc}") from None
         for i in picks:
             c0, c1, packed = gen.compute(int(i), 1)
             same = (np.array_equal(c0[0], ds.c0[int(i)]) and np.array_equal(c1[0], ds.c1[int(i)])
