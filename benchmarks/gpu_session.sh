@@ -67,7 +67,7 @@ T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to earl
     # TLIMIT (s, default 580) bounds this call, e.g. "F; MINUTES=4 TLIMIT=300 T" in one call
   [ -d /tmp/sawyer.zarr ] || { echo "no /tmp/sawyer.zarr: run Q3 first"; exit 1; }
   timeout "${TLIMIT:-580}" python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
-      --max-minutes "${MINUTES:-8}" --save-every 5 --no-progress >> "$OUT/train.log" 2>&1
+      --max-minutes "${MINUTES:-8}" --save-every 10 --no-progress >> "$OUT/train.log" 2>&1
   echo "train rc $?"; grep -v release_now "$OUT/train.log" | tail -4
   tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
   cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
