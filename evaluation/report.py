@@ -16,7 +16,7 @@ import numpy as np
 from . import paper
 from .metrics import best_f1, conservative, tau_balance
 
-__all__ = ["plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "summary_row",
+__all__ = ["plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "plot_points", "summary_row",
            "write_report", "comparison_table"]
 
 
@@ -139,6 +139,32 @@ def _fmt(v, spec=".1f"):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     return format(v, spec) if isinstance(v, (int, float)) else str(v)
+
+
+def plot_points(points: dict[str, tuple[float, float]], out, xlabel: str, ylabel: str, title: str = "",
+                logx: bool = False, paper_points: dict[str, tuple[float, float]] | None = None) -> str:
+    """One labelled point per robot (ours filled; the paper's, where it states them, hollow and
+    joined to ours), for the trends of Sec. V."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+    for name, (x, y) in points.items():
+        ax.scatter([x], [y], color="C0", zorder=3)
+        ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        if paper_points and name in paper_points:
+            px, py = paper_points[name]
+            ax.scatter([px], [py], facecolors="none", edgecolors="C3", zorder=3)
+            ax.plot([x, px], [y, py], color="C3", lw=0.8, ls=":")
+    if paper_points:
+        ax.scatter([], [], color="C0", label="ours")
+        ax.scatter([], [], facecolors="none", edgecolors="C3", label="paper (where stated)")
+        ax.legend(fontsize=8)
+    if logx:
+        ax.set_xscale("log")
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    ax.grid(alpha=0.3)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return str(out)
 
 
 def comparison_table(rows: list[dict]) -> str:

@@ -216,3 +216,44 @@ def test_study_runs_end_to_end_and_resumes(tmp_path, study):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert stamp == {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}, "finished steps are skipped"
+
+
+def test_combined_report_over_the_committed_studies(tmp_path):
+    """``factory report`` on the two committed CPU-scale studies: every robot of Table I once,
+    the trends' Spearman rho recomputed here from the per-robot summaries, both figures."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from scipy import stats
+
+    from evaluation import paper
+
+    root = Path(__file__).resolve().parents[1] / "reports"
+    dirs = [root / "robots-cpu-600", root / "resolution-cpu-600"]
+    out = tmp_path / "combined"
+    r = subprocess.run([sys.executable, "-m", "factory", "report", *map(str, dirs), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = (out / "report.md").read_text()
+    for name in paper.TABLE_I:
+        assert text.count(f"| {name} |") == 1, name
+    assert "kuka10 (robots-cpu-600)" in text  # the first folder wins
+
+    def summary(name):
+        d = dirs[0] if name in paper.BASE_SET else dirs[1]
+        return json.loads((d / name / "summary.json").read_text())
+
+    res = [summary(n) for n in paper.RESOLUTION_SET]
+    rho = stats.spearmanr([1000, 3375, 8000, 15625, 27000, 512000], [s["best_f1_pct"] for s in res]).statistic
+    assert f"Spearman rho = {rho:.2f} over 6 robots" in text
+    base = [summary(n) for n in paper.BASE_SET]
+    rho = stats.spearmanr([s["space_usage_pct"] for s in base], [s["best_f1_pct"] for s in base]).statistic
+    assert f"Spearman rho = {rho:.2f} over 10 robots" in text
+    for f in ("f1_vs_space_usage.png", "f1_vs_grid_size.png"):
+        assert (out / f).stat().st_size > 5000
+    r = subprocess.run([sys.executable, "-m", "factory", "report", str(tmp_path), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
+    assert r.returncode != 0 and len(lines) == 1 and "not a finished study folder" in lines[0], r.stderr

@@ -53,6 +53,15 @@ def _cmd_study(a):
     print(f"{a.out or 'reports/' + a.study}/report.md")
 
 
+def _cmd_report(a):
+    import shlex
+    import sys
+
+    from .study import combined_report
+
+    print(combined_report(a.dirs, a.out, command="factory " + shlex.join(sys.argv[1:])))
+
+
 def register(sub) -> None:
     """Add ``train``, ``evaluate`` and ``study`` to the ``factory`` subcommands."""
     from .models import MODELS
@@ -130,3 +139,12 @@ def register(sub) -> None:
     s.add_argument("--workers", type=int, default=1, help="CPU build processes")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_study)
+
+    r = sub.add_parser(
+        "report", help="one report over finished study folders: every robot, the paper's trends",
+        description="Joins 'factory study' folders (e.g. reports/robots reports/resolution): Table "
+                    "I-III rows of every robot, F1 against grid size (resolution set) and against "
+                    "space usage (base set), error distances, with figures.")
+    r.add_argument("dirs", nargs="+", help="study folders (each with its report.md)")
+    r.add_argument("--out", default="reports/combined", help="report folder (default reports/combined)")
+    r.set_defaults(func=_cmd_report)

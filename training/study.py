@@ -22,9 +22,9 @@ import numpy as np
 from scipy import stats
 
 from evaluation import paper
-from evaluation.report import comparison_table, plot_curves, plot_fp_fn
+from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
 
-__all__ = ["STUDIES", "run_study"]
+__all__ = ["STUDIES", "run_study", "combined_report"]
 
 STUDIES = {"resolution": paper.RESOLUTION_SET,
            "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
@@ -83,27 +83,95 @@ def run_study(study: str, samples: int = 100_000, out: str | None = None, device
     return rows
 
 
-def _trend_lines(study: str, rows: dict) -> list[str]:
-    out = []
+def _f1_against_size(rows: dict) -> str | None:
     names = list(rows)
-    f1 = np.array([rows[n]["best_f1_pct"] for n in names])
+    if len(names) < 3:
+        return None
+    size = np.array([math.prod(paper.TABLE_I[n][1]) for n in names])
+    rho = stats.spearmanr(size, [rows[n]["best_f1_pct"] for n in names]).statistic
+    return (f"- F1 against grid size (paper: F1 falls as resolution rises): Spearman rho = {rho:.2f} "
+            f"over {len(names)} robots ({'agrees' if rho < 0 else 'does not agree'}).")
+
+
+def _f1_against_usage(rows: dict) -> str | None:
+    names = list(rows)
     usage = np.array([rows[n].get("space_usage_pct") or math.nan for n in names])
+    if len(names) < 3 or not np.isfinite(usage).all():
+        return None
+    rho = stats.spearmanr(usage, [rows[n]["best_f1_pct"] for n in names]).statistic
+    return (f"- F1 against space usage (paper: positively correlated in the base set): "
+            f"Spearman rho = {rho:.2f} over {len(names)} robots ({'agrees' if rho > 0 else 'does not agree'}).")
+
+
+def _within3(rows: dict) -> str:
     within3 = [np.nanmin([math.nan if rows[n].get(k) is None else rows[n][k]
-                          for k in ("fp_within3_pct", "fn_within3_pct")]) for n in names]
-    if study == "resolution":
-        size = np.array([math.prod(paper.TABLE_I[n][1]) for n in names])
-        if len(names) >= 3:
-            rho = stats.spearmanr(size, f1).statistic
-            out.append(f"- F1 against grid size (paper: F1 falls as resolution rises): Spearman "
-                       f"rho = {rho:.2f} over {len(names)} robots "
-                       f"({'agrees' if rho < 0 else 'does not agree'}).")
-    if len(names) >= 3 and np.isfinite(usage).all():
-        rho = stats.spearmanr(usage, f1).statistic
-        out.append(f"- F1 against space usage (paper: positively correlated in the base set): "
-                   f"Spearman rho = {rho:.2f} ({'agrees' if rho > 0 else 'does not agree'}).")
-    out.append("- Errors within 3 voxels of the true surface (paper: almost all, except kuka80 "
-               "and planar): " + ", ".join(f"{n} {w:.0f} %" for n, w in zip(names, within3)) + ".")
-    return out
+                          for k in ("fp_within3_pct", "fn_within3_pct")]) for n in rows]
+    return ("- Errors within 3 voxels of the true surface, the smaller of FP and FN (paper: almost all, "
+            "except kuka80 and planar): " + ", ".join(f"{n} {w:.0f} %" for n, w in zip(rows, within3)) + ".")
+
+
+def _trend_lines(study: str, rows: dict) -> list[str]:
+    lines = [_f1_against_size(rows) if study == "resolution" else None, _f1_against_usage(rows),
+             _within3(rows)]
+    return [ln for ln in lines if ln]
+
+
+def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
+    """One report over finished study folders (``factory study`` outputs): every robot they
+    hold in Table I's order, the paper's three trends checked on the set each is about (F1
+    against grid size on the resolution set, F1 against space usage on the base set, error
+    distances on all), and two figures. A robot in several folders is taken from the first."""
+    rows, source = {}, {}
+    headers = []
+    for d in map(Path, dirs):
+        report = d / "report.md"
+        if not report.exists():
+            raise ValueError(f"{d}: not a finished study folder (no report.md); run 'factory study' first")
+        head = [ln.rstrip() for ln in report.read_text().splitlines()
+                if ln.startswith(("Command:", "Commit:", "Card:", "Samples per robot:"))]
+        headers.append((d, head))
+        for f in sorted(d.glob("*/summary.json")):
+            name = f.parent.name
+            if name in paper.TABLE_I and name not in rows:
+                rows[name], source[name] = json.loads(f.read_text()), d.name
+    if not rows:
+        raise ValueError(f"no robot summaries under {', '.join(dirs)}")
+    rows = {n: rows[n] for n in paper.TABLE_I if n in rows}
+    res = {n: r for n, r in rows.items() if n in paper.RESOLUTION_SET}
+    base = {n: r for n, r in rows.items() if n in paper.BASE_SET}
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    figs = []
+    if base:
+        plot_points({n: (r["space_usage_pct"], r["best_f1_pct"]) for n, r in base.items()},
+                    root / "f1_vs_space_usage.png", "space usage (%)", "best F1 (%)",
+                    "base set: F1 against space usage",
+                    paper_points={n: (paper.TABLE_I[n][3], f1) for n, (f1, _) in paper.TEXT["f1"].items()})
+        figs.append("f1_vs_space_usage.png")
+    if res:
+        plot_points({n: (math.prod(paper.TABLE_I[n][1]), r["best_f1_pct"]) for n, r in res.items()},
+                    root / "f1_vs_grid_size.png", "voxels in the grid", "best F1 (%)",
+                    "resolution set: F1 against grid size", logx=True)
+        figs.append("f1_vs_grid_size.png")
+    missing = [n for n in paper.TABLE_I if n not in rows]
+    lines = ["# Our trends against the paper's (both studies)", ""]
+    if command:
+        lines += [f"Command: `{command}`  ", f"Commit: `{_git_commit()}`", ""]
+    lines += ["Sources:", ""]
+    for d, head in headers:
+        lines.append(f"- `{d.name}`: " + "; ".join(h.rstrip(" ") for h in head))
+    lines += ["", "## Every robot of Table I, ours beside the paper's", "",
+              comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
+              "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
+              + (f" Missing: {', '.join(missing)}." if missing else ""), "",
+              "## The paper's trends on our numbers", ""]
+    trends = [_f1_against_size(res) if res else None, _f1_against_usage(base) if base else None,
+              _within3(rows)]
+    lines += [t for t in trends if t]
+    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    path = root / "report.md"
+    path.write_text("\n".join(lines))
+    return path
 
 
 def _write(study, root: Path, rows, metrics, device, samples, command, model):
