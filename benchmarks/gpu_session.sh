@@ -1,6 +1,6 @@
 #!/bin/bash
 # One GPU session's measurements (run on the lent machine after .gpu setup; see docs/benchmarks.md).
-#   bash benchmarks/gpu_session.sh A|A2|A3|Q0|Q2|Q3|F|T|B|C   -> logs under $OUT
+#   bash benchmarks/gpu_session.sh A|A2|Q0|Q2|Q3|F|T|B|C   -> logs under $OUT
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD FACTORY_ASSET_CACHE=/tmp/assets PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -12,6 +12,11 @@ diag() {
   for c in "$@"; do
     timeout "$limit" python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
   done | tee "$OUT/diag.txt"
+}
+
+# the CUDA cases of the test suite (they skip without a GPU)
+cuda_tests() {
+  python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
 }
 
 # the 100k sawyer build (issue 4), its wall time, info and verification: build_sawyer_100k BUILD_S VERIFY_S
@@ -31,7 +36,7 @@ build_sawyer_100k() {
 
 case "${1:-A}" in
 A)  # A: CUDA tests, CUDA == CPU hashes, kernel bench; A2: the 100k build
-  python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
+  cuda_tests
   bash benchmarks/gpu_diag.sh 2>&1 | grep "^|" | tee "$OUT/diag.txt"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --device cpu --naive 0 \
       2>&1 | grep -v release_now | tail -8 | tee "$OUT/bench.txt"
@@ -49,8 +54,8 @@ print('torchrun world 1 == plain build, first 20000 samples:', np.array_equal(a.
   ;;
 Q2) # all that fits a short device window: hashes and samples/s, the 100k build, then CUDA tests
   bash benchmarks/gpu_session.sh Q0
-  bash benchmarks/gpu_session.sh A3
-  python -m pytest -q -p no:cacheprovider -k cuda tests/ 2>&1 | tail -3 | tee "$OUT/pytest_cuda.txt"
+  build_sawyer_100k 600 600
+  cuda_tests
   ;;
 Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about 3 minutes)
   diag 60 "sawyer base 256" "kuka80 base 8" "sawyer sparse 4096" "kuka80 sparse 512"
@@ -59,7 +64,7 @@ Q3) # the least that tells: CUDA == CPU hashes, samples/s, the 100k build (about
 F)  # after the float64-FK fix: CUDA == CPU hashes on the case that differed, the CUDA tests
     # (not run since the tree kernels' later steps), the 100k build
   diag 150 "kuka80 sparse 512" "sawyer sparse 4096"
-  python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -4 | tee "$OUT/pytest_cuda.txt"
+  cuda_tests
   build_sawyer_100k 100 30
   ;;
 T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to early stop, resumable
@@ -77,9 +82,6 @@ Q0)
        "kuka80 sparse 512"
   python -m factory bench --robot sawyer --robot kuka80 --robot ur5 --device cuda:0 --naive 0 2>&1 | grep "^|" \
       | tee "$OUT/bench.txt"
-  ;;
-A3) # the 100k build and its verification
-  build_sawyer_100k 600 600
   ;;
 B)
   python -m factory.bench --space-usage --device cuda --samples 100000 2>&1 | grep "|" | tee "$OUT/space_usage.txt"

@@ -165,7 +165,6 @@ def test_other_spec_refused_without_overwrite(reference, tmp_path):
     assert open_dataset(reference.path).is_complete  # nothing lost
 
 
-
 def test_store_of_an_older_generator_is_neither_resumed_nor_recomputed(reference, tmp_path):
     """A store written before the float64-FK change (no ``generator`` in its spec) is revision 1:
     resuming it would mix revisions in one store, recomputing it would report false corruption."""
@@ -186,6 +185,7 @@ def test_store_of_an_older_generator_is_neither_resumed_nor_recomputed(reference
     with pytest.raises(ValueError, match="generator revision 1"):
         verify(old, recompute=1, device="cpu", quiet=True)
     assert verify(reference.path, recompute=1, device="cpu", quiet=True) == []
+
 
 def test_certified_contains_finer_sweep():
     n = 6

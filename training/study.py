@@ -159,7 +159,7 @@ def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
         lines += [f"Command: `{command}`  ", f"Commit: `{_git_commit()}`", ""]
     lines += ["Sources:", ""]
     for d, head in headers:
-        lines.append(f"- `{d.name}`: " + "; ".join(h.rstrip(" ") for h in head))
+        lines.append(f"- `{d.name}`: " + "; ".join(head))
     lines += ["", "## Every robot of Table I, ours beside the paper's", "",
               comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
