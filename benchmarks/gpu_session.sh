@@ -1,6 +1,6 @@
 #!/bin/bash
 # One GPU session's measurements (run on the lent machine after .gpu setup; see docs/benchmarks.md).
-#   bash benchmarks/gpu_session.sh A|A2|Q0|Q2|Q3|F|T|B|C   -> logs under $OUT
+#   bash benchmarks/gpu_session.sh A|A2|Q0|Q2|Q3|F|G|P|T|B|C   -> logs under $OUT
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD FACTORY_ASSET_CACHE=/tmp/assets PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -11,7 +11,7 @@ diag() {
   local limit=$1; shift
   for c in "$@"; do
     timeout "$limit" python benchmarks/gpu_diag.py $c 2>&1 | grep "^|" || echo "| $c | failed |"
-  done | tee "$OUT/diag.txt"
+  done | tee -a "$OUT/diag.txt"
 }
 
 # the CUDA cases of the test suite (they skip without a GPU)
@@ -76,6 +76,38 @@ T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to earl
   echo "train rc $?"; grep -v release_now "$OUT/train.log" | tail -4
   tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
   cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
+  ;;
+G)  # one call that leaves the GPU busy: CUDA == CPU hashes, the 100k build (timed alone), the
+    # training bench, then the paper network to early stop (issue 5) and both studies (issue 7)
+    # in the background, then the CUDA tests; P polls them on the same machine (lease: 30 min)
+  diag 150 "kuka80 sparse 512"
+  build_sawyer_100k 100 60
+  python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
+  mkdir -p /tmp/bg/out
+  setsid nohup python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
+      --max-minutes "${MINUTES:-22}" --save-every 10 --no-progress > /tmp/bg/train.log 2>&1 < /dev/null &
+  for s in robots resolution; do
+    OUT=/tmp/bg/out LIMIT=1500 setsid nohup bash benchmarks/gpu_studies.sh $s > /tmp/bg/$s.txt 2>&1 < /dev/null &
+  done
+  diag 150 "sawyer sparse 4096"
+  cuda_tests
+  WAIT=${WAIT:-60} bash benchmarks/gpu_session.sh P
+  ;;
+P)  # the background work of G: waits up to WAIT s (returns when all finished), prints, copies
+  end=$((SECONDS + ${WAIT:-400}))
+  while [ $SECONDS -lt $end ] && pgrep -f -- "-m factory (train|study)" > /dev/null; do sleep 5; done
+  pgrep -fa -- "-m factory (train|study)" | cut -c1-120
+  echo "--- train"; grep -v release_now /tmp/bg/train.log | tail -3; tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
+  for s in robots resolution; do echo "--- $s"; tail -3 /tmp/bg/$s.txt; grep -v release_now /tmp/bg/out/study_$s.log | tail -2; done
+  cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
+  if [ -f /tmp/study-robots/report.md ] && [ -f /tmp/study-resolution/report.md ] && [ ! -d /tmp/study-combined ]; then
+    OUT=/tmp/bg/out bash benchmarks/gpu_studies.sh combined
+  fi
+  for s in robots resolution; do  # the reports so far (a running study writes its report at the end)
+    python -c "import shutil; shutil.copytree('/tmp/study-$s', '$OUT/$s', dirs_exist_ok=True,
+      ignore=shutil.ignore_patterns('data', '*.pt', 'tb', '*.zarr'))" 2>/dev/null
+  done
+  cp -r /tmp/bg/out/. "$OUT/" 2>/dev/null; true
   ;;
 Q0)
   diag 120 "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \
