@@ -80,8 +80,14 @@ T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to earl
 G)  # one call that leaves the GPU busy: CUDA == CPU hashes, the 100k build (timed alone), the
     # training bench, then the paper network to early stop (issue 5) and both studies (issue 7)
     # in the background, then the CUDA tests; P polls them on the same machine (lease: 30 min)
+  bash benchmarks/gpu_session.sh G1
+  bash benchmarks/gpu_session.sh G2
+  ;;
+G1) # G's first half (a call that returns sooner: machines are sometimes taken back mid-call)
   diag 150 "kuka80 sparse 512"
   build_sawyer_100k 100 60
+  ;;
+G2) # G's second half, after G1 on the same machine
   python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
   mkdir -p /tmp/bg/out
   setsid nohup python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
