@@ -89,15 +89,18 @@ G1) # G's first half (a call that returns sooner: machines are sometimes taken b
   ;;
 G2) # G's second half, after G1 on the same machine
   python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep "|" | tee "$OUT/train_bench.txt"
+  bash benchmarks/gpu_session.sh BG
+  diag 150 "sawyer sparse 4096"
+  cuda_tests
+  WAIT=${WAIT:-60} bash benchmarks/gpu_session.sh P
+  ;;
+BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine)
   mkdir -p /tmp/bg/out
-  setsid nohup python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
+  setsid nohup python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device "${DEVICE:-cuda}" --resume \
       --max-minutes "${MINUTES:-22}" --save-every 10 --no-progress > /tmp/bg/train.log 2>&1 < /dev/null &
   for s in robots resolution; do
     OUT=/tmp/bg/out LIMIT=1500 setsid nohup bash benchmarks/gpu_studies.sh $s > /tmp/bg/$s.txt 2>&1 < /dev/null &
   done
-  diag 150 "sawyer sparse 4096"
-  cuda_tests
-  WAIT=${WAIT:-60} bash benchmarks/gpu_session.sh P
   ;;
 P)  # the background work of G: waits up to WAIT s (returns when all finished), prints, copies
   end=$((SECONDS + ${WAIT:-400}))

@@ -3,7 +3,7 @@
 # same warm machine (a rerun skips finished builds, runs and evaluations).
 #   bash benchmarks/gpu_studies.sh robots|resolution|combined   -> report under $OUT/<study>
 # SAMPLES and MINUTES (training budget per robot) scale it to the device time at hand; the
-# report records the exact command.
+# report records the exact command. DEVICE=cpu (and a tiny SAMPLES) rehearses it here.
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD FACTORY_ASSET_CACHE=/tmp/assets PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -18,7 +18,7 @@ case $S in
   resolution) N=${SAMPLES:-10000}; M=${MINUTES:-0.75} ;;
 esac
 D=/tmp/study-$S
-timeout "${LIMIT:-540}" python -m factory study "$S" --samples "$N" --max-minutes "$M" --device cuda \
+timeout "${LIMIT:-540}" python -m factory study "$S" --samples "$N" --max-minutes "$M" --device "${DEVICE:-cuda}" \
     --out "$D" --no-progress > "$OUT/study_$S.log" 2>&1
 echo "study $S rc $? (124: stopped by the time limit; rerun to resume)"
 grep -v release_now "$OUT/study_$S.log" | tail -4

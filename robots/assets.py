@@ -24,6 +24,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from filelock import FileLock
+
 __all__ = ["AssetError", "WheelSource", "SOURCES", "asset_root", "cache_dir"]
 
 MODEL_SUFFIXES = (".urdf", ".xacro", ".gazebo", ".stl", ".dae", ".obj")
@@ -102,11 +104,22 @@ def asset_root(package: str) -> Path:
     marker = root / ".complete.json"
     want = {"package": src.package, "version": src.version, "sha256": src.sha256,
             "prefixes": list(src.prefixes), "suffixes": list(MODEL_SUFFIXES)}
-    if marker.exists() and json.loads(marker.read_text()) == want:
+    if _complete(marker, want):
         return root
-    wheel = _find_or_download(src)
-    _extract(src, wheel, root, want)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    # one fetcher per package at a time: processes started together (a study's builds, DataLoader
+    # workers) wait for the first one instead of extracting over each other's files
+    with FileLock(str(root) + ".lock"):
+        if not _complete(marker, want):
+            _extract(src, _find_or_download(src), root, want)
     return root
+
+
+def _complete(marker: Path, want: dict) -> bool:
+    try:
+        return json.loads(marker.read_text()) == want
+    except (OSError, ValueError):
+        return False
 
 
 def _sha256(path: Path) -> str:
@@ -145,16 +158,19 @@ def _find_or_download(src: WheelSource) -> Path:
 def _extract(src: WheelSource, wheel: Path, root: Path, record: dict) -> None:
     from tqdm import tqdm
 
-    staging = root.with_name(root.name + ".partial")
-    shutil.rmtree(staging, ignore_errors=True)
-    with zipfile.ZipFile(wheel) as zf:
-        members = [
-            m for m in zf.namelist()
-            if m.startswith(src.prefixes) and m.lower().endswith(MODEL_SUFFIXES)
-        ]
-        for m in tqdm(members, desc=f"extracting {src.spec}", unit="file", file=sys.stderr):
-            zf.extract(m, staging)
-    (staging / ".complete.json").write_text(json.dumps(record))
+    staging = Path(tempfile.mkdtemp(prefix=root.name + ".partial-", dir=root.parent))
+    try:
+        with zipfile.ZipFile(wheel) as zf:
+            members = [
+                m for m in zf.namelist()
+                if m.startswith(src.prefixes) and m.lower().endswith(MODEL_SUFFIXES)
+            ]
+            for m in tqdm(members, desc=f"extracting {src.spec}", unit="file", file=sys.stderr):
+                zf.extract(m, staging)
+        (staging / ".complete.json").write_text(json.dumps(record))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     shutil.rmtree(root, ignore_errors=True)
     staging.rename(root)  # atomic: a half extraction is never taken for a complete one
     if wheel.parent.name.startswith("factory-wheel-"):

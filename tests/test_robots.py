@@ -220,3 +220,55 @@ def test_certified_levers_bound_motion():
         step = (x[:, 1:] - x[:, :-1]).norm(dim=2).max(-1).values
         assert (step <= bound + 1e-6).all()
     assert math.isfinite(robot.levers.sum())
+
+
+_FETCH = """
+import sys
+import time
+from pathlib import Path
+from robots import assets
+assets.SOURCES["fake-models"] = assets.WheelSource("fake-models", "1.0", sys.argv[1], "MIT", ("fake/models/",))
+Path(sys.argv[3] + ".ready").touch()
+while not Path(sys.argv[3]).exists():  # start together
+    time.sleep(0.005)
+root = assets.asset_root("fake-models")
+ok = sum((root / "fake" / "models" / f"m{i}.urdf").read_text() == f"model {i}" for i in range(int(sys.argv[2])))
+print(ok)
+"""
+
+
+def test_concurrent_asset_fetches_all_see_every_file(tmp_path):
+    """Processes that fetch one package into an empty cache at the same time (a study's builds,
+    DataLoader workers) each get the whole extraction: one extracts, the others wait for it."""
+    import hashlib
+    import os
+    import subprocess
+    import sys
+    import time
+    import zipfile
+
+    n = 3000
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    whl = wheels / "fake_models-1.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as zf:
+        for i in range(n):
+            zf.writestr(f"fake/models/m{i}.urdf", f"model {i}")
+        zf.writestr("fake/README.txt", "not a model file")
+    sha = hashlib.sha256(whl.read_bytes()).hexdigest()
+    env = {**os.environ, "FACTORY_WHEEL_DIR": str(wheels), "FACTORY_ASSET_CACHE": str(tmp_path / "cache"),
+           "PYTHONPATH": str(Path(__file__).parents[1])}
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", _FETCH, sha, str(n), f"{go}{k}"], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for k in range(4)]
+    deadline = time.monotonic() + 120
+    while not all(Path(f"{go}{k}.ready").exists() for k in range(4)) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for k in range(4):
+        Path(f"{go}{k}").touch()
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, [e[-300:] for _, e in outs]
+    assert [int(o.split()[-1]) for o, _ in outs] == [n] * 4
+    cache = tmp_path / "cache"
+    assert sorted(p.name for p in cache.iterdir() if p.is_dir()) == ["fake-models-1.0"]  # no staging left
+    assert not (cache / "fake-models-1.0" / "fake" / "README.txt").exists()
