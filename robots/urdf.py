@@ -200,7 +200,13 @@ def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimes
         with np.load(cached) as z:
             return trimesh.Trimesh(z["vertices"], z["faces"], process=False)
     if not path.exists():
-        raise URDFError(f"{urdf_path}: {element}: mesh file {path} not found")
+        from .assets import cache_dir
+
+        hint = ""
+        if cache_dir().resolve() in path.resolve().parents:  # a fetched model missing a file
+            top = cache_dir() / path.resolve().relative_to(cache_dir().resolve()).parts[0]
+            hint = f" (a damaged asset cache: delete {top} and it is fetched again)"
+        raise URDFError(f"{urdf_path}: {element}: mesh file {path} not found{hint}")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise URDFError(f"{urdf_path}: {element}: unsupported mesh format {path.suffix!r}")
     try:

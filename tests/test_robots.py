@@ -202,6 +202,20 @@ def test_bad_urdfs(tmp_path, case, match):
     assert str(p) in str(err.value)
 
 
+def test_missing_mesh_in_the_asset_cache_says_how_to_refetch(tmp_path, monkeypatch):
+    """A model in the asset cache that lost a mesh file: the error names the package folder to delete."""
+    monkeypatch.setenv("FACTORY_ASSET_CACHE", str(tmp_path / "cache"))
+    pkg = tmp_path / "cache" / "mini-1.0"
+    pkg.mkdir(parents=True)
+    p = _mini(pkg, geom='<mesh filename="meshes/none.stl"/>')
+    with pytest.raises(URDFError, match=f"not found .*delete {pkg}") as err:
+        load_robot(UserRobot(str(p), "base", "b", (8, 8, 8), 0.05))
+    assert str(p) in str(err.value)
+    outside = _mini(tmp_path, geom='<mesh filename="meshes/none.stl"/>')
+    with pytest.raises(URDFError, match="none.stl not found$"):
+        load_robot(UserRobot(str(outside), "base", "b", (8, 8, 8), 0.05))
+
+
 def test_unknown_preset_lists_presets():
     with pytest.raises(ValueError, match="presets: kuka10, kuka15"):
         load_robot("r2d2")
