@@ -159,6 +159,7 @@ def _extract(src: WheelSource, wheel: Path, root: Path, record: dict) -> None:
     from tqdm import tqdm
 
     staging = Path(tempfile.mkdtemp(prefix=root.name + ".partial-", dir=root.parent))
+    staging.chmod(0o755)  # mkdtemp's 0700 would hide a shared cache from other users
     try:
         with zipfile.ZipFile(wheel) as zf:
             members = [
