@@ -113,10 +113,9 @@ P)  # the background work of G: waits up to WAIT s (returns when all finished), 
     OUT=/tmp/bg/out bash benchmarks/gpu_studies.sh combined
   fi
   for s in robots resolution; do  # the reports so far (a running study writes its report at the end)
-    python -c "import shutil; shutil.copytree('/tmp/study-$s', '$OUT/$s', dirs_exist_ok=True,
-      ignore=shutil.ignore_patterns('data', '*.pt', 'tb', '*.zarr'))" 2>/dev/null
+    bash benchmarks/gpu_studies.sh copy $s
   done
-  cp -r /tmp/bg/out/. "$OUT/" 2>/dev/null; true
+  cp /tmp/bg/out/*.log "$OUT/" 2>/dev/null; cp -r /tmp/bg/out/combined "$OUT/" 2>/dev/null; true
   ;;
 Q0)
   diag 120 "sawyer base 256" "sawyer center 256" "ur5 base 64" "kuka80 base 8" "sawyer sparse 4096" \

@@ -89,6 +89,7 @@ def test_device_split_blocks_give_the_per_batch_batches(tiny_store, batch):
         np.testing.assert_array_equal(yb.numpy().astype(bool), want)
     assert sorted(torch.cat([r for _, _, r in b]).tolist()) == list(range(48))
 
+
 def test_device_split_same_batches_on_each_device(tiny_store, device):
     """The device's split (64 MB blocks on CUDA, one batch at a time on the CPU) serves the CPU's
     batches, and its unpacked targets are the store's grids."""
@@ -103,21 +104,11 @@ def test_device_split_same_batches_on_each_device(tiny_store, device):
         np.testing.assert_array_equal(yb.cpu().numpy().astype(bool), want)
 
 
-def test_training_loss_falls_on_each_device(tiny_store, tmp_path, device):
-    """The trainer on the device (fused Adam and TF32 on CUDA) learns the tiny store."""
-    s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "run"), model="paper", epochs=8,
-                          lr=3e-3, in_memory="yes", **{**SMALL, "device": device}))
-    import csv
-
-    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
-    assert len(rows) == 8 == s["epochs"]
-    assert float(rows[-1]["train_loss"]) < 0.7 * float(rows[0]["train_loss"])
-
-
 @pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no")])
-def test_loss_falls(tiny_store, tmp_path, model, in_memory):
+def test_loss_falls(tiny_store, tmp_path, model, in_memory, device):
+    """The trainer learns the tiny store on each device (fused Adam and TF32 on CUDA)."""
     s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,
-                          lr=3e-3, in_memory=in_memory, **SMALL))
+                          lr=3e-3, in_memory=in_memory, **{**SMALL, "device": device}))
     import csv
 
     rows = list(csv.DictReader(open(tmp_path / model / "log.csv")))

@@ -165,9 +165,7 @@ def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
               + (f" Missing: {', '.join(missing)}." if missing else ""), "",
               "## The paper's trends on our numbers", ""]
-    trends = [_f1_against_size(res) if res else None, _f1_against_usage(base) if base else None,
-              _within3(rows)]
-    lines += [t for t in trends if t]
+    lines += [t for t in (_f1_against_size(res), _f1_against_usage(base), _within3(rows)) if t]
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     path = root / "report.md"
     path.write_text("\n".join(lines))
