@@ -102,6 +102,23 @@ BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine
     OUT=/tmp/bg/out LIMIT=1500 setsid nohup bash benchmarks/gpu_studies.sh $s > /tmp/bg/$s.txt 2>&1 < /dev/null &
   done
   ;;
+H)  # a short lease after G1/G2 were measured: the 100k store, then in the background the paper
+    # network to early stop (MINUTES) and, after it, both studies scaled down (SAMPLES, SMIN)
+  build_sawyer_100k 100 60
+  mkdir -p /tmp/bg/out
+  setsid nohup bash -c "python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
+      --max-minutes ${MINUTES:-9} --save-every 10 --no-progress > /tmp/bg/train.log 2>&1;
+    for s in robots resolution; do
+      OUT=/tmp/bg/out SAMPLES=${SAMPLES:-5000} MINUTES=${SMIN:-0.25} LIMIT=1500 bash benchmarks/gpu_studies.sh \$s \
+        > /tmp/bg/\$s.txt 2>&1 &
+    done; wait" > /tmp/bg/chain.txt 2>&1 < /dev/null &
+  sleep 20; tail -3 /tmp/bg/train.log
+  ;;
+PT) # P, packed: a call returns at most 8 files, so everything P copies goes into one tarball
+  mkdir -p /tmp/pout; OUT=/tmp/pout bash benchmarks/gpu_session.sh P
+  cp /tmp/pout/log.csv /tmp/pout/summary.json "$OUT/" 2>/dev/null
+  tar czf "$OUT/p.tgz" -C /tmp/pout .; ls -la "$OUT"
+  ;;
 P)  # the background work of G: waits up to WAIT s (returns when all finished), prints, copies
   end=$((SECONDS + ${WAIT:-400}))
   while [ $SECONDS -lt $end ] && pgrep -f -- "-m factory (train|study)" > /dev/null; do sleep 5; done
