@@ -48,6 +48,24 @@ def test_batched_stream_equals_collated_samples(tiny_store, workers):
         assert torch.equal(xw, xg) and torch.equal(pw, pg) and torch.equal(rw, rg)
 
 
+@pytest.mark.parametrize("workers", [0, 2])
+def test_grouped_device_batches_are_the_batched_streams(tiny_store, workers):
+    """Workers handing over groups of batches change no batch: per worker, the batches of
+    ``batched``, unpacked to the store's grids."""
+    ds = open_dataset(tiny_store)
+    s = StoreStream(tiny_store, "train", seed=4, buffer_chunks=1)
+    s.set_epoch(2)
+    want = [(x, p, r) for x, p, r in DataLoader(s.batched(5), batch_size=None, num_workers=workers)]
+    got = list(s.device_batches("cpu", 5, workers, group_bytes=3 * 5 * ds.occupancy.shape[1]))
+    if workers:  # the workers' streams interleave per group, not per batch
+        want, got = (sorted(b, key=lambda t: t[2][0].item()) for b in (want, got))
+    assert len(got) == len(want) > 3
+    for (xw, pw, rw), (xg, yg, rg) in zip(want, got):
+        assert torch.equal(xw, xg) and torch.equal(rw, rg)
+        np.testing.assert_array_equal(yg.numpy().astype(bool),
+                                      ds.occupancy_grids(rw.numpy()).reshape(len(rw), -1))
+
+
 def test_inputs_are_the_stores_normalized_pairs(tiny_store):
     ds = open_dataset(tiny_store)
     x, packed, row = next(iter(StoreStream(tiny_store, "train", seed=0)))

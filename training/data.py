@@ -12,9 +12,10 @@ Inputs: each joint is mapped linearly from its limits [lower, upper] to [-1, 1];
 a pair is (norm(c0), norm(c1)). Every preset's joints have finite limits; linear scaling keeps
 a prismatic joint's metres and a revolute joint's radians on one scale, and it is invertible.
 
-Order: an epoch's order depends only on (seed, epoch): whole chunks are dealt to
-(rank, worker) streams, chunk order is shuffled, and samples are shuffled within a buffer of
-``buffer_chunks`` chunks. Every training sample appears exactly once per epoch across all
+Order: an epoch's order depends only on (seed, epoch): whole read units (a shard where the
+store is sharded, else a chunk: one Zarr call each, which costs more than its bytes) are dealt
+to (rank, worker) streams, their order is shuffled, and samples are shuffled within a buffer
+of ``buffer_chunks`` units. Every training sample appears exactly once per epoch across all
 workers and ranks. Ranks may get a few samples more or fewer; the trainer steps them together
 with DDP's ``Join`` (uneven inputs).
 """
@@ -84,7 +85,10 @@ class StoreStream(IterableDataset):
         self.path, self.split, self.seed, self.shuffle = path, split, seed, shuffle
         self.buffer_chunks = buffer_chunks
         self.rows = _split_range(ds, split)
-        self.chunk = int(ds.occupancy.chunks[0])
+        # the read unit: a whole shard is one Zarr call (and read 3x faster than its chunks
+        # one call each); chunks where the store is not sharded
+        shards = getattr(ds.occupancy, "shards", None)
+        self.chunk = int((shards or ds.occupancy.chunks)[0])
         self.voxels = int(np.prod(ds.grid_shape))
         self.offset, self.scale = normalizer(ds)
         r, w = _dist_rank_world()
@@ -97,7 +101,7 @@ class StoreStream(IterableDataset):
         self.epoch = epoch
 
     def chunks(self) -> list[tuple[int, int]]:
-        """Row ranges ``[a, b)`` of the split, one per store chunk it touches."""
+        """Row ranges ``[a, b)`` of the split, one per read unit it touches."""
         lo, hi = self.rows.start, self.rows.stop
         out = []
         for c in range(lo // self.chunk, -(-hi // self.chunk)):
@@ -131,7 +135,9 @@ class StoreStream(IterableDataset):
                                       (c1 - self.offset) * self.scale], 1)
         mine = self.rank_chunks(self.epoch)[wid::nw]
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
-        step = max(1, self.buffer_chunks)
+        # units per shuffle buffer, at most ~64 MB of packed grids (an 80^3 shard is 64 MB)
+        unit_bytes = self.chunk * self._ds.occupancy.shape[1]
+        step = max(1, min(self.buffer_chunks, (64 << 20) // unit_bytes))
         for g in range(0, len(mine), step):
             group = mine[g:g + step]
             occ = np.concatenate([self._ds.occupancy[a:b] for a, b in group])
@@ -168,17 +174,29 @@ class StoreStream(IterableDataset):
         other.batch = batch
         return other
 
-    def device_batches(self, device, batch: int, workers: int = 0):
+    def device_batches(self, device, batch: int, workers: int = 0, group_bytes: int | None = None):
         """``(x, y, rows)`` batches of this epoch through a DataLoader with ``workers``
-        processes: ``x (B, 2*dof)`` and ``y (B, V)`` float32 unpacked on ``device``."""
+        processes: ``x (B, 2*dof)`` and ``y (B, V)`` float32 unpacked on ``device``.
+
+        Workers hand over groups of whole batches (about ``group_bytes`` packed): a hand-over
+        costs about a millisecond in the main process whatever its size, so one per batch of
+        100 capped the stream near the step rate (default: 4 MB on CUDA; on the CPU, where the
+        unpacking is the cost, one batch). Each worker's batches are those of :meth:`batched`;
+        only the interleaving of workers is coarser."""
         from torch.utils.data import DataLoader
 
         cuda = torch.device(device).type == "cuda"
-        loader = DataLoader(self.batched(batch), batch_size=None, num_workers=workers,
+        if group_bytes is None:
+            group_bytes = (4 << 20) if cuda and workers else 0
+        nbytes = -(-self.voxels // 8)
+        per = batch * max(1, group_bytes // (nbytes * batch))
+        loader = DataLoader(self.batched(per), batch_size=None, num_workers=workers,
                             pin_memory=cuda)
-        for x, packed, rows in loader:
-            yield (x.to(device, non_blocking=True),
-                   unpack_bits_torch(packed.to(device, non_blocking=True), self.voxels), rows)
+        for xg, packed, rows in loader:
+            xg = xg.to(device, non_blocking=True)
+            yg = unpack_bits_torch(packed.to(device, non_blocking=True), self.voxels)
+            for b in range(0, len(xg), batch):
+                yield xg[b:b + batch], yg[b:b + batch], rows[b:b + batch]
 
 
 def collate(items):
