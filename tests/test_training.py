@@ -60,7 +60,7 @@ def test_grouped_device_batches_are_the_batched_streams(tiny_store, workers):
     if workers:  # the workers' streams interleave per group, not per batch
         want, got = (sorted(b, key=lambda t: t[2][0].item()) for b in (want, got))
     assert len(got) == len(want) > 3
-    for (xw, pw, rw), (xg, yg, rg) in zip(want, got):
+    for (xw, _pw, rw), (xg, yg, rg) in zip(want, got):
         assert torch.equal(xw, xg) and torch.equal(rw, rg)
         np.testing.assert_array_equal(yg.numpy().astype(bool),
                                       ds.occupancy_grids(rw.numpy()).reshape(len(rw), -1))
