@@ -108,6 +108,7 @@ H)  # a short lease after G1/G2 were measured: the 100k store, then in the backg
   mkdir -p /tmp/bg/out
   setsid nohup bash -c "python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
       --max-minutes ${MINUTES:-9} --save-every 10 --no-progress > /tmp/bg/train.log 2>&1;
+    python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep '|' > /tmp/bg/out/train_bench.log;
     for s in robots resolution; do
       OUT=/tmp/bg/out SAMPLES=${SAMPLES:-5000} MINUTES=${SMIN:-0.25} LIMIT=1500 bash benchmarks/gpu_studies.sh \$s \
         > /tmp/bg/\$s.txt 2>&1 &
