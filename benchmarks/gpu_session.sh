@@ -115,6 +115,26 @@ H)  # a short lease after G1/G2 were measured: the 100k store, then in the backg
     done; wait" > /tmp/bg/chain.txt 2>&1 < /dev/null &
   sleep 20; tail -3 /tmp/bg/train.log
   ;;
+S)  # both studies in one call, scaled to what the lease leaves (SAMPLES, SMIN, LIMIT s), packed
+    # into $OUT/studies.tgz every 20 s (a call stopped at its limit still returns $OUT)
+  python -m factory build --robot ur5 --samples 8 --device cuda --out /tmp/warm.zarr --no-progress > /dev/null 2>&1
+  for st in robots resolution; do
+    OUT=/tmp/bg/out SAMPLES=${SAMPLES:-4000} MINUTES=${SMIN:-0.15} LIMIT=${LIMIT:-300} \
+        bash benchmarks/gpu_studies.sh $st > /tmp/bg_$st.txt 2>&1 &
+  done
+  pack() {
+    mkdir -p /tmp/pout
+    for st in robots resolution; do OUT=/tmp/pout bash benchmarks/gpu_studies.sh copy $st; done
+    cp /tmp/bg/out/*.log /tmp/pout/ 2>/dev/null
+    tar czf "$OUT/.s.tgz" -C /tmp/pout . && mv "$OUT/.s.tgz" "$OUT/studies.tgz"
+  }
+  while [ -n "$(jobs -r)" ]; do sleep 20; pack; grep -h -c "" /tmp/bg/out/*.log 2>/dev/null | tr '\n' ' '; echo; done
+  if [ -f /tmp/study-robots/report.md ] && [ -f /tmp/study-resolution/report.md ]; then
+    python -m factory report /tmp/study-robots /tmp/study-resolution --out /tmp/study-combined 2>&1 | tail -1
+    cp -r /tmp/study-combined /tmp/pout/combined
+  fi
+  pack; cat /tmp/bg_robots.txt /tmp/bg_resolution.txt | tail -12
+  ;;
 PT) # P, packed: a call returns at most 8 files, so everything P copies goes into one tarball
   mkdir -p /tmp/pout; OUT=/tmp/pout bash benchmarks/gpu_session.sh P
   cp /tmp/pout/log.csv /tmp/pout/summary.json "$OUT/" 2>/dev/null

@@ -12,7 +12,7 @@ S=${1:?robots, resolution, combined or copy}
 # the report, figures and run summaries of study $1 so far; not the stores or checkpoints
 copy_report() {
   python -c "import shutil; shutil.copytree('/tmp/study-$1', '$OUT/$1', dirs_exist_ok=True,
-    ignore=shutil.ignore_patterns('data', '*.pt', 'tb', '*.zarr'))" 2>/dev/null
+    ignore=shutil.ignore_patterns('data', '*.pt', '*.tmp', 'tb', '*.zarr'))" 2>/dev/null
 }
 if [ "$S" = copy ]; then  # copy robots|resolution: what a running or finished study has written
   copy_report "${2:?robots or resolution}"
