@@ -102,14 +102,14 @@ BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine
     OUT=/tmp/bg/out LIMIT=1500 setsid nohup bash benchmarks/gpu_studies.sh $s > /tmp/bg/$s.txt 2>&1 < /dev/null &
   done
   ;;
-H)  # a short lease after G1/G2 were measured: the 100k store, then in the background the paper
-    # network to early stop (MINUTES) and, after it, both studies scaled down (SAMPLES, SMIN)
+H)  # issue 5 alone: the 100k store, then in the background the paper network to early stop
+    # (MINUTES), the training bench and, with STUDIES=1, both studies (SAMPLES, SMIN); PT polls
   build_sawyer_100k 100 60
   mkdir -p /tmp/bg/out
   setsid nohup bash -c "python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
       --max-minutes ${MINUTES:-9} --save-every 10 --no-progress > /tmp/bg/train.log 2>&1;
     python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep '|' > /tmp/bg/out/train_bench.log;
-    for s in robots resolution; do
+    [ ${STUDIES:-0} = 1 ] && for s in robots resolution; do
       OUT=/tmp/bg/out SAMPLES=${SAMPLES:-5000} MINUTES=${SMIN:-0.25} LIMIT=1500 bash benchmarks/gpu_studies.sh \$s \
         > /tmp/bg/\$s.txt 2>&1 &
     done; wait" > /tmp/bg/chain.txt 2>&1 < /dev/null &
