@@ -103,8 +103,11 @@ BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine
   done
   ;;
 H)  # issue 5 alone: the 100k store, then in the background the paper network to early stop
-    # (MINUTES), the training bench and, with STUDIES=1, both studies (SAMPLES, SMIN); PT polls
+    # (MINUTES), the training bench and, with STUDIES=1, both studies (SAMPLES, SMIN); PT polls.
+    # First the build on a fresh kernel cache (its compile time is part of the figure) and one
+    # CUDA == CPU hash (block size and no-adjoint module options since the last GPU check)
   build_sawyer_100k 100 60
+  diag 120 "kuka80 sparse 512"
   mkdir -p /tmp/bg/out
   setsid nohup bash -c "python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
       --max-minutes ${MINUTES:-9} --save-every 10 --no-progress > /tmp/bg/train.log 2>&1;

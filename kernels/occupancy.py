@@ -46,7 +46,10 @@ _BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on 
 wp.config.quiet = True
 # no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
 # threshold decisions (distance against w/2, the separating axes) agree across devices
-wp.set_module_options({"fuse_fp": False})
+# one block size for every launch of the module: Warp compiles a module once per block size
+# it is launched with (~11 s each on a fresh H100 machine), so the sparse sweep's 64 is the
+# default; and no adjoint code (nothing here is differentiated): half the compile time
+wp.set_module_options({"fuse_fp": False, "block_dim": _BLOCK_DIM, "enable_backward": False})
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -735,8 +738,7 @@ def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep):
         # the inside part asks only links deep enough to hold a voxel no surface reaches
         links = np.arange(L) if sw.stage == 0 else deep
         for mapping, total in _round_launches(c, links, box_lo, box_hi, dev, _MAX_THREADS):
-            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev,
-                      block_dim=_BLOCK_DIM)
+            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev)
 
 
 def _round_launches(c, links, box_lo, box_hi, dev, limit):

@@ -178,10 +178,11 @@ class StoreStream(IterableDataset):
         """``(x, y, rows)`` batches of this epoch through a DataLoader with ``workers``
         processes: ``x (B, 2*dof)`` and ``y (B, V)`` float32 unpacked on ``device``.
 
-        Workers hand over groups of whole batches (about ``group_bytes`` packed): a hand-over
-        costs about a millisecond in the main process whatever its size, so one per batch of
-        100 capped the stream near the step rate (default: 4 MB on CUDA; on the CPU, where the
-        unpacking is the cost, one batch). Each worker's batches are those of :meth:`batched`;
+        Workers hand over groups of whole batches (about ``group_bytes`` packed; default 4 MB
+        on CUDA, and on the CPU, where the unpacking is the cost, one batch): a hand-over costs
+        the main process about the same whatever its size, and one per batch of 100 held eight
+        workers at the step rate (H100, sawyer: 59k samples/s; 191k with groups and shard reads,
+        docs/benchmarks.md). Each worker's batches are those of :meth:`batched`;
         only the interleaving of workers is coarser."""
         from torch.utils.data import DataLoader
 
