@@ -4,7 +4,7 @@
 
 CASE: base (overlap, default layout), sparse / dense (that layout), center,
 certified / center-certified (the certified time mode), median / lbvh (another BVH builder),
-bd64 / bd128 (CUDA block size of the sparse sweeps), profile (base, then Warp's per-kernel
+bd64 / bd128 (CUDA block size of the module's launches), profile (base, then Warp's per-kernel
 CUDA timings). DEVICE cpu gives the CPU figures and hashes to compare with. The timing
 starts after a 2-sample warm-up (module load, the links' lookups).
 """
@@ -31,7 +31,7 @@ meshes = gen.meshes
 if case in ("median", "lbvh"):  # another BVH builder (timing; lbvh may overflow the stack)
     meshes = LinkMeshes([(m.vertices, m.faces) for m in gen.robot.meshes], device=gen.device, bvh=case)
 if case.startswith("bd"):
-    kernels.occupancy._BLOCK_DIM = int(case[2:])
+    wp.set_module_options({"block_dim": int(case[2:])}, module=kernels.occupancy)
 sem = "center" if case.startswith("center") else gen.spec.semantics
 layout = case if case in ("sparse", "dense") else "auto"
 (P, pad), = _pose_batches(gen, 0, samples)
