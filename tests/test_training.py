@@ -66,6 +66,16 @@ def test_grouped_device_batches_are_the_batched_streams(tiny_store, workers):
                                       ds.occupancy_grids(rw.numpy()).reshape(len(rw), -1))
 
 
+@pytest.mark.parametrize("workers", [0, 2])
+def test_bench_streams_a_whole_epoch(tiny_store, workers):
+    """The data-path benchmark times every training sample of an epoch, once."""
+    from training.bench import stream_rates
+
+    n, whole, steady = stream_rates(tiny_store, "cpu", 5, workers)
+    assert n == 48
+    assert 0 < whole < float("inf") and 0 < steady < float("inf")
+
+
 def test_inputs_are_the_stores_normalized_pairs(tiny_store):
     ds = open_dataset(tiny_store)
     x, packed, row = next(iter(StoreStream(tiny_store, "train", seed=0)))

@@ -19,7 +19,24 @@ from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .trainer import TrainConfig, _loss, make_optimizer
 
-__all__ = ["data_rates", "main"]
+__all__ = ["data_rates", "main", "stream_rates"]
+
+
+def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int, float, float | None]:
+    """One whole training epoch streamed from the store: ``(samples, samples/s over the epoch
+    as the trainer sees it (the workers start in it), samples/s from the first batch on)``."""
+    n = n_first = 0
+    t_first = None
+    _sync(device)
+    t0 = time.perf_counter()
+    for xb, _yb, _ in StoreStream(path, "train").device_batches(device, batch, workers):
+        if t_first is None:
+            _sync(device)
+            t_first, n_first = time.perf_counter(), len(xb)
+        n += len(xb)
+    _sync(device)
+    t1 = time.perf_counter()
+    return n, n / (t1 - t0), ((n - n_first) / (t1 - t_first) if n > n_first else None)
 
 
 def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, workers: int = 4,
@@ -57,19 +74,10 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
         rows.append(("in-memory device split (shuffled, unpacked on device)",
                      n / (time.perf_counter() - t0)))
     for w in sorted({0, workers}):
-        # timed from the first batch on: worker start-up is paid once per epoch, not per batch
-        n, t0 = -1, None
-        for xb, _yb, _ in StoreStream(path, "train").device_batches(device, batch, w):
-            if t0 is None:
-                _sync(device)
-                n, t0 = 0, time.perf_counter()
-                continue
-            n += len(xb)
-            if n >= 50_000:
-                break
-        _sync(device)
-        rows.append((f"Zarr stream, {w} DataLoader workers (unpacked on device)",
-                     n / (time.perf_counter() - t0)))
+        n, whole, steady = stream_rates(path, device, batch, w)
+        rows.append((f"Zarr stream, {w} DataLoader workers, whole epoch (unpacked on device)", whole))
+        if steady is not None:
+            rows.append((f"Zarr stream, {w} DataLoader workers, after the first batch", steady))
     timing = prediction_timing(net.eval(), dof, voxels, device)
     return rows, train_rate, timing
 
