@@ -66,6 +66,26 @@ def test_grouped_device_batches_are_the_batched_streams(tiny_store, workers):
                                       ds.occupancy_grids(rw.numpy()).reshape(len(rw), -1))
 
 
+def test_persistent_workers_follow_the_epoch(tiny_store):
+    """device_batches keeps its workers across epochs; each epoch is still that epoch's: the
+    batches a fresh stream set to it gives, every training row once."""
+    s = StoreStream(tiny_store, "train", seed=6, buffer_chunks=1)
+    orders = []
+    for epoch in (0, 1, 2):
+        s.set_epoch(epoch)
+        got = list(s.device_batches("cpu", 5, workers=2))
+        fresh = StoreStream(tiny_store, "train", seed=6, buffer_chunks=1)
+        fresh.set_epoch(epoch)
+        want = list(fresh.device_batches("cpu", 5, workers=2))
+        assert len(got) == len(want)
+        for (xw, yw, rw), (xg, yg, rg) in zip(want, got):
+            assert torch.equal(xw, xg) and torch.equal(yw, yg) and torch.equal(rw, rg)
+        orders.append(torch.cat([r for _, _, r in got]).tolist())
+        assert sorted(orders[-1]) == list(range(48))
+    assert len(s._loaders) == 1, "one loader, its workers kept"
+    assert orders[0] != orders[1] != orders[2]
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_bench_streams_a_whole_epoch(tiny_store, workers):
     """The data-path benchmark times every training sample of an epoch, once."""

@@ -93,12 +93,22 @@ class StoreStream(IterableDataset):
         self.offset, self.scale = normalizer(ds)
         r, w = _dist_rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
-        self.epoch = 0
+        # the epoch in shared memory: persistent DataLoader workers (device_batches) keep their
+        # copy of the stream across epochs and read it from there
+        self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
         self.batch = None  # see batched()
         self._ds = None
+        self._loaders = {}
+
+    def __getstate__(self):  # what a worker gets: no loaders (nor their worker processes)
+        return {**self.__dict__, "_loaders": {}}
+
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch[0])
 
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+        self._epoch[0] = epoch
 
     def chunks(self) -> list[tuple[int, int]]:
         """Row ranges ``[a, b)`` of the split, one per read unit it touches."""
@@ -170,8 +180,9 @@ class StoreStream(IterableDataset):
     def batched(self, batch: int) -> StoreStream:
         """The same stream yielding ``(x, packed, rows)`` batches of ``batch`` samples: the
         batches a ``DataLoader(stream, batch_size=batch)`` makes, much faster."""
-        other = copy.copy(self)
+        other = copy.copy(self)  # shares the epoch
         other.batch = batch
+        other._loaders = {}
         return other
 
     def device_batches(self, device, batch: int, workers: int = 0, group_bytes: int | None = None):
@@ -191,9 +202,11 @@ class StoreStream(IterableDataset):
             group_bytes = (4 << 20) if cuda and workers else 0
         nbytes = -(-self.voxels // 8)
         per = batch * max(1, group_bytes // (nbytes * batch))
-        loader = DataLoader(self.batched(per), batch_size=None, num_workers=workers,
-                            pin_memory=cuda)
-        for xg, packed, rows in loader:
+        key = (per, workers, cuda)
+        if key not in self._loaders:  # workers persist across epochs: no start-up per epoch
+            self._loaders[key] = DataLoader(self.batched(per), batch_size=None, num_workers=workers,
+                                            pin_memory=cuda, persistent_workers=workers > 0)
+        for xg, packed, rows in self._loaders[key]:
             xg = xg.to(device, non_blocking=True)
             yg = unpack_bits_torch(packed.to(device, non_blocking=True), self.voxels)
             for b in range(0, len(xg), batch):
