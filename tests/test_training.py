@@ -91,9 +91,9 @@ def test_bench_streams_a_whole_epoch(tiny_store, workers):
     """The data-path benchmark times every training sample of an epoch, once."""
     from training.bench import stream_rates
 
-    n, whole, steady = stream_rates(tiny_store, "cpu", 5, workers)
+    n, first, later = stream_rates(tiny_store, "cpu", 5, workers)
     assert n == 48
-    assert 0 < whole < float("inf") and 0 < steady < float("inf")
+    assert 0 < first < float("inf") and 0 < later < float("inf")
 
 
 def test_inputs_are_the_stores_normalized_pairs(tiny_store):

@@ -22,21 +22,22 @@ from .trainer import TrainConfig, _loss, make_optimizer
 __all__ = ["data_rates", "main", "stream_rates"]
 
 
-def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int, float, float | None]:
-    """One whole training epoch streamed from the store: ``(samples, samples/s over the epoch
-    as the trainer sees it (the workers start in it), samples/s from the first batch on)``."""
-    n = n_first = 0
-    t_first = None
-    _sync(device)
-    t0 = time.perf_counter()
-    for xb, _yb, _ in StoreStream(path, "train").device_batches(device, batch, workers):
-        if t_first is None:
-            _sync(device)
-            t_first, n_first = time.perf_counter(), len(xb)
-        n += len(xb)
-    _sync(device)
-    t1 = time.perf_counter()
-    return n, n / (t1 - t0), ((n - n_first) / (t1 - t_first) if n > n_first else None)
+def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int, float, float]:
+    """Two training epochs streamed from the store, as the trainer sees them: ``(samples per
+    epoch, samples/s of the first (the workers start in it), samples/s of the second (the
+    workers kept))``."""
+    stream = StoreStream(path, "train")
+    n, rates = 0, []
+    for epoch in (0, 1):
+        stream.set_epoch(epoch)
+        n = 0
+        _sync(device)
+        t0 = time.perf_counter()
+        for xb, _yb, _ in stream.device_batches(device, batch, workers):
+            n += len(xb)
+        _sync(device)
+        rates.append(n / (time.perf_counter() - t0))
+    return n, rates[0], rates[1]
 
 
 def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, workers: int = 4,
@@ -74,10 +75,9 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
         rows.append(("in-memory device split (shuffled, unpacked on device)",
                      n / (time.perf_counter() - t0)))
     for w in sorted({0, workers}):
-        n, whole, steady = stream_rates(path, device, batch, w)
-        rows.append((f"Zarr stream, {w} DataLoader workers, whole epoch (unpacked on device)", whole))
-        if steady is not None:
-            rows.append((f"Zarr stream, {w} DataLoader workers, after the first batch", steady))
+        _n, first, later = stream_rates(path, device, batch, w)
+        rows.append((f"Zarr stream, {w} DataLoader workers, first epoch (unpacked on device)", first))
+        rows.append((f"Zarr stream, {w} DataLoader workers, later epochs (workers kept)", later))
     timing = prediction_timing(net.eval(), dof, voxels, device)
     return rows, train_rate, timing
 
