@@ -148,7 +148,10 @@ P)  # the background work of G: waits up to WAIT s (returns when all finished), 
   while [ $SECONDS -lt $end ] && pgrep -f -- "-m factory (train|study)" > /dev/null; do sleep 5; done
   pgrep -fa -- "-m factory (train|study)" | cut -c1-120
   echo "--- train"; grep -v release_now /tmp/bg/train.log | tail -3; tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
-  for s in robots resolution; do echo "--- $s"; tail -3 /tmp/bg/$s.txt; grep -v release_now /tmp/bg/out/study_$s.log | tail -2; done
+  for s in robots resolution; do  # the studies, where BG (or H with STUDIES=1) started them
+    [ -f /tmp/bg/$s.txt ] || continue
+    echo "--- $s"; tail -3 /tmp/bg/$s.txt; grep -v release_now /tmp/bg/out/study_$s.log 2>/dev/null | tail -2
+  done
   cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
   if [ -f /tmp/study-robots/report.md ] && [ -f /tmp/study-resolution/report.md ] && [ ! -d /tmp/study-combined ]; then
     OUT=/tmp/bg/out bash benchmarks/gpu_studies.sh combined
