@@ -14,6 +14,9 @@ diag() {
   done | tee -a "$OUT/diag.txt"
 }
 
+# issue 5's run: the paper network on the 100k sawyer store, resumable (T, BG and H add --max-minutes)
+TRAIN="python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device ${DEVICE:-cuda} --resume --save-every 10 --no-progress"
+
 # the CUDA cases of the test suite (they skip without a GPU)
 cuda_tests() {
   python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
@@ -71,8 +74,7 @@ T)  # issue 5: the paper network on the 100k sawyer store (Q3 builds it) to earl
     # across calls: MINUTES is the run's cumulative budget (8, then 16, 24, ... one call each);
     # TLIMIT (s, default 580) bounds this call, e.g. "F; MINUTES=4 TLIMIT=300 T" in one call
   [ -d /tmp/sawyer.zarr ] || { echo "no /tmp/sawyer.zarr: run Q3 first"; exit 1; }
-  timeout "${TLIMIT:-580}" python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
-      --max-minutes "${MINUTES:-8}" --save-every 10 --no-progress >> "$OUT/train.log" 2>&1
+  timeout "${TLIMIT:-580}" $TRAIN --max-minutes "${MINUTES:-8}" >> "$OUT/train.log" 2>&1
   echo "train rc $?"; grep -v release_now "$OUT/train.log" | tail -4
   tail -2 /tmp/run-sawyer/log.csv 2>/dev/null
   cp /tmp/run-sawyer/*.csv /tmp/run-sawyer/*.png /tmp/run-sawyer/summary.json "$OUT/" 2>/dev/null
@@ -96,8 +98,7 @@ G2) # G's second half, after G1 on the same machine
   ;;
 BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine)
   mkdir -p /tmp/bg/out
-  setsid nohup python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device "${DEVICE:-cuda}" --resume \
-      --max-minutes "${MINUTES:-22}" --save-every 10 --no-progress > /tmp/bg/train.log 2>&1 < /dev/null &
+  setsid nohup $TRAIN --max-minutes "${MINUTES:-22}" > /tmp/bg/train.log 2>&1 < /dev/null &
   for s in robots resolution; do
     OUT=/tmp/bg/out LIMIT=1500 setsid nohup bash benchmarks/gpu_studies.sh $s > /tmp/bg/$s.txt 2>&1 < /dev/null &
   done
@@ -109,8 +110,7 @@ H)  # issue 5 alone: the 100k store, then in the background the paper network to
   build_sawyer_100k 100 60
   diag 120 "kuka80 sparse 512"
   mkdir -p /tmp/bg/out
-  setsid nohup bash -c "python -m factory train /tmp/sawyer.zarr --out /tmp/run-sawyer --device cuda --resume \
-      --max-minutes ${MINUTES:-9} --save-every 10 --no-progress > /tmp/bg/train.log 2>&1;
+  setsid nohup bash -c "$TRAIN --max-minutes ${MINUTES:-9} > /tmp/bg/train.log 2>&1;
     python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep '|' > /tmp/bg/out/train_bench.log;
     [ ${STUDIES:-0} = 1 ] && for s in robots resolution; do
       OUT=/tmp/bg/out SAMPLES=${SAMPLES:-5000} MINUTES=${SMIN:-0.25} LIMIT=1500 bash benchmarks/gpu_studies.sh \$s \
@@ -133,8 +133,7 @@ S)  # both studies in one call, scaled to what the lease leaves (SAMPLES, SMIN, 
   }
   while [ -n "$(jobs -r)" ]; do sleep 20; pack; grep -h -c "" /tmp/bg/out/*.log 2>/dev/null | tr '\n' ' '; echo; done
   if [ -f /tmp/study-robots/report.md ] && [ -f /tmp/study-resolution/report.md ]; then
-    python -m factory report /tmp/study-robots /tmp/study-resolution --out /tmp/study-combined 2>&1 | tail -1
-    cp -r /tmp/study-combined /tmp/pout/combined
+    OUT=/tmp/pout bash benchmarks/gpu_studies.sh combined
   fi
   pack; cat /tmp/bg_robots.txt /tmp/bg_resolution.txt | tail -12
   ;;

@@ -203,9 +203,10 @@ def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimes
         from .assets import cache_dir
 
         cache, where = cache_dir(), path.resolve()
+        real = cache.resolve()
         hint = ""
-        if cache.resolve() in where.parents:  # a fetched model missing a file
-            top = cache / where.relative_to(cache.resolve()).parts[0]
+        if real in where.parents:  # a fetched model missing a file
+            top = cache / where.relative_to(real).parts[0]
             hint = f" (a damaged asset cache: delete {top} and it is fetched again)"
         raise URDFError(f"{urdf_path}: {element}: mesh file {path} not found{hint}")
     if path.suffix.lower() not in MESH_SUFFIXES:

@@ -27,7 +27,7 @@ def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int,
     epoch, samples/s of the first (the workers start in it), samples/s of the second (the
     workers kept))``."""
     stream = StoreStream(path, "train")
-    n, rates = 0, []
+    rates = []
     for epoch in (0, 1):
         stream.set_epoch(epoch)
         n = 0

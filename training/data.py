@@ -90,6 +90,7 @@ class StoreStream(IterableDataset):
         shards = getattr(ds.occupancy, "shards", None)
         self.chunk = int((shards or ds.occupancy.chunks)[0])
         self.voxels = int(np.prod(ds.grid_shape))
+        self.nbytes = int(ds.occupancy.shape[1])  # one packed grid
         self.offset, self.scale = normalizer(ds)
         r, w = _dist_rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
@@ -146,8 +147,7 @@ class StoreStream(IterableDataset):
         mine = self.rank_chunks(self.epoch)[wid::nw]
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
         # units per shuffle buffer, at most ~64 MB of packed grids (an 80^3 shard is 64 MB)
-        unit_bytes = self.chunk * self._ds.occupancy.shape[1]
-        step = max(1, min(self.buffer_chunks, (64 << 20) // unit_bytes))
+        step = max(1, min(self.buffer_chunks, (64 << 20) // (self.chunk * self.nbytes)))
         for g in range(0, len(mine), step):
             group = mine[g:g + step]
             occ = np.concatenate([self._ds.occupancy[a:b] for a, b in group])
@@ -200,8 +200,7 @@ class StoreStream(IterableDataset):
         cuda = torch.device(device).type == "cuda"
         if group_bytes is None:
             group_bytes = (4 << 20) if cuda and workers else 0
-        nbytes = -(-self.voxels // 8)
-        per = batch * max(1, group_bytes // (nbytes * batch))
+        per = batch * max(1, group_bytes // (self.nbytes * batch))
         key = (per, workers, cuda)
         if key not in self._loaders:  # workers persist across epochs: no start-up per epoch
             self._loaders[key] = DataLoader(self.batched(per), batch_size=None, num_workers=workers,
