@@ -104,7 +104,8 @@ BG) # G2's background work (DEVICE=cpu SAMPLES=... rehearses it on a CPU machine
   done
   ;;
 H)  # issue 5 alone: the 100k store, then in the background the paper network to early stop
-    # (MINUTES), the training bench and, with STUDIES=1, both studies (SAMPLES, SMIN); PT polls.
+    # (MINUTES), the training bench, the CUDA tests and, with STUDIES=1, both studies (SAMPLES,
+    # SMIN); PT polls.
     # First the build on a fresh kernel cache (its compile time is part of the figure) and one
     # CUDA == CPU hash (block size and no-adjoint module options since the last GPU check)
   build_sawyer_100k 100 60
@@ -112,6 +113,7 @@ H)  # issue 5 alone: the 100k store, then in the background the paper network to
   mkdir -p /tmp/bg/out
   setsid nohup bash -c "$TRAIN --max-minutes ${MINUTES:-9} > /tmp/bg/train.log 2>&1;
     python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep '|' > /tmp/bg/out/train_bench.log;
+    python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 > /tmp/bg/out/pytest_cuda.log;
     [ ${STUDIES:-0} = 1 ] && for s in robots resolution; do
       OUT=/tmp/bg/out SAMPLES=${SAMPLES:-5000} MINUTES=${SMIN:-0.25} LIMIT=1500 bash benchmarks/gpu_studies.sh \$s \
         > /tmp/bg/\$s.txt 2>&1 &
