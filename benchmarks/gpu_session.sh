@@ -22,7 +22,7 @@ cuda_tests() {
   python -m pytest -q -p no:cacheprovider -rs -k cuda tests/ 2>&1 | tail -8 | tee "$OUT/pytest_cuda.txt"
 }
 
-# the 100k sawyer build (issue 4), its wall time, info and verification: build_sawyer_100k BUILD_S VERIFY_S
+# the 100k sawyer build (issue 4), its wall time, info and verification: build_sawyer_100k BUILD_S VERIFY_S (0: none)
 build_sawyer_100k() {
   rm -rf /tmp/sawyer.zarr
   local t0 t1
@@ -33,6 +33,7 @@ build_sawyer_100k() {
   tail -3 "$OUT/build_sawyer_full.txt" | tee "$OUT/build_sawyer.txt"
   echo "wall seconds (process start to exit): $(python -c "print(round($t1 - $t0, 1))")" | tee -a "$OUT/build_sawyer.txt"
   python -m factory info /tmp/sawyer.zarr 2>&1 | tail -12 | tee -a "$OUT/build_sawyer.txt"
+  [ "$2" -gt 0 ] || return 0  # VERIFY_S 0: no verification
   timeout "$2" python -m factory verify /tmp/sawyer.zarr --recompute 16 --device cpu 2>&1 | tail -2 \
       | tee -a "$OUT/build_sawyer.txt"
 }
@@ -108,8 +109,8 @@ H)  # issue 5 alone: the 100k store, then in the background the paper network to
     # SMIN); PT polls.
     # First the build on a fresh kernel cache (its compile time is part of the figure) and one
     # CUDA == CPU hash (block size and no-adjoint module options since the last GPU check)
-  build_sawyer_100k 100 60
-  diag 120 "kuka80 sparse 512"
+  # (CHECKS=0 skips the verification and the hash: a second machine after a first was taken back)
+  if [ "${CHECKS:-1}" = 1 ]; then build_sawyer_100k 100 60; diag 120 "kuka80 sparse 512"; else build_sawyer_100k 100 0; fi
   mkdir -p /tmp/bg/out
   setsid nohup bash -c "$TRAIN --max-minutes ${MINUTES:-9} > /tmp/bg/train.log 2>&1;
     python -m training.bench /tmp/sawyer.zarr --device cuda --workers 8 2>&1 | grep '|' > /tmp/bg/out/train_bench.log;
