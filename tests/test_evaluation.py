@@ -111,6 +111,35 @@ def test_report_from_tiny_checkpoint(tiny_store, tmp_path):
         assert img.shape[0] > 100 and img[..., :3].std() > 0.01, p.name
     lines = (folder / "metrics.csv").read_text().splitlines()
     assert len(lines) == 102 and lines[0].startswith("tau,accuracy")
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert row["training_seconds"] == float(log[-1].split(",")[log[0].split(",").index("elapsed_seconds")])
+
+
+def test_training_times_read_the_whole_run_log(tmp_path):
+    from training.evaluate import training_times
+
+    elapsed = [2.0, 4.5, 7.0, 9.25]
+    (tmp_path / "log.csv").write_text("epoch,step,train_loss,eval_loss,elapsed_seconds\n" + "".join(
+        f"{e},{10 * e},0.1,0.2,{t}\n" for e, t in enumerate(elapsed)))
+    # best.pt written after epoch 1 (the best) and never again: its history stops there
+    ck = {"best_epoch": 1, "history": [{"epoch": e, "elapsed_seconds": t} for e, t in enumerate(elapsed[:2])]}
+    assert training_times(ck, tmp_path) == {"training_seconds_to_best": 4.5, "training_seconds": 9.25}
+    assert training_times(ck, tmp_path / "best.pt")["training_seconds"] == 9.25
+    alone = tmp_path / "moved"
+    alone.mkdir()
+    assert training_times(ck, alone / "best.pt") == {"training_seconds_to_best": 4.5, "training_seconds": 4.5}
+    assert training_times({"history": []}, alone) == {}
+
+
+def test_comparison_table_shows_the_accelerators_latency():
+    from evaluation import comparison_table
+
+    row = {"robot": "sawyer", "best_f1_pct": 82.2, "tau_best_f1": 0.41, "tau_c": 0.409,
+           "latency_ms_cpu": 36.087, "latency_ms_cuda": 0.2321}
+    last = comparison_table([row]).splitlines()[-1].split("|")
+    assert last[-2].strip() == "0.232 (1.8)"
+    del row["latency_ms_cuda"]
+    assert comparison_table([row]).splitlines()[-1].split("|")[-2].strip() == "36.087 (1.8)"
 
 
 def test_error_distances_in_worker_processes_equal_serial(rng):

@@ -8,6 +8,7 @@ writes a report folder (``report.md``, CSVs, PNGs) with the paper's numbers besi
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import time
@@ -22,7 +23,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "prediction_timing"]
+__all__ = ["load_model", "evaluate", "prediction_timing", "training_times"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -32,6 +33,26 @@ def load_model(checkpoint, device="cpu"):
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"))
     model.load_state_dict(ck["model_state"])
     return model.to(device).eval(), ck
+
+
+def training_times(ck: dict, checkpoint) -> dict:
+    """Seconds of training to the best epoch and in all. The run's ``log.csv`` beside the
+    checkpoint has every epoch; the checkpoint's own history ends where it was written (best.pt
+    is not rewritten after the best epoch), so it is the fallback for a checkpoint moved alone."""
+    path = Path(checkpoint)
+    log = (path if path.is_dir() else path.parent) / "log.csv"
+    hist = ck.get("history") or []
+    if log.is_file():
+        with open(log, newline="") as f:
+            rows = [{"epoch": int(r["epoch"]), "elapsed_seconds": float(r["elapsed_seconds"])}
+                    for r in csv.DictReader(f)]
+        hist = rows if len(rows) >= len(hist) else hist
+    if not hist:
+        return {}
+    best = ck.get("best_epoch", -1)
+    upto = [h for h in hist if h["epoch"] <= best] or hist
+    return {"training_seconds_to_best": upto[-1]["elapsed_seconds"],
+            "training_seconds": hist[-1]["elapsed_seconds"]}
 
 
 def safe_batch(voxels: int, device, want: int) -> int:
@@ -140,12 +161,7 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
     timings["generation_ms_per_sample"] = 1e3 * float(np.mean(per)) if per else math.nan
     timings["evaluation_seconds"] = eval_seconds
-    hist = ck.get("history") or []
-    if hist:
-        best = ck.get("best_epoch", -1)
-        upto = [h for h in hist if h["epoch"] <= best] or hist
-        timings["training_seconds_to_best"] = upto[-1]["elapsed_seconds"]
-        timings["training_seconds"] = hist[-1]["elapsed_seconds"]
+    timings.update(training_times(ck, checkpoint))
     spec = ds.spec
     header = (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
               f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
