@@ -261,6 +261,7 @@ def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
 
 @pytest.mark.parametrize("study", ["resolution", "robots"])
 def test_study_runs_end_to_end_and_resumes(tmp_path, study):
+    import shutil
     import subprocess
     import sys
 
@@ -277,9 +278,11 @@ def test_study_runs_end_to_end_and_resumes(tmp_path, study):
         assert f"| {name} |" in text and (out / name / "report.md").exists()
     assert (out / "f1.png").stat().st_size > 1000
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
+    shutil.rmtree(out / "data")  # finished robots need no store (folders copied without data/)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert stamp == {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}, "finished steps are skipped"
+    assert not list((out / "data").glob("*.zarr")), "no store is rebuilt for a finished robot"
 
 
 def test_combined_report_over_the_committed_studies(tmp_path):

@@ -63,17 +63,19 @@ def run_study(study: str, samples: int = 100_000, out: str | None = None, device
         shard = shard_size or max(1, min(1000, samples // 8 or 1))
         spec = BuildSpec(robot=name, samples=samples, shard_size=shard,
                          chunk_size=default_chunk_size(shard), steps=steps)
-        done = store.exists() and open_dataset(str(store)).is_complete
-        if not done:
-            build(spec, str(store), device=device, workers=workers, progress=progress)
         run = root / "runs" / name
+        report = root / name
         finished = (run / "summary.json").exists()
+        # a robot trained and evaluated (by an earlier run, maybe on another machine whose
+        # folders were copied here without data/) needs no store
+        needed = not (finished and (report / "summary.json").exists())
+        if needed and not (store.exists() and open_dataset(str(store)).is_complete):
+            build(spec, str(store), device=device, workers=workers, progress=progress)
         if not finished:
             train(TrainConfig(dataset=str(store), out=str(run), model=model, device=device,
                               patience=patience, epochs=epochs, max_minutes=max_minutes,
                               hidden=hidden, resume=(run / "last.pt").exists(),
                               save_every=10, progress=progress))
-        report = root / name
         if not (report / "summary.json").exists():
             evaluate(str(run), str(store), out=str(report), device=device, progress=progress)
         rows[name] = json.loads((report / "summary.json").read_text())
