@@ -131,6 +131,29 @@ def test_training_times_read_the_whole_run_log(tmp_path):
     assert training_times({"history": []}, alone) == {}
 
 
+def test_tf32_matmuls_sets_and_restores_the_flags():
+    import torch
+
+    from training.evaluate import tf32_matmuls
+
+    flags = torch.backends.cuda.matmul, torch.backends.cudnn
+    before = [f.allow_tf32 for f in flags]
+    try:
+        for f in flags:
+            f.allow_tf32 = False
+        with tf32_matmuls("cuda", True):
+            assert [f.allow_tf32 for f in flags] == [True, True]
+        assert [f.allow_tf32 for f in flags] == [False, False]
+        with pytest.raises(RuntimeError), tf32_matmuls("cuda", True):
+            raise RuntimeError("restored on errors too")
+        assert [f.allow_tf32 for f in flags] == [False, False]
+        with tf32_matmuls("cpu", True):  # other devices: untouched
+            assert [f.allow_tf32 for f in flags] == [False, False]
+    finally:
+        for f, b in zip(flags, before):
+            f.allow_tf32 = b
+
+
 def test_comparison_table_shows_the_accelerators_latency():
     from evaluation import comparison_table
 

@@ -8,6 +8,7 @@ writes a report folder (``report.md``, CSVs, PNGs) with the paper's numbers besi
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -23,7 +24,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "prediction_timing", "training_times"]
+__all__ = ["load_model", "evaluate", "prediction_timing", "training_times", "tf32_matmuls"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -102,6 +103,21 @@ def _batches(path, device, batch):
     return StoreStream(path, "eval", shuffle=False).device_batches(device, batch)
 
 
+@contextlib.contextmanager
+def tf32_matmuls(device, enabled: bool):
+    """On CUDA, TF32 tensor-core matmuls and convolutions on (the trainer's default) or off
+    inside the block; the flags are restored after it. Nothing changes on other devices."""
+    if torch.device(device).type != "cuda":
+        yield
+        return
+    was = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = enabled
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = was
+
+
 @torch.no_grad()
 def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, device: str = "auto",
              batch: int = 256, distance_samples: int | None = None, examples: int = 4,
@@ -110,10 +126,18 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     """Evaluate ``checkpoint`` on ``dataset``'s eval split (default: the store it was trained
     on). Returns the summary row; writes the report into ``out`` (default
     ``<run folder>/eval``)."""
-    from tqdm import tqdm
-
     device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
+    # the model is evaluated (and timed) at the matmul precision it was trained with
+    with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
+        return _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_samples,
+                         examples, timing, fn_max, progress, distance_workers)
+
+
+def _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_samples, examples,
+              timing, fn_max, progress, distance_workers) -> dict:
+    from tqdm import tqdm
+
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
     shape = tuple(ds.grid_shape)
@@ -165,7 +189,9 @@ def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, dev
     spec = ds.spec
     header = (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
               f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
-              f"samples, {n_eval} evaluated, {spec.semantics}); device {_device_name(device)}.")
+              f"samples, {n_eval} evaluated, {spec.semantics}); device {_device_name(device)}"
+              + (f", TF32 {'on' if torch.backends.cuda.matmul.allow_tf32 else 'off'}."
+                 if torch.device(device).type == "cuda" else "."))
     row = write_report(out, spec.robot, counts.metrics(), dists.summary(), shown, timings,
                        ds.space_usage(), header, fn_max)
     row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
