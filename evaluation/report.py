@@ -167,13 +167,6 @@ def plot_points(points: dict[str, tuple[float, float]], out, xlabel: str, ylabel
     return str(out)
 
 
-def _latency(row: dict):
-    """One pair's prediction time in ms on the evaluation's accelerator (``latency_ms_cuda``, as
-    ``training.evaluate`` names it by device type), else on the CPU."""
-    acc = [v for k, v in row.items() if k.startswith("latency_ms_") and k != "latency_ms_cpu"]
-    return acc[0] if acc else row.get("latency_ms_cpu")
-
-
 def comparison_table(rows: list[dict]) -> str:
     """Markdown: ours beside the paper's for every robot in ``rows`` (Tables I-III, F1)."""
     lines = ["| robot | space usage % (paper) | best F1 % at tau | tau_c (paper) | FP/FN within 1 voxel % "
@@ -198,7 +191,7 @@ def comparison_table(rows: list[dict]) -> str:
             f"({'/'.join(map(str, p3[2:4])) if p3 else '-'}) | "
             f"{_fmt(r.get('fp_max_dist'), '.1f')}/{_fmt(r.get('fn_max_dist'), '.1f')} "
             f"({'/'.join(map(str, p3[4:])) if p3 else '-'}) | "
-            f"{_fmt(_latency(r), '.3f')} "
+            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')} "
             f"({_fmt(p2[1] if p2 else None)}) |")
     return "\n".join(lines)
 

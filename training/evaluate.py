@@ -22,7 +22,7 @@ from evaluation import ErrorDistances, ThresholdCounts, write_report
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
-from .trainer import CheckpointError, load_checkpoint, resolve_device
+from .trainer import CheckpointError, load_checkpoint, resolve_device, set_tf32
 
 __all__ = ["load_model", "evaluate", "prediction_timing", "training_times", "tf32_matmuls"]
 
@@ -36,12 +36,17 @@ def load_model(checkpoint, device="cpu"):
     return model.to(device).eval(), ck
 
 
+def run_folder(checkpoint) -> Path:
+    """The run folder of ``checkpoint`` (a run folder itself, or a .pt file in one)."""
+    path = Path(checkpoint)
+    return path if path.is_dir() else path.parent
+
+
 def training_times(ck: dict, checkpoint) -> dict:
     """Seconds of training to the best epoch and in all. The run's ``log.csv`` beside the
     checkpoint has every epoch; the checkpoint's own history ends where it was written (best.pt
     is not rewritten after the best epoch), so it is the fallback for a checkpoint moved alone."""
-    path = Path(checkpoint)
-    log = (path if path.is_dir() else path.parent) / "log.csv"
+    log = run_folder(checkpoint) / "log.csv"
     hist = ck.get("history") or []
     if log.is_file():
         with open(log, newline="") as f:
@@ -110,8 +115,7 @@ def tf32_matmuls(device, enabled: bool):
     if torch.device(device).type != "cuda":
         yield
         return
-    was = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = enabled
+    was = set_tf32(enabled)
     try:
         yield
     finally:
@@ -145,8 +149,7 @@ def _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_sampl
         raise CheckpointError(f"{checkpoint}: trained for {ck['config']['dof']} joints and grid "
                               f"{ck['config']['grid_shape']}; {path} has {ds.attrs['robot']['dof']} "
                               f"and {list(shape)}")
-    run = Path(checkpoint if Path(checkpoint).is_dir() else Path(checkpoint).parent)
-    out = Path(out) if out else run / "eval"
+    out = Path(out) if out else run_folder(checkpoint) / "eval"
     batch = safe_batch(int(np.prod(shape)), device, batch)
     n_eval = len(ds.split()[1])
     limit = n_eval if distance_samples is None else min(distance_samples, n_eval)

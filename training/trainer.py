@@ -94,13 +94,19 @@ class TrainConfig:
                                                "seed", "pos_weight", "hidden")}
 
 
+def set_tf32(enabled: bool) -> tuple[bool, bool]:
+    """TF32 tensor-core matmuls and convolutions on or off (CUDA); returns the flags before."""
+    was = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = enabled
+    return was
+
+
 def make_optimizer(cfg: TrainConfig, model: torch.nn.Module, device) -> torch.optim.Optimizer:
     """The paper's Adam; on CUDA the fused implementation (one kernel for all parameters) and,
     unless ``cfg.tf32`` is off, TF32 matmuls and convolutions."""
     cuda = torch.device(device).type == "cuda"
     if cuda:
-        torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
-        torch.backends.cudnn.allow_tf32 = cfg.tf32
+        set_tf32(cfg.tf32)
     return torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, fused=cuda)
 
 
