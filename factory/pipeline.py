@@ -70,7 +70,7 @@ class Generator:
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
         if spec.generator != GENERATOR:
             raise ValueError(f"made by generator revision {spec.generator}; this factory computes revision "
-                             f"{GENERATOR}, which differs in rare boundary voxels: rebuild with --overwrite")
+                             f"{GENERATOR}, whose voxels can differ: rebuild with --overwrite")
         self.spec = spec
         self.device = resolve_device(device)
         # FK in float64 on every device, rounded to float32 for the kernels: float32 FK differs

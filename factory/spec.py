@@ -14,9 +14,10 @@ __all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES", "GENERATOR", "default_chunk_s
 SEMANTICS = ("overlap", "center")
 GEOMETRIES = ("visual", "collision")
 # Revision of how a sample is computed, bumped whenever the same spec would give other voxels:
-# 1 = float32 forward kinematics on the generating device; 2 = float64 FK rounded to float32.
+# 1 = float32 forward kinematics on the generating device; 2 = float64 FK rounded to float32;
+# 3 = an open mesh's inside counts up to its box's sides (overlap then contains center).
 # A store records its revision; resuming or recomputing it with another one is refused.
-GENERATOR = 2
+GENERATOR = 3
 
 
 def _parse_int(name: str, value, lo: int, hi: int | None = None) -> int:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import fsspec
 import numpy as np
 import zarr
 
+from .files import atomic_write_bytes
 from .spec import BuildSpec
 
 __all__ = ["Dataset", "StoreError", "create_store", "open_dataset", "shard_checksum",
@@ -58,14 +58,7 @@ def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
 def _put_atomic(root: str, key: str, data: bytes) -> None:
     fs, base = _fs(root)
     if fs is None:
-        path = Path(base) / key
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)  # a record is either absent or whole
+        atomic_write_bytes(Path(base) / key, data)  # a record is either absent or whole
     else:
         fs.pipe_file(f"{base}/{key}", data)  # single-object puts are atomic on object stores
 

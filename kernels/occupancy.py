@@ -167,6 +167,15 @@ def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: fl
 
 
 @wp.func
+def _reach(w: float, pad: float, overlap: int):
+    """How far from the centre the surface part looks: the cell's half size dilated by the
+    pad (``overlap``), or the pad (``center``)."""
+    if overlap == 1:
+        return 0.5 * w + pad
+    return pad
+
+
+@wp.func
 def _lookup(c_local: wp.vec3, lo: wp.vec3, start: int, dims: wp.vec3i, cell: float):
     """The link's lookup cell nearest the centre (link frame): its index and its centre."""
     i = wp.clamp(int(wp.floor((c_local[0] - lo[0]) / cell)), 0, dims[0] - 1)
@@ -189,15 +198,17 @@ def _sign_near(dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8), n: i
 @wp.func
 def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float,
             start: int, dims: wp.vec3i, cell: float, dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
-    """Whether the centre (link frame) is inside the link, for a centre farther than ``margin``
-    from the link's surface: deeper than ``margin`` inside the link's box ``lo, hi`` and, there,
-    by the generalized winding number (on every link: Warp's normal sign was wrong up to
-    5.6 cm inside Sawyer's one watertight link, and outside UR5's base box; docs/benchmarks.md).
+    """Whether the centre (link frame) is inside the link: within the link's box ``lo, hi`` and
+    there by the generalized winding number (> 0.5, on every link: Warp's normal sign was wrong
+    up to 5.6 cm inside Sawyer's one watertight link, and outside UR5's base box). The same
+    definition for both semantics, on open and closed meshes alike.
 
-    For a closed mesh the box test is exact: a solid point farther than ``margin`` from its
-    surface has a ball of that radius inside the solid, so inside the box. For an open mesh it
-    is the definition: its winding number is not bounded by the surface, and what it would
-    call inside within ``margin`` of the box or outside it is not counted.
+    ``margin`` skips centres nearer than that to the box's sides; the caller passes a non-zero
+    one only where it is exact: for a closed link, at a centre that no surface reaches within
+    ``margin`` (the sweeps' surface part found none in the cell, which holds the ball of radius
+    h). An inside point of a closed solid has the ball of its distance to the surface inside
+    the solid, so inside the box; a centre within ``margin`` of the box's sides is then
+    outside. An open link's winding number is not bounded by its surface: ``margin`` 0.
 
     A closed link's lookup (:func:`lookup_cells`) answers first where it can: a centre nearer
     a cell's centre than the cell's distance from the surface has the cell centre's sign."""
@@ -312,6 +323,7 @@ class Sweep:
     look_cell: wp.array(dtype=float)     # (L,) its cell size (m)
     look_dist: wp.array(dtype=float)     # every link's cells, flat: distance to the surface
     look_sign: wp.array(dtype=wp.uint8)  # the same cells: 0 unknown (open link), 1 outside, 2 inside
+    link_closed: wp.array(dtype=int)     # (L,) 1: the link's surface is closed (_closed_surfaces)
 
 
 @wp.func
@@ -377,10 +389,12 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
     mesh = sw.mesh_ids[l]
     if sw.stage == 1:
         # after every pose's surface part: a voxel still off is farther than the surface
-        # part's reach (h, or the pad for center) from this link's surface at this pose
-        margin = pad
-        if sw.overlap == 1:
-            margin = 0.5 * sw.w + pad
+        # part's reach (h = w/2 + pad, or the pad for center) from this link's surface here
+        # (the ball of that radius); the box-depth skip is exact for closed links only, and
+        # 10 um short of the reach so that float rounding in the surface part cannot widen it
+        margin = float(0.0)
+        if sw.link_closed[l] == 1:
+            margin = wp.max(_reach(sw.w, pad, sw.overlap) - 1.0e-5, 0.0)
         return _inside(mesh, c_local, lo, hi, margin, sw.look_start[l], sw.look_dims[l], sw.look_cell[l],
                        sw.look_dist, sw.look_sign)
     if sw.overlap == 1:
@@ -509,6 +523,7 @@ class LinkMeshes:
     device: str = "cpu"
     bvh: str = "sah"
     meshes: list = field(init=False, repr=False)
+    closed: np.ndarray = field(init=False, repr=False)
     _lookups: tuple | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
@@ -537,6 +552,10 @@ class LinkMeshes:
             hi.append(v.max(0))
             trees.append(build_bvh(v, f))
             tris.append(v[f[trees[-1].order]])
+        # closed surfaces: their lookups carry signs, their inside part skips a margin (_inside)
+        self.closed = np.array([_closed_surfaces(np.asarray(v, np.float32), np.asarray(f, np.int64))
+                                for v, f in self.links])
+        self.closed_ids = wp.array(self.closed.astype(np.int32), dtype=int, device=self.device)
         self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
         self.extent = np.array(hi) - np.array(lo)  # (L, 3) on the host
         self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
@@ -570,7 +589,7 @@ class LinkMeshes:
             start, dims, cells, dist, sign, at = [], [], [], [], [], 0
             for n, (v, f) in enumerate(self.links):
                 v = np.asarray(v, np.float32)
-                closed = _closed_surfaces(v, np.asarray(f, np.int64))
+                closed = self.closed[n]
                 lo, ext = v.min(0), self.extent[n]
                 cell = float(max(ext.max() / _LOOKUP_CELLS, 1e-4))
                 d = np.maximum(np.ceil(ext / cell).astype(int), 1)
@@ -698,10 +717,11 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     # the surface part of every pose first, then the inside part of the voxels still off
     stages = [0, 1] if semantics == "overlap" or pad is not None else [1]
     sw.look_start, sw.look_dims, sw.look_cell, sw.look_dist, sw.look_sign = meshes.lookups()
-    # links whose box is deeper than the inside part's least margin (w/2 for overlap, 0 for
-    # center) in every direction: the others cannot hold a voxel no surface reaches
-    margin = 0.5 * grid.voxel if semantics == "overlap" else 0.0
-    deep = np.nonzero((meshes.extent > 2.0 * margin).all(1))[0]
+    sw.link_closed = meshes.closed_ids
+    # the inside part asks open links, and closed links whose box is deeper than its least
+    # margin (_inside) in every direction: the others cannot hold a voxel no surface reaches
+    margin = max(0.5 * grid.voxel - 1e-5, 0.0) if semantics == "overlap" else 0.0
+    deep = np.nonzero(~meshes.closed | (meshes.extent > 2.0 * margin).all(1))[0]
     if not len(deep):
         stages = stages[:1] if stages[0] == 0 else []
     if layout == "dense":

@@ -182,21 +182,37 @@ def resolve_mesh_path(filename: str, urdf_path: Path, package_map: dict[str, str
     return p if p.is_absolute() else urdf_path.parent / p
 
 
-def _mesh_cache_file(path: Path) -> Path:
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+_MESH_CACHE_VERSION = 1  # of a user file's processed mesh: bump when the processing below changes
+
+
+def _mesh_cache_file(path: Path) -> Path | None:
+    """Where the processed mesh of ``path`` is kept. A file of a fetched model (inside the
+    asset cache, whose wheels are pinned by sha256) is keyed by its place there, so the
+    processed cache alone serves (a machine without the raw meshes); any other file by its
+    content, so an edited or replaced file is processed again. None: a file not there."""
     from .assets import cache_dir
 
     root = cache_dir()
     try:
         key = str(path.resolve().relative_to(root.resolve()))
     except ValueError:
-        key = str(path.resolve())
-    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
-    return root / "meshes" / f"{digest}.npz"
+        if not path.is_file():
+            return None
+        key = f"file:{file_sha256(path)} v{_MESH_CACHE_VERSION}"
+    return root / "meshes" / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
 
 
 def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimesh:
     cached = _mesh_cache_file(path)
-    if cached.exists():
+    if cached is not None and cached.exists():
         with np.load(cached) as z:
             return trimesh.Trimesh(z["vertices"], z["faces"], process=False)
     if not path.exists():
@@ -213,12 +229,19 @@ def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimes
         raise URDFError(f"{urdf_path}: {element}: unsupported mesh format {path.suffix!r}")
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
+        vertices, faces = np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)
     except Exception as exc:
-        raise URDFError(f"{urdf_path}: {element}: cannot read mesh {path}: {exc}") from None
-    mesh = trimesh.Trimesh(np.asarray(loaded.vertices, np.float64),
-                           np.asarray(loaded.faces, np.int64), process=True)
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise URDFError(f"{urdf_path}: {element}: cannot read mesh {path} ({msg})") from None
+    if vertices.ndim != 2 or faces.ndim != 2 or not len(faces) or not np.isfinite(vertices).all() \
+            or faces.min() < 0 or faces.max() >= len(vertices):
+        raise URDFError(f"{urdf_path}: {element}: mesh {path} holds no usable triangles "
+                        f"({len(vertices)} vertices, {len(faces)} faces)")
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    if not len(mesh.faces):
+        raise URDFError(f"{urdf_path}: {element}: mesh {path} holds no triangles of non-zero area")
     cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cached.with_suffix(".tmp.npz")
+    tmp = cached.with_name(f".{cached.stem}.{os.getpid()}.tmp.npz")  # one per process
     np.savez(tmp, vertices=mesh.vertices.astype(np.float64), faces=mesh.faces.astype(np.int32))
     os.replace(tmp, cached)
     return mesh

@@ -14,7 +14,7 @@ import torch
 
 from factory.build import build
 from factory.pipeline import Generator
-from factory.spec import BuildSpec
+from factory.spec import GENERATOR, BuildSpec
 from factory.store import open_dataset
 from factory.verify import verify
 from kernels import LinkMeshes, swept_occupancy
@@ -176,12 +176,12 @@ def test_store_of_an_older_generator_is_neither_resumed_nor_recomputed(reference
     shutil.copytree(reference.path, old)
     g = zarr.open_group(old, mode="r+")
     spec = dict(g.attrs["spec"])
-    assert spec.pop("generator") == 2
+    assert spec.pop("generator") == GENERATOR
     g.attrs["spec"] = spec
     assert open_dataset(old).spec.generator == 1
     r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4", "--chunk-size", "2",
              "--steps", "9", "--device", "cpu", "--out", old)
-    assert r.returncode == 1 and "another spec" in r.stderr and "generator: 1 vs 2" in r.stderr
+    assert r.returncode == 1 and "another spec" in r.stderr and f"generator: 1 vs {GENERATOR}" in r.stderr
     with pytest.raises(ValueError, match="generator revision 1"):
         verify(old, recompute=1, device="cpu", quiet=True)
     assert verify(reference.path, recompute=1, device="cpu", quiet=True) == []

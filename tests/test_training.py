@@ -1,6 +1,8 @@
 """The trainer on a tiny store: loss falls, epochs cover the split exactly once, no evaluation
 sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the data split."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -324,3 +326,28 @@ def test_combined_report_over_the_committed_studies(tmp_path):
                        capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
     assert r.returncode != 0 and len(lines) == 1 and "not a finished study folder" in lines[0], r.stderr
+
+
+def test_study_jobs_and_settings_refusal(tmp_path):
+    """Two robots at once (``--jobs 2``) give what one robot at a time gives; a rerun over the
+    folder with other settings is refused in one line naming the difference, changing nothing."""
+    import subprocess
+    import sys
+
+    def study(out, *extra, samples="10", robots=("kuka10", "kuka15")):
+        cmd = [sys.executable, "-m", "factory", "study", "resolution", "--samples", samples, "--steps",
+               "3", "--epochs", "2", "--hidden", "16", "32", "--device", "cpu", "--out", str(out),
+               "--no-progress", *extra] + [a for r in robots for a in ("--robot", r)]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+    r1, r2 = study(tmp_path / "one", robots=("kuka10",)), study(tmp_path / "two", "--jobs", "2")
+    assert r1.returncode == 0 and r2.returncode == 0, (r1.stderr[-2000:], r2.stderr[-2000:])
+    a, b = (json.loads((tmp_path / d / "kuka10" / "summary.json").read_text()) for d in ("one", "two"))
+    assert a["best_f1_pct"] == b["best_f1_pct"] and a["space_usage_pct"] == b["space_usage_pct"]
+    assert "| kuka15 |" in (tmp_path / "two" / "report.md").read_text()
+    stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
+    for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
+                    (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
+        assert r.returncode != 0 and len(lines) == 1 and word in lines[0], r.stderr
+    assert stamp == {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}

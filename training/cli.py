@@ -44,12 +44,13 @@ def _cmd_study(a):
     import shlex
     import sys
 
-    from .study import run_study
+    from .study import StudyConfig, run_study
 
-    run_study(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
-              steps=a.steps, max_minutes=a.max_minutes, patience=a.patience, epochs=a.epochs,
-              hidden=a.hidden, model=a.model, workers=a.workers,
-              command="factory " + shlex.join(sys.argv[1:]), progress=not a.no_progress)
+    run_study(StudyConfig(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
+                          steps=a.steps, max_minutes=a.max_minutes, patience=a.patience,
+                          epochs=a.epochs, hidden=a.hidden, model=a.model, workers=a.workers,
+                          jobs=a.jobs, command="factory " + shlex.join(sys.argv[1:]),
+                          progress=not a.no_progress))
     print(f"{a.out or 'reports/' + a.study}/report.md")
 
 
@@ -136,7 +137,10 @@ def register(sub) -> None:
     s.add_argument("--patience", type=int, default=100)
     s.add_argument("--epochs", type=int, default=100_000)
     s.add_argument("--hidden", type=int, nargs="+", default=None)
-    s.add_argument("--workers", type=int, default=1, help="CPU build processes")
+    s.add_argument("--workers", type=int, default=1, help="CPU build processes per robot (default: 1)")
+    s.add_argument("--jobs", type=int, default=1,
+                   help="robots built, trained and evaluated at once, each in its own process; on "
+                        "one GPU several paper networks train faster together (default: 1)")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_study)
 

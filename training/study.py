@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +24,9 @@ from scipy import stats
 
 from evaluation import paper
 from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
+from factory.files import atomic_write_text
 
-__all__ = ["STUDIES", "run_study", "combined_report"]
+__all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "combined_report"]
 
 STUDIES = {"resolution": paper.RESOLUTION_SET,
            "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
@@ -38,50 +40,154 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def run_study(study: str, samples: int = 100_000, out: str | None = None, device: str = "auto",
-              robots: list[str] | None = None, steps: int | None = None, max_minutes: float | None = None,
-              patience: int = 100, epochs: int = 100_000, hidden=None, model: str = "paper",
-              shard_size: int | None = None, workers: int = 1, command: str = "",
-              progress: bool = True) -> dict:
-    """Run (or resume) one study. Returns ``{robot: summary row}`` and writes the report."""
+@dataclass(frozen=True)
+class StudyConfig:
+    """One study's settings. Everything but ``robots``, ``device``, ``workers``, ``jobs``,
+    ``command`` and ``progress`` decides its results and is recorded in ``<out>/study.json``: a
+    rerun over the folder with other settings is refused (nothing finished is touched)."""
+
+    study: str
+    samples: int = 100_000
+    out: str | None = None
+    robots: tuple[str, ...] | None = None
+    steps: int | None = None
+    max_minutes: float | None = None
+    patience: int = 100
+    epochs: int = 100_000
+    hidden: tuple[int, ...] | None = None
+    model: str = "paper"
+    shard_size: int | None = None
+    device: str = "auto"
+    workers: int = 1               # CPU build processes per robot
+    jobs: int = 1                  # robots built, trained and evaluated at once
+    command: str = ""
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.study not in STUDIES:
+            raise ValueError(f"Expected a study among {', '.join(STUDIES)}. Got {self.study!r}")
+        for name in ("samples", "patience", "epochs", "workers", "jobs"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"Expected --{name} >= 1. Got {getattr(self, name)}")
+        unknown = [r for r in self.robots or () if r not in STUDIES[self.study]]
+        if unknown:
+            raise ValueError(f"Expected robots of the {self.study} study ({', '.join(STUDIES[self.study])}). "
+                             f"Got {', '.join(unknown)}")
+        if self.hidden is not None:
+            object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if self.robots is not None:
+            object.__setattr__(self, "robots", tuple(self.robots))
+
+    @property
+    def root(self) -> Path:
+        return Path(self.out or f"reports/{self.study}")
+
+    def settings(self) -> dict:
+        """What a resume must match (``study.json``)."""
+        from factory.spec import GENERATOR
+
+        keys = ("study", "samples", "steps", "max_minutes", "patience", "epochs", "model", "shard_size")
+        return {**{k: getattr(self, k) for k in keys},
+                "hidden": None if self.hidden is None else list(self.hidden), "generator": GENERATOR}
+
+    def spec(self, robot: str):
+        from factory.spec import BuildSpec, default_chunk_size
+
+        shard = self.shard_size or max(1, min(1000, self.samples // 8 or 1))
+        return BuildSpec(robot=robot, samples=self.samples, shard_size=shard,
+                         chunk_size=default_chunk_size(shard), steps=self.steps)
+
+
+def _check_settings(cfg: StudyConfig) -> None:
+    """Refuse a folder made with other settings; record them in a new one."""
+    path = cfg.root / "study.json"
+    want = cfg.settings()
+    if path.exists():
+        have = json.loads(path.read_text())
+        diff = [f"{k}: {have.get(k)!r} there vs {want.get(k)!r} asked"
+                for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
+        if diff:
+            raise ValueError(f"{cfg.root}: a study made with other settings ({'; '.join(diff)}); "
+                             "rerun with its settings or choose another --out")
+        return
+    cfg.root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(want, indent=1) + "\n")
+
+
+def run_robot(cfg: StudyConfig, name: str) -> str:
+    """Build, train and evaluate one robot of the study (each step skipped when finished)."""
     from factory.build import build
-    from factory.spec import BuildSpec, default_chunk_size
     from factory.store import open_dataset
 
     from .evaluate import evaluate
-    from .trainer import TrainConfig, resolve_device, train
+    from .trainer import TrainConfig, train
 
-    if study not in STUDIES:
-        raise ValueError(f"Expected a study among {', '.join(STUDIES)}. Got {study!r}")
-    names = list(robots or STUDIES[study])
-    root = Path(out or f"reports/{study}")
-    (root / "data").mkdir(parents=True, exist_ok=True)
-    device = resolve_device(device)
+    root = cfg.root
+    store, run, report = root / "data" / f"{name}.zarr", root / "runs" / name, root / name
+    spec = cfg.spec(name)
+    finished = (run / "summary.json").exists()
+    # a robot trained and evaluated (by an earlier run, maybe on another machine whose
+    # folders were copied here without data/) needs no store
+    if not (finished and (report / "summary.json").exists()):
+        if store.exists():
+            have = open_dataset(str(store)).spec
+            if have.content_key() != spec.content_key():
+                raise ValueError(f"{store}: built with other settings than this study's; delete it "
+                                 "to rebuild")
+        if not (store.exists() and open_dataset(str(store)).is_complete):
+            build(spec, str(store), device=cfg.device, workers=cfg.workers, progress=cfg.progress)
+    if not finished:
+        train(TrainConfig(dataset=str(store), out=str(run), model=cfg.model, device=cfg.device,
+                          patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
+                          hidden=cfg.hidden, resume=(run / "last.pt").exists(), save_every=10,
+                          progress=cfg.progress))
+    if not (report / "summary.json").exists():
+        evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
+    return name
+
+
+def _run_robot_quiet(cfg: StudyConfig, name: str) -> str:
+    import torch
+
+    torch.set_num_threads(1)
+    return run_robot(cfg, name)
+
+
+def run_study(cfg: StudyConfig) -> dict:
+    """Run (or resume) one study. Returns ``{robot: summary row}`` and writes the report.
+
+    ``jobs > 1`` runs that many robots at once, each in its own process (on one GPU the
+    paper's network at batch 100 leaves most of it idle)."""
+    from .trainer import resolve_device
+
+    cfg = replace(cfg, device=resolve_device(cfg.device))
+    _check_settings(cfg)
+    names = list(cfg.robots or STUDIES[cfg.study])
+    (cfg.root / "data").mkdir(parents=True, exist_ok=True)
+    if cfg.jobs == 1:
+        for name in names:
+            run_robot(cfg, name)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from tqdm import tqdm
+
+        quiet = replace(cfg, progress=False)
+        with ProcessPoolExecutor(min(cfg.jobs, len(names)), mp_context=mp.get_context("spawn")) as pool:
+            futs = [pool.submit(_run_robot_quiet, quiet, n) for n in names]
+            bar = tqdm(as_completed(futs), total=len(futs), unit="robot", desc=cfg.study,
+                       disable=not cfg.progress)
+            for f in bar:
+                bar.set_postfix_str(f"{f.result()} done")
     rows, metrics = {}, {}
     for name in names:
-        store = root / "data" / f"{name}.zarr"
-        shard = shard_size or max(1, min(1000, samples // 8 or 1))
-        spec = BuildSpec(robot=name, samples=samples, shard_size=shard,
-                         chunk_size=default_chunk_size(shard), steps=steps)
-        run = root / "runs" / name
-        report = root / name
-        finished = (run / "summary.json").exists()
-        # a robot trained and evaluated (by an earlier run, maybe on another machine whose
-        # folders were copied here without data/) needs no store
-        needed = not (finished and (report / "summary.json").exists())
-        if needed and not (store.exists() and open_dataset(str(store)).is_complete):
-            build(spec, str(store), device=device, workers=workers, progress=progress)
-        if not finished:
-            train(TrainConfig(dataset=str(store), out=str(run), model=model, device=device,
-                              patience=patience, epochs=epochs, max_minutes=max_minutes,
-                              hidden=hidden, resume=(run / "last.pt").exists(),
-                              save_every=10, progress=progress))
-        if not (report / "summary.json").exists():
-            evaluate(str(run), str(store), out=str(report), device=device, progress=progress)
+        report = cfg.root / name
         rows[name] = json.loads((report / "summary.json").read_text())
         m = np.genfromtxt(report / "metrics.csv", delimiter=",", names=True)
         metrics[name] = {k: m[k] for k in m.dtype.names}
-    _write(study, root, rows, metrics, device, samples, command or f"factory study {study}", model)
+    _write(cfg.study, cfg.root, rows, metrics, cfg.device, cfg.samples,
+           cfg.command or f"factory study {cfg.study}", cfg.model)
     return rows
 
 
