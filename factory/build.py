@@ -18,6 +18,7 @@ single-process build byte for byte.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.metadata as md
 import multiprocessing as mp
 import os
@@ -31,9 +32,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolE
 from pathlib import Path
 
 from .spec import BuildSpec
-from .store import Dataset, StoreError, create_store, open_dataset, store_exists
+from .store import Dataset, StoreError, create_store, open_dataset, store_kind
 
-__all__ = ["build", "BuildInterrupted", "robot_attrs", "software_versions"]
+__all__ = ["build", "BuildInterrupted", "lock_path", "robot_attrs", "software_versions"]
 
 
 class BuildInterrupted(RuntimeError):
@@ -67,6 +68,13 @@ def robot_attrs(spec: BuildSpec) -> dict:
     }
 
 
+def lock_path(path: str) -> Path:
+    """The one-builder lock of the store at ``path``: beside it, so that it outlives the
+    store's deletion by ``--overwrite`` and the store's creation."""
+    p = Path(path).absolute()
+    return p.parent / f".{p.name}.lock"
+
+
 @contextlib.contextmanager
 def _lock(path: str):
     if "://" in path:
@@ -74,7 +82,7 @@ def _lock(path: str):
         return
     import fcntl
 
-    lock = open(Path(path) / ".lock", "w")
+    lock = open(lock_path(path), "w")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -118,18 +126,36 @@ def _diff(a: dict, b: dict) -> str:
     return ", ".join(f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys)
 
 
+def with_model_digests(spec: BuildSpec) -> BuildSpec:
+    """A user robot's spec with the sha256 of its URDF and mesh files (the spec then decides
+    the content: a resume over edited files is refused)."""
+    if not spec.urdf or "sha256" in spec.urdf:
+        return spec
+    from robots.urdf import model_digests
+
+    return dataclasses.replace(spec, urdf={**spec.urdf, "sha256": model_digests(spec.urdf["path"])})
+
+
 def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
-    if store_exists(out) and not overwrite:
+    kind = store_kind(out)
+    if kind == "store" and not overwrite:
         ds = open_dataset(out, mode="r+")
         old = ds.spec
+        if old.urdf and spec.urdf and old.urdf.get("sha256") not in (None, spec.urdf.get("sha256")):
+            a, b = old.urdf["sha256"], spec.urdf["sha256"]
+            changed = (["the URDF"] if a["urdf"] != b["urdf"] else []) + sorted(
+                m for m in set(a["meshes"]) | set(b["meshes"]) if a["meshes"].get(m) != b["meshes"].get(m))
+            raise StoreError(f"{out}: {', '.join(changed)} changed since this store was built; resuming "
+                             "would mix two robots: use --overwrite to rebuild it or another --out")
         if old.to_dict() != spec.to_dict():
             raise StoreError(f"{out}: holds a store with another spec ({_diff(old.to_dict(), spec.to_dict())}); "
                              "use --overwrite to replace it or another --out")
         return ds
-    if overwrite:
+    if kind == "other":
+        raise StoreError(f"{out}: exists and is not a swept-factory store; nothing was deleted "
+                         "(--overwrite replaces only stores this factory wrote): choose another --out")
+    if kind in ("store", "unfinished"):  # ours: replaced when asked to, or never finished
         _remove(out)
-    elif "://" not in out and Path(out).exists() and any(Path(out).iterdir()):
-        raise StoreError(f"{out}: exists and is not a dataset store; choose another --out")
     attrs = {"robot": robot_attrs(spec), "software": software_versions(),
              "split": {"train": [0, spec.samples - spec.num_eval],
                        "eval": [spec.samples - spec.num_eval, spec.samples]}}
@@ -140,10 +166,27 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
     return create_store(out, spec, attrs, packed, attrs["robot"]["dof"])
 
 
+def _warn_if_clipped(spec: BuildSpec, robot) -> None:
+    """A user robot whose sweeps leave its grid: say how often, and a grid that holds them."""
+    import numpy as np
+
+    from .pipeline import reach_outside
+
+    outside, n, lo, hi = reach_outside(spec, robot)
+    if outside:
+        w = robot.grid.voxel
+        origin = np.floor(lo / w) * w
+        shape = np.ceil((hi - origin) / w).astype(int)
+        print(f"warning: {outside} of the first {n} sweeps ({100 * outside / n:.0f} %) reach outside the "
+              f"grid and are clipped; --origin {' '.join(f'{x:.3f}' for x in origin)} --grid "
+              f"{' '.join(map(str, shape))} would hold them", file=sys.stderr)
+
+
 def _todo(ds: Dataset) -> list[int]:
     records = ds.records()
     return [k for k in range(ds.spec.num_shards) if k not in records
-            or not ds.shard_ok(k, records[k])]
+            or not ds.shard_ok(k, records[k])
+            or ("union_sha256" in records[k] and not ds.union_ok(k, records[k]))]
 
 
 # ------------------------------------------------------------------ worker (CPU processes)
@@ -151,7 +194,32 @@ def _todo(ds: Dataset) -> list[int]:
 _WORKER = {}
 
 
+def _die_with_parent() -> None:
+    """End this process when its parent ends, however it ends (kill -9 included): Linux's
+    parent-death signal, and where that is missing a thread watching the parent."""
+    parent = os.getppid()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+            if os.getppid() != parent:  # the parent ended before the call
+                os._exit(1)
+            return
+    except (OSError, AttributeError):
+        pass
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _worker_init(spec_dict: dict, out: str, device: str):
+    _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     import torch
 
@@ -223,10 +291,11 @@ def _rank_device(device: str, local: int, world: int) -> str:
 def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
     """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
-    from .pipeline import resolve_device
+    from .pipeline import check_sizes, resolve_device, robot_for
 
     rank, world, local = _dist()
     device = resolve_device(_rank_device(device, local, world))
+    spec = with_model_digests(spec)
     if workers < 1:
         raise ValueError(f"Expected --workers >= 1. Got {workers}")
     with contextlib.ExitStack() as held:
@@ -234,9 +303,13 @@ def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
         if rank == 0:
             try:
                 _check_writable(out)
+                robot = robot_for(spec, "cpu")
+                check_sizes(spec, robot, device)
+                held.enter_context(_lock(out))  # before anything is deleted or created
                 ds = _open_or_create(spec, out, overwrite)
-                held.enter_context(_lock(out))
                 todo = _todo(ds)
+                if spec.urdf and todo:
+                    _warn_if_clipped(spec, robot)
             except Exception as exc:  # every rank fails with rank 0's message
                 error = exc
         error, todo = _broadcast((error, todo), world)

@@ -22,6 +22,17 @@ import sys
 __all__ = ["main"]
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has a real one (not None or off) and its help
+    does not already say it."""
+
+    def _get_help_string(self, action):
+        d = action.default
+        if d is None or d is False or d is argparse.SUPPRESS or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def _add_build(sub):
     p = sub.add_parser(
         "build", help="sample configuration pairs and write their swept volumes to a store",
@@ -30,7 +41,7 @@ def _add_build(sub):
                     "size or worker count. Rerunning a stopped build resumes it. Under "
                     "'torchrun --nproc-per-node N -m factory build ...' each rank (one GPU each) "
                     "owns whole shards and the store is the same as from one process.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--robot", help="a preset (see 'factory robots')")
     src.add_argument("--urdf", help="a URDF file (needs --base, --tip, --grid, --voxel)")
@@ -39,11 +50,11 @@ def _add_build(sub):
     p.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid shape")
     p.add_argument("--voxel", type=float, help="voxel width in metres")
     p.add_argument("--origin", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="grid lower corner in metres (default: centred on the base)")
+                   help="grid lower corner of --urdf in metres (default: the grid centred on the base)")
     p.add_argument("--samples", type=int, required=True, help="number of configuration pairs")
     p.add_argument("--out", help="store path or fsspec URL (default datasets/<robot>.zarr)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="sample i is drawn from (seed, i)")
     p.add_argument("--shard-size", type=int, default=1000, help="samples per shard (work unit)")
     p.add_argument("--chunk-size", type=int, default=None,
                    help="samples per chunk, the read unit; it divides the shard size "
@@ -55,7 +66,8 @@ def _add_build(sub):
                    help="dilate each step by half the motion bound: contains the continuous sweep")
     p.add_argument("--semantics", choices=("overlap", "center"), default="overlap",
                    help="overlap: voxel cell meets the robot; center: voxel centre inside it")
-    p.add_argument("--geometry", choices=("visual", "collision"), default="visual")
+    p.add_argument("--geometry", choices=("visual", "collision"), default="visual",
+                   help="which URDF elements make the robot's solid")
     p.add_argument("--workers", type=int, default=1, help="CPU worker processes")
     p.add_argument("--eval-fraction", type=float, default=0.1, help="last fraction for evaluation")
     p.add_argument("--overwrite", action="store_true", help="replace a store with another spec")
@@ -79,6 +91,10 @@ def _spec_from_args(a):
     else:
         from robots import PRESETS
 
+        given = [f"--{n}" for n in ("base", "tip", "grid", "voxel", "origin") if getattr(a, n, None) is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)} apply to --urdf only: a preset has its Table I grid "
+                             "(see 'factory robots')")
         if a.robot not in PRESETS:
             raise ValueError(f"unknown robot {a.robot!r}; presets: {', '.join(PRESETS)}")
     return BuildSpec(robot=name, samples=a.samples, seed=a.seed, shard_size=a.shard_size,

@@ -8,6 +8,8 @@ The one place where robots (torch, pytorch-kinematics) meet kernels (Warp).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch
 import warp as wp
@@ -17,7 +19,8 @@ from robots import Robot, UserRobot, link_poses, load_robot, sample_pairs
 
 from .spec import GENERATOR, BuildSpec
 
-__all__ = ["Generator", "resolve_device", "robot_for", "certified_pad", "kernel_grid"]
+__all__ = ["Generator", "resolve_device", "robot_for", "certified_pad", "kernel_grid", "check_sizes",
+           "reach_outside"]
 
 
 def resolve_device(device: str) -> str:
@@ -41,6 +44,12 @@ def resolve_device(device: str) -> str:
 def robot_for(spec: BuildSpec, device: str = "cpu") -> Robot:
     if spec.urdf:
         u = spec.urdf
+        if "sha256" in u:
+            from robots.urdf import model_digests
+
+            if model_digests(u["path"]) != u["sha256"]:
+                raise ValueError(f"{u['path']}: the URDF or its meshes changed since the spec was "
+                                 "made: these are not the samples it describes")
         rs = UserRobot(u["path"], u["base"], tuple(u["tip"]), u["shape"], u["voxel"],
                        origin=u.get("origin"), dt=u.get("dt", 5e-3), name=spec.robot)
         return load_robot(rs, device, spec.geometry)
@@ -108,3 +117,61 @@ class Generator:
             occ = self.occupancy(c0[b:e], c1[b:e])
             out[b:e] = pack_bits(occ).numpy()
         return c0, c1, out
+
+
+MAX_STEPS = 100_000     # poses per sample
+MAX_SHARDS = 1_000_000  # completion records per store
+
+
+def _free_memory(device: str) -> int:
+    if device.startswith("cuda"):
+        return int(torch.cuda.mem_get_info(torch.device(device))[0])
+    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
+def check_sizes(spec: BuildSpec, robot: Robot, device: str) -> None:
+    """Refuse a build whose one sample, or one shard, cannot fit this machine's free memory,
+    or whose step or shard count is absurd, before anything is allocated or written."""
+    steps = spec.resolve_steps(robot.dt)
+    if steps > MAX_STEPS:
+        raise ValueError(f"{steps:,} poses per sample (--dt/--steps); at most {MAX_STEPS:,}")
+    if spec.num_shards > MAX_SHARDS:
+        raise ValueError(f"{spec.num_shards:,} shards; at most {MAX_SHARDS:,}: pass a larger --shard-size")
+    g = robot.grid
+    voxels = int(np.prod(g.shape))
+    packed = (voxels + 7) // 8
+    links = len(robot.meshes)
+    # one sample on the device: its grid, its poses (float64 FK, float32 copies) and the
+    # sparse launch's per-item arrays; one shard on the host: its packed grids
+    sample = voxels + packed + steps * links * (16 * 12 + 64 * 3)
+    shard = spec.shard_size * (packed + 8 * robot.dof)
+    free = _free_memory(device)
+    for what, need, where in (("one sample", sample, device), ("one shard", shard, "cpu")):
+        have = free if where == device else _free_memory("cpu")
+        if need > have:
+            raise ValueError(f"{what} needs {need / 2**30:.1f} GiB ({g.shape[0]}x{g.shape[1]}x{g.shape[2]} "
+                             f"voxels, {steps:,} poses of {links} links, {spec.shard_size:,} samples a shard); "
+                             f"{where} has {have / 2**30:.1f} GiB free")
+
+
+def reach_outside(spec: BuildSpec, robot: Robot, count: int = 64):
+    """How many of the first ``count`` sweeps reach outside the grid (where the grid clips
+    them), and the box their links span: ``(outside, count, lo, hi)`` (metres). Exact at the
+    steps: a link's extreme points are vertices of its convex hull."""
+    robot = robot.to("cpu", torch.float64)
+    hulls = [torch.as_tensor(m.convex_hull.vertices, dtype=torch.float64) for m in robot.meshes]
+    g = kernel_grid(robot)
+    glo = np.asarray(g.origin)
+    ghi = glo + np.asarray(g.shape) * g.voxel
+    count, steps = min(count, spec.samples), spec.resolve_steps(robot.dt)
+    c0, c1 = sample_pairs(robot, spec.seed, 0, count)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    outside = 0
+    for b in range(0, count, 8):
+        q = robot.interpolate(torch.from_numpy(c0[b:b + 8]), torch.from_numpy(c1[b:b + 8]), steps)
+        P = link_poses(robot, q)                                              # (B, T, L, 4, 4)
+        pts = torch.cat([P[:, :, k, :3, :3] @ hulls[k].T + P[:, :, k, :3, 3:] for k in range(len(hulls))], 3)
+        smin, smax = pts.amin((1, 3)).numpy(), pts.amax((1, 3)).numpy()     # (B, 3)
+        outside += int(((smin < glo) | (smax > ghi)).any(1).sum())
+        lo, hi = np.minimum(lo, smin.min(0)), np.maximum(hi, smax.max(0))
+    return outside, count, lo, hi

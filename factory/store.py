@@ -30,7 +30,7 @@ import zarr
 from .files import atomic_write_bytes
 from .spec import BuildSpec
 
-__all__ = ["Dataset", "StoreError", "create_store", "open_dataset", "shard_checksum",
+__all__ = ["Dataset", "StoreError", "create_store", "open_dataset", "store_kind", "shard_checksum",
            "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
@@ -53,6 +53,10 @@ def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
     for a in (c0, c1, occ):
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
+
+
+def _sha256(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
 def _put_atomic(root: str, key: str, data: bytes) -> None:
@@ -147,11 +151,15 @@ class Dataset:
         start, stop = self.spec.shard_range(k)
         if len(c0) != stop - start:
             raise ValueError(f"Expected {stop - start} samples for shard {k}. Got {len(c0)}")
+        union = np.bitwise_or.reduce(packed, axis=0)
         try:
+            # a damaged shard of an earlier attempt must not be read during this write (a
+            # partial write of a sharded array merges with what is there): delete it first
+            self._delete_shard(k)
             self.c0[start:stop] = c0
             self.c1[start:stop] = c1
             self.occupancy[start:stop] = packed
-            self.group["shard_union"][k] = np.bitwise_or.reduce(packed, axis=0)
+            self.group["shard_union"][k] = union
             digest = shard_checksum(c0, c1, packed)
             back = shard_checksum(self.c0[start:stop], self.c1[start:stop],
                                   self.occupancy[start:stop])
@@ -161,9 +169,58 @@ class Dataset:
                              "to resume") from exc
         if back != digest:
             raise OSError(f"shard {k}: data read back does not match what was written")
-        record = {"shard": k, "start": start, "stop": stop, "sha256": digest, **record}
+        record = {"shard": k, "start": start, "stop": stop, "sha256": digest,
+                  "union_sha256": _sha256(union), **record}
         _put_atomic(self.path, f"records/{k:06d}.json", json.dumps(record).encode())
         return record
+
+    def verified_rows(self, a: int, b: int, records: dict | None = None):
+        """``(c0, c1, packed)`` of rows ``[a, b)``, read as the whole shards that hold them,
+        each checked against its completion record (``StoreError`` naming a shard that is
+        unrecorded or whose checksum does not match)."""
+        records = self.records() if records is None else records
+        if b <= a:
+            d, n = self.c0.shape[1], self.occupancy.shape[1]
+            return np.zeros((0, d), np.float32), np.zeros((0, d), np.float32), np.zeros((0, n), np.uint8)
+        k0, k1 = self.spec.shard_of(a), self.spec.shard_of(b - 1)
+        lo = self.spec.shard_range(k0)[0]
+        parts = []
+        for k in range(k0, k1 + 1):
+            s0, s1 = self.spec.shard_range(k)
+            rec = records.get(k)
+            try:
+                part = (self.c0[s0:s1], self.c1[s0:s1], self.occupancy[s0:s1])
+                ok = rec is not None and shard_checksum(*part) == rec.get("sha256")
+            except Exception:  # a shard too damaged to decode
+                ok = False
+            if not ok:
+                what = "not built" if rec is None else "corrupted (checksum mismatch)"
+                raise StoreError(f"{self.path}: shard {k} is {what}; 'factory verify' lists the "
+                                 "damage and 'factory build' with the same arguments rewrites it")
+            parts.append(part)
+        c0, c1, occ = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        return c0[a - lo:b - lo], c1[a - lo:b - lo], occ[a - lo:b - lo]
+
+    def _delete_shard(self, k: int) -> None:
+        """Remove shard ``k``'s objects of every array (absent ones are fine)."""
+        fs, base = _fs(self.path)
+        for name in _ARRAYS:
+            arr = self.group[name]
+            per = int((getattr(arr, "shards", None) or arr.chunks)[0])
+            lo, hi = self.spec.shard_range(k) if name != "shard_union" else (k, k + 1)
+            for c in range(lo // per, -(-hi // per)):
+                key = f"{name}/{arr.metadata.encode_chunk_key((c, 0))}"
+                if fs is None:
+                    (Path(base) / key).unlink(missing_ok=True)
+                elif fs.exists(f"{base}/{key}"):
+                    fs.rm(f"{base}/{key}")
+
+    def union_ok(self, k: int, record: dict) -> bool:
+        """Whether shard ``k``'s stored union (space usage) is the one its record vouches for."""
+        try:
+            return _sha256(self.group["shard_union"][k]) == record.get("union_sha256")
+        except Exception:
+            return False
 
     def shard_ok(self, k: int, record: dict) -> bool:
         start, stop = self.spec.shard_range(k)
@@ -178,10 +235,17 @@ class Dataset:
         """Percent of the grid on in at least one sample of the complete shards (Table I)."""
         from kernels import unpack_bits
 
-        done = self.complete_shards()
+        records = self.records()
+        done = [k for k in sorted(records) if 0 <= k < self.spec.num_shards]
         if not done:
             return 0.0
-        union = np.bitwise_or.reduce(self.group["shard_union"][done], axis=0)
+        union = np.zeros(self.occupancy.shape[1], np.uint8)
+        for k in done:
+            if self.union_ok(k, records[k]):
+                union |= self.group["shard_union"][k]
+            else:  # damaged, or a store from before the union's checksum: from the shard
+                a, b = self.spec.shard_range(k)
+                union |= np.bitwise_or.reduce(self.occupancy[a:b], axis=0)
         return 100.0 * float(unpack_bits(union[None], self.grid_shape).mean())
 
 
@@ -189,9 +253,19 @@ def _zarr_store(path: str):
     return path if _is_url(path) else zarr.storage.LocalStore(path)
 
 
+_ARRAYS = ("c0", "c1", "occupancy", "shard_union")
+_ATTRS = ("spec", "robot", "split")
+
+
 def create_store(path: str, spec: BuildSpec, attrs: dict, packed_size: int, dof: int) -> Dataset:
-    """Create an empty store for ``spec`` at ``path`` (which must not hold a dataset)."""
-    group = zarr.open_group(_zarr_store(path), mode="w", zarr_format=3)
+    """Create an empty store for ``spec`` at ``path`` (which must not hold a dataset).
+
+    The group is marked as this factory's (``format``) and as being created before anything
+    else is written, and the mark is cleared last: a creation cut short (a crash, a full disk)
+    leaves a store that the next build recognises as its own and creates again."""
+    group = zarr.create_group(_zarr_store(path), zarr_format=3, overwrite=True,
+                              attributes={"format": "swept-factory", "format_version": FORMAT_VERSION,
+                                          "creating": True})
     n, s, c = spec.samples, spec.shard_size, spec.chunk_size
     zstd = zarr.codecs.ZstdCodec(level=3)
     for name in ("c0", "c1"):
@@ -204,8 +278,8 @@ def create_store(path: str, spec: BuildSpec, attrs: dict, packed_size: int, dof:
     group.create_array("shard_union", shape=(spec.num_shards, packed_size), dtype="uint8",
                        chunks=(1, packed_size), compressors=[zstd], fill_value=0,
                        dimension_names=("shard", "byte"))
-    group.attrs.update({"format": "swept-factory", "format_version": FORMAT_VERSION,
-                        "spec": spec.to_dict(), **attrs})
+    group.attrs.put({"format": "swept-factory", "format_version": FORMAT_VERSION,
+                     "spec": spec.to_dict(), **attrs})
     return Dataset(str(path), group)
 
 
@@ -214,6 +288,34 @@ def store_exists(path: str) -> bool:
     if fs is None:
         return (Path(base) / "zarr.json").exists()
     return fs.exists(f"{base}/zarr.json")
+
+
+def _unfinished(group: zarr.Group) -> bool:
+    attrs = group.attrs
+    if attrs.get("creating") or any(k not in attrs for k in _ATTRS):
+        return True
+    return any(name not in group for name in _ARRAYS)
+
+
+def store_kind(path: str) -> str:
+    """``absent`` (nothing there, or an empty folder), ``store`` (a dataset store of this
+    factory), ``unfinished`` (one whose creation was cut short) or ``other``."""
+    fs, base = _fs(path)
+    if fs is None:
+        p = Path(base)
+        if not p.exists() or (p.is_dir() and not any(p.iterdir())):
+            return "absent"
+    elif not fs.exists(base) or not fs.ls(base):
+        return "absent"
+    if not store_exists(path):
+        return "other"
+    try:
+        group = zarr.open_group(_zarr_store(path), mode="r", zarr_format=3)
+    except Exception:
+        return "other"
+    if group.attrs.get("format") != "swept-factory":
+        return "other"
+    return "unfinished" if _unfinished(group) else "store"
 
 
 def open_dataset(path: str, mode: str = "r") -> Dataset:
@@ -227,4 +329,7 @@ def open_dataset(path: str, mode: str = "r") -> Dataset:
         raise StoreError(f"{path}: cannot open as a Zarr v3 group ({exc})") from None
     if group.attrs.get("format") != "swept-factory":
         raise StoreError(f"{path}: a Zarr group, but not a swept-factory dataset")
+    if _unfinished(group):
+        raise StoreError(f"{path}: a swept-factory store whose creation did not finish; "
+                         "rerun 'factory build' with its arguments to create it again")
     return Dataset(str(path), group)

@@ -17,19 +17,24 @@ def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
     ds = open_dataset(path)
     spec = ds.spec
     records = ds.records()
-    problems = []
+    problems, unbuilt = [], []
     for k in range(spec.num_shards):
+        a, b = spec.shard_range(k)
         if k not in records:
-            problems.append(f"shard {k}: incomplete (no completion record)")
+            unbuilt.append(k)
         elif not ds.shard_ok(k, records[k]):
-            a, b = spec.shard_range(k)
             problems.append(f"shard {k} (samples {a}..{b - 1}): checksum mismatch: corrupted; "
+                            "'factory build' with the same arguments rewrites it")
+        elif "union_sha256" in records[k] and not ds.union_ok(k, records[k]):
+            problems.append(f"shard {k} (samples {a}..{b - 1}): its union (space usage) is damaged; "
                             "'factory build' with the same arguments rewrites it")
     if recompute > 0:
         from .pipeline import Generator
 
         done = [k for k in ds.complete_shards() if not any(p.startswith(f"shard {k} ")
                                                          for p in problems)]
+        if not done:
+            raise ValueError(f"{path}: no intact shard to recompute samples of")
         pool = np.concatenate([np.arange(*spec.shard_range(k)) for k in done]) if done else []
         rng = np.random.default_rng(seed)
         picks = np.sort(rng.choice(pool, size=min(recompute, len(pool)), replace=False))
@@ -46,8 +51,10 @@ def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
     if not quiet:
         for p in problems:
             print(p)
-        n = len(records)
+        bad = {int(p.split()[1]) for p in problems if p.startswith("shard ")}
+        ok = len([k for k in records if 0 <= k < spec.num_shards and k not in bad])
+        left = f", {len(unbuilt)} not yet built ('factory build' resumes)" if unbuilt else ""
         print(f"{path}: {'OK' if not problems else f'{len(problems)} problem(s)'}: "
-              f"{n}/{spec.num_shards} shards recorded"
-              + (f", {recompute} samples recomputed" if recompute else ""))
-    return problems
+              f"{ok} of {spec.num_shards} shards recorded and OK{left}"
+              + (f", {min(recompute, len(picks))} samples recomputed" if recompute else ""))
+    return problems + [f"shard {k}: not yet built" for k in unbuilt]

@@ -243,12 +243,18 @@ def build_robot(spec: RobotSpec, device="cpu", geometry: str = "visual",
     link_names, meshes, closed = [], [], []
     for link in tree.links:
         mesh, ok = link_geometry(tree, link, geometry, package_map)
-        if mesh is not None and len(mesh.faces) > 0:
-            link_names.append(link.name)
-            meshes.append(mesh)
-            closed.append(ok)
+        if mesh is None:
+            continue  # a link without geometry (a frame)
+        if not len(mesh.faces):
+            raise URDFError(f"{urdf_path}: link {link.name!r}: its {geometry} geometry has no triangles")
+        link_names.append(link.name)
+        meshes.append(mesh)
+        closed.append(ok)
     if not meshes:
-        raise URDFError(f"{urdf_path}: no link of the chain has {geometry} geometry")
+        other = "collision" if geometry == "visual" else "visual"
+        has_other = any(link.collisions if other == "collision" else link.visuals for link in tree.links)
+        hint = f"; it has {other} geometry: pass --geometry {other}" if has_other else ""
+        raise URDFError(f"{urdf_path}: no link of the chain has {geometry} geometry{hint}")
     frame_indices = chain.get_frame_indices(*link_names)
     return Robot(
         spec=spec, tree=tree, chain=chain, joint_names=user,

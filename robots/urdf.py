@@ -20,7 +20,7 @@ import trimesh
 import yourdfpy
 from yourdfpy import urdf as yu
 
-__all__ = ["URDFError", "Tree", "read_tree", "link_geometry", "resolve_mesh_path"]
+__all__ = ["URDFError", "Tree", "read_tree", "link_geometry", "resolve_mesh_path", "model_digests"]
 
 MOVABLE = ("revolute", "continuous", "prismatic")
 SUPPORTED = MOVABLE + ("fixed",)
@@ -63,8 +63,11 @@ def _load(path: Path) -> yourdfpy.URDF:
         raise URDFError(f"{path}: malformed URDF ({msg})") from None
 
 
+MAX_CHAIN = 128  # joints from the base to a tip (the kinematic chain is built and copied recursively)
+
+
 def _path_to(parent_of: dict, base: str, tip: str, path: Path):
-    chain = []
+    chain, seen = [], {tip}
     link = tip
     while link != base:
         if link not in parent_of:
@@ -72,7 +75,25 @@ def _path_to(parent_of: dict, base: str, tip: str, path: Path):
         joint = parent_of[link]
         chain.append(joint)
         link = joint.parent
+        if link in seen:
+            raise URDFError(f"{path}: the joints form a cycle through link {link!r}; a URDF is a tree")
+        seen.add(link)
+        if len(chain) > MAX_CHAIN:
+            raise URDFError(f"{path}: more than {MAX_CHAIN} joints from {base!r} to {tip!r}; chains "
+                            "that long are not supported")
     return chain[::-1]
+
+
+def _check_tree(robot, path: Path) -> None:
+    """A URDF is a tree: every link has at most one parent joint, and no joint chain is a
+    cycle (checked iteratively: no recursion, whatever the depth)."""
+    parents: dict[str, list[str]] = {}
+    for j in robot.joints:
+        parents.setdefault(j.child, []).append(j.name)
+    twice = {c: js for c, js in parents.items() if len(js) > 1}
+    if twice:
+        c, js = next(iter(twice.items()))
+        raise URDFError(f"{path}: link {c!r} is the child of several joints ({', '.join(js)}); a URDF is a tree")
 
 
 def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...],
@@ -89,6 +110,7 @@ def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...
     for name in (base_link, *tip_links):
         if name not in links:
             raise URDFError(f"{path}: unknown link {name!r}; links: {', '.join(links)}")
+    _check_tree(robot, path)
     parent_of = {j.child: j for j in robot.joints}
     kids: dict[str, list[yu.Joint]] = {}
     for j in robot.joints:
@@ -102,11 +124,13 @@ def read_tree(path: str | os.PathLike, base_link: str, tip_links: tuple[str, ...
     # rigid attachments below any kept link except the base (the base's fixed children are
     # usually the rest of a larger robot: torso, other arm, pedestal)
     frontier = [j.child for j in kept_joints]
+    visited = set(frontier) | {base_link}
     while frontier:
         link = frontier.pop()
         for j in kids.get(link, []):
-            if j.type == "fixed" and j not in kept_joints:
+            if j.type == "fixed" and j not in kept_joints and j.child not in visited:
                 kept_joints.append(j)
+                visited.add(j.child)
                 frontier.append(j.child)
     for j in kept_joints:
         if j.type not in SUPPORTED:
@@ -133,7 +157,9 @@ def _topological(joints: list[yu.Joint], base: str) -> list[yu.Joint]:
     from the base come tip by tip, so joints stay grouped by chain)."""
     order, done, pending = [], {base}, list(joints)
     while pending:
-        j = next(j for j in pending if j.parent in done)
+        j = next((j for j in pending if j.parent in done), None)
+        if j is None:
+            raise URDFError(f"joints {', '.join(j.name for j in pending[:3])} do not hang from {base!r}")
         order.append(j)
         done.add(j.child)
         pending.remove(j)
@@ -180,6 +206,20 @@ def resolve_mesh_path(filename: str, urdf_path: Path, package_map: dict[str, str
         return Path(filename[len("file://"):])
     p = Path(filename)
     return p if p.is_absolute() else urdf_path.parent / p
+
+
+def model_digests(path: str | os.PathLike, package_map: dict[str, str] | None = None) -> dict:
+    """sha256 of a URDF file and of every mesh file it names (visual and collision, as
+    resolved here; ``None`` for one that is missing): what a user robot's content depends on."""
+    path = Path(path)
+    model = _load(path)
+    meshes = {}
+    for link in model.robot.links:
+        for el in (link.visuals or []) + (link.collisions or []):
+            if el.geometry is not None and el.geometry.mesh is not None:
+                f = resolve_mesh_path(el.geometry.mesh.filename, path, package_map or {})
+                meshes[el.geometry.mesh.filename] = file_sha256(f) if f.is_file() else None
+    return {"urdf": file_sha256(path), "meshes": dict(sorted(meshes.items()))}
 
 
 def file_sha256(path: Path) -> str:

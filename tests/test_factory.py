@@ -132,7 +132,9 @@ def test_verify_catches_flipped_byte_and_resume_rewrites(reference, tmp_path):
 def test_second_concurrent_build_is_refused(reference, tmp_path):
     import fcntl
 
-    lock = open(Path(reference.path) / ".lock", "w")
+    from factory.build import lock_path
+
+    lock = open(lock_path(reference.path), "w")
     fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     try:
         r = _cli("build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4",

@@ -138,21 +138,19 @@ class StoreStream(IterableDataset):
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         if self._ds is None:
             self._ds = open_dataset(self.path)
-            # the split's normalized inputs at once (a few MB): one Zarr call per chunk is
-            # then only the occupancy's, and a call costs more than its bytes
-            lo, hi = self.rows.start, self.rows.stop
-            c0, c1 = self._ds.c0[lo:hi], self._ds.c1[lo:hi]
-            self._x = np.concatenate([(c0 - self.offset) * self.scale,
-                                      (c1 - self.offset) * self.scale], 1)
+            self._records = self._ds.records()
         mine = self.rank_chunks(self.epoch)[wid::nw]
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
         # units per shuffle buffer, at most ~64 MB of packed grids (an 80^3 shard is 64 MB)
         step = max(1, min(self.buffer_chunks, (64 << 20) // (self.chunk * self.nbytes)))
         for g in range(0, len(mine), step):
             group = mine[g:g + step]
-            occ = np.concatenate([self._ds.occupancy[a:b] for a, b in group])
+            # every read unit checked against its shard's checksum as it is read
+            parts = [self._ds.verified_rows(a, b, self._records) for a, b in group]
+            occ = np.concatenate([p[2] for p in parts])
             rows = np.concatenate([np.arange(a, b) for a, b in group])
-            x = self._x[rows - self.rows.start]
+            c0, c1 = (np.concatenate([p[i] for p in parts]) for i in (0, 1))
+            x = np.concatenate([(c0 - self.offset) * self.scale, (c1 - self.offset) * self.scale], 1)
             if self.shuffle:
                 order = rng.permutation(len(x))
                 x, occ, rows = x[order], occ[order], rows[order]
@@ -229,11 +227,10 @@ class DeviceSplit:
         rows = _split_range(ds, split)
         self.voxels = int(np.prod(ds.grid_shape))
         offset, scale = normalizer(ds)
-        c0 = ds.c0[rows.start:rows.stop]
-        c1 = ds.c1[rows.start:rows.stop]
+        c0, c1, packed = ds.verified_rows(rows.start, rows.stop)  # every shard's checksum
         x = np.concatenate([(c0 - offset) * scale, (c1 - offset) * scale], 1)
         self.x = torch.from_numpy(x).to(device)
-        self.packed = torch.from_numpy(ds.occupancy[rows.start:rows.stop]).to(device)
+        self.packed = torch.from_numpy(packed).to(device)
         self.start = rows.start
         self.seed = seed
         # unpacked float32 targets per gather, rounded down to whole batches: on CUDA a block

@@ -160,7 +160,8 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     if not path.exists():
         raise CheckpointError(f"{path}: no checkpoint there (expected a run folder or a .pt file)")
     try:
-        ck = torch.load(path, map_location=map_location, weights_only=False)
+        # tensors and plain data only: a crafted file cannot run code on load
+        ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from exc
     if not isinstance(ck, dict) or "model_state" not in ck or "config" not in ck:
