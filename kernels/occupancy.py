@@ -43,7 +43,10 @@ _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
 _BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100 (docs/benchmarks.md)
 
-wp.config.quiet = True
+# Warp's start-up banner and module-load lines stay out of the output (and of progress bars)
+wp.config.quiet = True                       # Warp <= 1.19
+if hasattr(wp, "LOG_ERROR"):
+    wp.config.log_level = wp.LOG_ERROR       # Warp >= 1.20
 # no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
 # threshold decisions (distance against w/2, the separating axes) agree across devices
 # one block size for every launch of the module: Warp compiles a module once per block size

@@ -207,177 +207,253 @@ def _plot_curve(history: list[dict], out: Path, title: str) -> None:
     plt.close(fig)
 
 
-def train(cfg: TrainConfig) -> dict:
-    """Train to early stop (or ``epochs``/``max_minutes``). Returns a summary dict."""
-    rank, world, device = _setup_distributed(resolve_device(cfg.device))
-    ds = open_for_training(cfg.dataset)
-    spec = ds.spec
-    robot = ds.attrs["robot"]
-    grid_shape = tuple(robot["grid"]["shape"])
-    out = Path(cfg.out)
-    is_main = rank == 0
-    if is_main:
-        out.mkdir(parents=True, exist_ok=True)
+class RunFolder:
+    """A run's folder: its checkpoints, ``log.csv`` and (optional) TensorBoard events. Only the
+    main rank writes."""
 
-    torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, int(robot["dof"]), grid_shape, cfg.hidden).to(device)
-    opt = make_optimizer(cfg, model, device)
-    history: list[dict] = []
-    start_epoch, step, best_loss, best_epoch = 0, 0, math.inf, -1
-    if cfg.resume and (out / "last.pt").exists():
-        ck = load_checkpoint(out / "last.pt", map_location=device)
-        if ck["config"]["model_key"] != json.loads(json.dumps(cfg.model_key())):
-            raise CheckpointError(f"{out / 'last.pt'}: made with {ck['config']['model_key']}, "
-                                  f"not {cfg.model_key()}; use another --out or drop --resume")
-        if ck["dataset"]["content_key"] != spec.content_key():
-            raise CheckpointError(f"{out / 'last.pt'}: trained on another dataset "
-                                  f"({ck['dataset']['spec']['robot']}); use another --out")
-        model.load_state_dict(ck["model_state"])
-        opt.load_state_dict(ck["optimizer_state"])
-        history, step = ck["history"], ck["step"]
-        start_epoch, best_loss, best_epoch = ck["epoch"] + 1, ck["best_loss"], ck["best_epoch"]
-    elif (out / "last.pt").exists():
-        if not cfg.overwrite:
-            raise CheckpointError(f"{out} already holds a run; pass --resume to continue it or "
-                                  "--overwrite to replace it")
+    FIELDS = ["epoch", "step", "train_loss", "eval_loss", "best_eval_loss", "epoch_seconds",
+              "train_samples_per_s", "elapsed_seconds"]
+
+    def __init__(self, cfg: TrainConfig, is_main: bool):
+        self.path, self.cfg, self.is_main = Path(cfg.out), cfg, is_main
         if is_main:
-            for f in ("last.pt", "best.pt", "log.csv", "summary.json", "curve.png"):
-                (out / f).unlink(missing_ok=True)
-    net = model
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[torch.device(device).index] if device.startswith("cuda") else None)
+            self.path.mkdir(parents=True, exist_ok=True)
+        self.tb = None
 
-    in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device))
-    if in_memory:
-        train_split = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed)
-        eval_split = DeviceSplit(cfg.dataset, "eval", device, seed=cfg.seed)
-        def train_batches(epoch):  # noqa: E306
-            return train_split.batches(cfg.batch, epoch)
-        def eval_batches():  # noqa: E306
-            return eval_split.batches(cfg.batch)
-        n_train = len(train_split)
-    else:
-        stream = StoreStream(cfg.dataset, "train", seed=cfg.seed)
-        evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False)
+    def resume_state(self, spec, device) -> dict | None:
+        """``last.pt`` when resuming (checked against this config and store); None for a
+        fresh run, after clearing a replaced one."""
+        last = self.path / "last.pt"
+        if self.cfg.resume and last.exists():
+            ck = load_checkpoint(last, map_location=device)
+            if ck["config"]["model_key"] != json.loads(json.dumps(self.cfg.model_key())):
+                raise CheckpointError(f"{last}: made with {ck['config']['model_key']}, "
+                                      f"not {self.cfg.model_key()}; use another --out or drop --resume")
+            if ck["dataset"]["content_key"] != spec.content_key():
+                raise CheckpointError(f"{last}: trained on another dataset "
+                                      f"({ck['dataset']['spec']['robot']}); use another --out")
+            return ck
+        if last.exists():
+            if not self.cfg.overwrite:
+                raise CheckpointError(f"{self.path} already holds a run; pass --resume to continue it or "
+                                      "--overwrite to replace it")
+            if self.is_main:
+                for f in ("last.pt", "best.pt", "log.csv", "summary.json", "curve.png"):
+                    (self.path / f).unlink(missing_ok=True)
+        return None
 
-        def train_batches(epoch):
-            stream.set_epoch(epoch)
-            return stream.device_batches(device, cfg.batch, cfg.workers)
-
-        def eval_batches():
-            return evals.device_batches(device, cfg.batch, cfg.workers)
-        n_train = len(stream)
-
-    tb = None
-    if is_main:
+    def open_log(self, history: list[dict]) -> None:
+        """``log.csv`` from the history so far (a resume rewrites it), and TensorBoard."""
+        if not self.is_main:
+            return
+        with open(self.path / "log.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(self.FIELDS)
+            w.writerows([h[k] for k in self.FIELDS] for h in history)
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            tb = SummaryWriter(str(out / "tb"))
+            self.tb = SummaryWriter(str(self.path / "tb"))
         except Exception:  # TensorBoard is optional
-            tb = None
-    log_path = out / "log.csv"
-    fields = ["epoch", "step", "train_loss", "eval_loss", "best_eval_loss", "epoch_seconds",
-              "train_samples_per_s", "elapsed_seconds"]
-    if is_main:  # on resume, the log is rewritten from the checkpoint's history
-        with open(log_path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(fields)
-            w.writerows([h[k] for k in fields] for h in history)
+            self.tb = None
 
-    def checkpoint(name: str, epoch: int, model_state=None):
-        state = {"model_state": model.state_dict() if model_state is None else model_state,
-                 "config": {**dataclasses.asdict(cfg), "model_key": json.loads(json.dumps(cfg.model_key())),
-                            "grid_shape": list(grid_shape), "dof": int(robot["dof"])},
-                 "dataset": {"path": cfg.dataset, "spec": spec.to_dict(),
-                             "content_key": spec.content_key(), "robot": robot},
-                 "epoch": epoch, "step": step, "best_loss": best_loss, "best_epoch": best_epoch,
-                 "history": history}
-        if model_state is None:
-            state["optimizer_state"] = opt.state_dict()
-        tmp = out / f".{name}.tmp"
+    def log(self, row: dict) -> None:
+        with open(self.path / "log.csv", "a", newline="") as f:
+            csv.writer(f).writerow([row[k] for k in self.FIELDS])
+        if self.tb is not None:
+            self.tb.add_scalar("loss/train", row["train_loss"], row["epoch"])
+            self.tb.add_scalar("loss/eval", row["eval_loss"], row["epoch"])
+
+    def save(self, name: str, state: dict) -> None:
+        tmp = self.path / f".{name}.tmp"
         torch.save(state, tmp)
-        os.replace(tmp, out / name)
+        os.replace(tmp, self.path / name)
 
-    best_state = None  # the best epoch's parameters, on the device, while not yet on disk
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
 
-    def save(epoch: int):
-        nonlocal best_state
-        if best_state is not None:
-            checkpoint("best.pt", best_epoch, best_state)
-            best_state = None
-        checkpoint("last.pt", epoch)
 
+@dataclass
+class Batches:
+    """Where an epoch's batches come from: the split on the device, or the store's stream."""
+
+    train: object            # epoch -> iterable of (x, y, rows)
+    eval: object             # () -> iterable of (x, y, rows)
+    n_train: int
+    in_memory: bool
+
+
+def make_batches(cfg: TrainConfig, device) -> Batches:
+    in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device))
+    if in_memory:
+        tr = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed)
+        ev = DeviceSplit(cfg.dataset, "eval", device, seed=cfg.seed)
+        return Batches(lambda epoch: tr.batches(cfg.batch, epoch), lambda: ev.batches(cfg.batch), len(tr), True)
+    stream = StoreStream(cfg.dataset, "train", seed=cfg.seed)
+    evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False)
+
+    def train_batches(epoch):
+        stream.set_epoch(epoch)
+        return stream.device_batches(device, cfg.batch, cfg.workers)
+
+    return Batches(train_batches, lambda: evals.device_batches(device, cfg.batch, cfg.workers),
+                   len(stream), False)
+
+
+def train_epoch(cfg: TrainConfig, net, opt, batches, world: int) -> tuple[float, int]:
+    """One pass over the training batches: ``(mean loss over ranks, steps taken)``."""
+    net.train()
+    device = next(net.parameters()).device
+    tot, cnt, steps = torch.zeros((), device=device), torch.zeros((), device=device), 0
+    with _join(net, world):  # ranks may hold a few samples more or fewer
+        for x, y, _ in batches:
+            loss = _loss(cfg, net(x), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            steps += 1
+            tot += loss.detach() * len(x)
+            cnt += len(x)
+    return _all_mean(tot, cnt, world), steps
+
+
+@torch.no_grad()
+def eval_loss(cfg: TrainConfig, model, batches, world: int) -> float:
+    """Mean loss over the evaluation batches (and ranks)."""
+    model.eval()
+    device = next(model.parameters()).device
+    tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
+    for x, y, _ in batches:
+        tot += _loss(cfg, model(x), y) * len(x)  # no DDP collectives: ranks may differ in count
+        cnt += len(x)
+    return _all_mean(tot, cnt, world)
+
+
+@dataclass
+class _State:
+    """What a checkpoint carries besides the parameters, and what the loop updates."""
+
+    history: list = field(default_factory=list)
+    epoch: int = -1
+    step: int = 0
+    best_loss: float = math.inf
+    best_epoch: int = -1
+    best_params: dict | None = None  # the best epoch's parameters on the device, not yet on disk
+
+
+@dataclass
+class _Parts:
+    """What one run trains and where it writes."""
+
+    cfg: TrainConfig
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    ds: object  # factory.Dataset
+    run: RunFolder
+
+
+def _checkpoint(p: _Parts, st: _State, epoch: int, params=None) -> dict:
+    """``last.pt``'s content (``params`` None: the model's, with the optimizer state) or
+    ``best.pt``'s (``params``: the best epoch's, no optimizer state)."""
+    cfg, spec, robot = p.cfg, p.ds.spec, p.ds.attrs["robot"]
+    state = {"model_state": p.model.state_dict() if params is None else params,
+             "config": {**dataclasses.asdict(cfg), "model_key": json.loads(json.dumps(cfg.model_key())),
+                        "grid_shape": list(robot["grid"]["shape"]), "dof": int(robot["dof"])},
+             "dataset": {"path": cfg.dataset, "spec": spec.to_dict(),
+                         "content_key": spec.content_key(), "robot": robot},
+             "epoch": epoch, "step": st.step, "best_loss": st.best_loss, "best_epoch": st.best_epoch,
+             "history": st.history}
+    if params is None:
+        state["optimizer_state"] = p.opt.state_dict()
+    return state
+
+
+def _save(p: _Parts, st: _State, epoch: int) -> None:
+    """``best.pt`` (if the best changed since the last save) and ``last.pt``."""
+    if st.best_params is not None:
+        p.run.save("best.pt", _checkpoint(p, st, st.best_epoch, params=st.best_params))
+        st.best_params = None
+    p.run.save("last.pt", _checkpoint(p, st, epoch))
+
+
+def _stop_reason(cfg: TrainConfig, st: _State, elapsed: float) -> str | None:
+    if st.epoch - st.best_epoch >= cfg.patience:
+        return "early stop"
+    if cfg.max_minutes is not None and elapsed >= 60 * cfg.max_minutes:
+        return "time budget"
+    return None
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train to early stop (or ``epochs``/``max_minutes``). Returns a summary dict."""
     from tqdm import tqdm
 
-    elapsed0 = history[-1]["elapsed_seconds"] if history else 0.0
-    t_start = time.perf_counter()
-    bar = tqdm(total=None, unit="epoch", disable=not (cfg.progress and is_main), desc="train",
-               initial=start_epoch)
+    rank, world, device = _setup_distributed(resolve_device(cfg.device))
+    ds = open_for_training(cfg.dataset)
+    robot = ds.attrs["robot"]
+    run = RunFolder(cfg, is_main=rank == 0)
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg.model, int(robot["dof"]), tuple(robot["grid"]["shape"]), cfg.hidden).to(device)
+    opt = make_optimizer(cfg, model, device)
+    st = _State()
+    ck = run.resume_state(ds.spec, device)
+    if ck is not None:
+        model.load_state_dict(ck["model_state"])
+        opt.load_state_dict(ck["optimizer_state"])
+        st = _State(ck["history"], ck["epoch"], ck["step"], ck["best_loss"], ck["best_epoch"])
+    net = model if world <= 1 else torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[torch.device(device).index] if device.startswith("cuda") else None)
+    batches = make_batches(cfg, device)
+    parts = _Parts(cfg, model, opt, ds, run)
+    run.open_log(st.history)
+    elapsed0, t_start = (st.history[-1]["elapsed_seconds"] if st.history else 0.0), time.perf_counter()
+    first = st.epoch + 1
+    bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
+               initial=first)
     stopped = "epochs"
-    epoch = start_epoch - 1
-    for epoch in range(start_epoch, cfg.epochs):
+    for st.epoch in range(first, cfg.epochs):
         t0 = time.perf_counter()
-        net.train()
-        tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
-        with _join(net, world):  # ranks may hold a few samples more or fewer
-            for x, y, _ in train_batches(epoch):
-                out_ = net(x)
-                loss = _loss(cfg, out_, y)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                step += 1
-                tot += loss.detach() * len(x)
-                cnt += len(x)
-        train_loss = _all_mean(tot, cnt, world)
-        net.eval()
-        tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
-        with torch.no_grad():
-            for x, y, _ in eval_batches():
-                tot += _loss(cfg, model(x), y) * len(x)  # no DDP collectives: ranks may differ in count
-                cnt += len(x)
-        eval_loss = _all_mean(tot, cnt, world)
+        train_loss, steps = train_epoch(cfg, net, opt, batches.train(st.epoch), world)
+        loss = eval_loss(cfg, model, batches.eval(), world)
+        st.step += steps
         secs = time.perf_counter() - t0
-        improved = eval_loss < best_loss
+        improved = loss < st.best_loss
         if improved:
-            best_loss, best_epoch = eval_loss, epoch
+            st.best_loss, st.best_epoch = loss, st.epoch
         elapsed = elapsed0 + time.perf_counter() - t_start
-        row = {"epoch": epoch, "step": step, "train_loss": train_loss, "eval_loss": eval_loss,
-               "best_eval_loss": best_loss, "epoch_seconds": secs,
-               "train_samples_per_s": n_train * world / secs, "elapsed_seconds": elapsed}
-        history.append(row)
-        if is_main:
-            with open(log_path, "a", newline="") as f:
-                csv.writer(f).writerow([row[k] for k in fields])
-            if tb is not None:
-                tb.add_scalar("loss/train", train_loss, epoch)
-                tb.add_scalar("loss/eval", eval_loss, epoch)
+        row = {"epoch": st.epoch, "step": st.step, "train_loss": train_loss, "eval_loss": loss,
+               "best_eval_loss": st.best_loss, "epoch_seconds": secs,
+               "train_samples_per_s": batches.n_train * world / secs, "elapsed_seconds": elapsed}
+        st.history.append(row)
+        if run.is_main:
+            run.log(row)
             if improved:
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            if (epoch + 1) % cfg.save_every == 0:
-                save(epoch)
+                st.best_params = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if (st.epoch + 1) % cfg.save_every == 0:
+                _save(parts, st, st.epoch)
             bar.update(1)
-            bar.set_postfix(train=f"{train_loss:.4g}", eval=f"{eval_loss:.4g}", best=best_epoch)
-        if epoch - best_epoch >= cfg.patience:
-            stopped = "early stop"
-            break
-        if cfg.max_minutes is not None and elapsed >= 60 * cfg.max_minutes:
-            stopped = "time budget"
+            bar.set_postfix(train=f"{train_loss:.4g}", eval=f"{loss:.4g}", best=st.best_epoch)
+        stopped = _stop_reason(cfg, st, elapsed) or stopped
+        if stopped != "epochs":
             break
     bar.close()
-    if is_main and history and (epoch + 1) % cfg.save_every:
-        save(epoch)
-    if tb is not None:
-        tb.close()
-    summary = {"run": str(out), "epochs": len(history), "last_epoch": epoch, "best_epoch": best_epoch,
-               "best_eval_loss": best_loss, "stopped": stopped, "steps": step,
-               "seconds": history[-1]["elapsed_seconds"] if history else 0.0,
-               "in_memory": bool(in_memory), "world_size": world, "rank": rank,
-               "device": device}
-    if is_main and history:
-        _plot_curve(history, out / "curve.png",
-                    f"{spec.robot}: {cfg.model} ({cfg.loss}), {len(ds.split()[0])} training samples")
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    summary = {"epochs": len(st.history), "last_epoch": st.epoch, "best_epoch": st.best_epoch,
+               "best_eval_loss": st.best_loss, "stopped": stopped, "steps": st.step,
+               "seconds": st.history[-1]["elapsed_seconds"] if st.history else 0.0,
+               "in_memory": batches.in_memory, "world_size": world, "rank": rank, "device": device}
+    return _finish(parts, st, summary)
+
+
+def _finish(p: _Parts, st: _State, summary: dict) -> dict:
+    """The last checkpoints (where the last epoch was not saved), the curve and the summary."""
+    run, cfg, ds = p.run, p.cfg, p.ds
+    if run.is_main and st.history and (st.epoch + 1) % cfg.save_every:
+        _save(p, st, st.epoch)
+    run.close()
+    summary = {"run": str(run.path), **summary}
+    if run.is_main and st.history:
+        _plot_curve(st.history, run.path / "curve.png",
+                    f"{ds.spec.robot}: {cfg.model} ({cfg.loss}), {len(ds.split()[0])} training samples")
+        (run.path / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
