@@ -33,9 +33,16 @@ STUDIES = {"resolution": paper.RESOLUTION_SET,
 
 
 def _git_commit() -> str:
+    """The checkout's commit, and whether its tracked files differ from it (a report made
+    from a changed tree must not claim the commit alone)."""
+    def git(*args):
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=Path(__file__).parent,
+                              timeout=10).stdout.strip()
+
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
+        head = git("rev-parse", "HEAD") or "unknown"
+        changed = head != "unknown" and git("status", "--porcelain", "--untracked-files=no")
+        return f"{head} + uncommitted changes" if changed else head
     except Exception:
         return "unknown"
 
