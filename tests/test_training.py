@@ -351,3 +351,27 @@ def test_study_jobs_and_settings_refusal(tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
         assert r.returncode != 0 and len(lines) == 1 and word in lines[0], r.stderr
     assert stamp == {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
+
+
+def test_evaluate_refuses_another_robot_and_an_empty_eval_split(tiny_store, tmp_path):
+    """A model scored on another robot's store of the same grid shape and joint count, or on
+    an empty eval split (which once reported F1 100 %), is refused in one line."""
+    from conftest import TINY_URDF, tiny_spec
+
+    from factory.build import build
+    from training import CheckpointError, TrainConfig, train
+    from training.evaluate import evaluate
+
+    run = tmp_path / "run"
+    train(TrainConfig(dataset=tiny_store, out=str(run), epochs=1, hidden=(8, 8), device="cpu", progress=False))
+    urdf = tmp_path / "tiny.urdf"
+    urdf.write_text(TINY_URDF)
+    other = build(tiny_spec(urdf, robot="other"), str(tmp_path / "other.zarr"), device="cpu", progress=False)
+    with pytest.raises(CheckpointError, match="trained for robot 'tiny'"):
+        evaluate(str(run), other.path, out=str(tmp_path / "e1"), device="cpu", progress=False)
+    empty = build(tiny_spec(urdf, eval_fraction=0.0), str(tmp_path / "empty.zarr"), device="cpu", progress=False)
+    with pytest.raises(CheckpointError, match="eval split holds 0 samples"):
+        evaluate(str(run), empty.path, out=str(tmp_path / "e2"), device="cpu", progress=False)
+    assert not (tmp_path / "e1").exists() and not (tmp_path / "e2").exists()
+    row = evaluate(str(run), tiny_store, out=str(tmp_path / "e3"), device="cpu", progress=False, timing=False)
+    assert 0 <= row["best_f1_pct"] <= 100

@@ -122,6 +122,9 @@ def tf32_matmuls(device, enabled: bool):
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = was
 
 
+MIN_EVAL = 1  # eval samples below which no score is reported (an empty split scored F1 100 %)
+
+
 @torch.no_grad()
 def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, device: str = "auto",
              batch: int = 256, distance_samples: int | None = None, examples: int = 4,
@@ -149,9 +152,17 @@ def _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_sampl
         raise CheckpointError(f"{checkpoint}: trained for {ck['config']['dof']} joints and grid "
                               f"{ck['config']['grid_shape']}; {path} has {ds.attrs['robot']['dof']} "
                               f"and {list(shape)}")
+    trained = ck["dataset"]
+    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != ds.attrs["robot"]["grid"]:
+        raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r} on grid "
+                              f"{trained['robot']['grid']}; {path} holds {ds.spec.robot!r} on "
+                              f"{ds.attrs['robot']['grid']}")
     out = Path(out) if out else run_folder(checkpoint) / "eval"
     batch = safe_batch(int(np.prod(shape)), device, batch)
     n_eval = len(ds.split()[1])
+    if n_eval < MIN_EVAL:
+        raise CheckpointError(f"{path}: its eval split holds {n_eval} samples; scores need at least "
+                              f"{MIN_EVAL} (build it with --eval-fraction > 0)")
     limit = n_eval if distance_samples is None else min(distance_samples, n_eval)
     if distance_workers is None:  # processes pay off once the transforms dominate
         import os
