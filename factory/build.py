@@ -52,10 +52,11 @@ def software_versions() -> dict:
     return out
 
 
-def robot_attrs(spec: BuildSpec) -> dict:
+def robot_attrs(spec: BuildSpec, robot=None) -> dict:
+    """The store's ``robot`` attribute; ``robot``: the spec's robot if already loaded."""
     from .pipeline import robot_for
 
-    r = robot_for(spec, "cpu")
+    r = robot if robot is not None else robot_for(spec, "cpu")
     g = r.grid
     return {
         "name": r.name, "dof": r.dof, "joint_names": r.joint_names,
@@ -136,7 +137,7 @@ def with_model_digests(spec: BuildSpec) -> BuildSpec:
     return dataclasses.replace(spec, urdf={**spec.urdf, "sha256": model_digests(spec.urdf["path"])})
 
 
-def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
+def _open_or_create(spec: BuildSpec, out: str, overwrite: bool, robot=None) -> Dataset:
     kind = store_kind(out)
     if kind == "store" and not overwrite:
         ds = open_dataset(out, mode="r+")
@@ -156,7 +157,7 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool) -> Dataset:
                          "(--overwrite replaces only stores this factory wrote): choose another --out")
     if kind in ("store", "unfinished"):  # ours: replaced when asked to, or never finished
         _remove(out)
-    attrs = {"robot": robot_attrs(spec), "software": software_versions(),
+    attrs = {"robot": robot_attrs(spec, robot), "software": software_versions(),
              "split": {"train": [0, spec.samples - spec.num_eval],
                        "eval": [spec.samples - spec.num_eval, spec.samples]}}
     from kernels import Grid
@@ -306,7 +307,7 @@ def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
                 robot = robot_for(spec, "cpu")
                 check_sizes(spec, robot, device)
                 held.enter_context(_lock(out))  # before anything is deleted or created
-                ds = _open_or_create(spec, out, overwrite)
+                ds = _open_or_create(spec, out, overwrite, robot)
                 todo = _todo(ds)
                 if spec.urdf and todo:
                     _warn_if_clipped(spec, robot)

@@ -48,15 +48,15 @@ def _fs(path: str):
     return fsspec.core.url_to_fs(str(path)) if _is_url(path) else (None, str(path))
 
 
-def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
+def _sha256(*arrays: np.ndarray) -> str:
     h = hashlib.sha256()
-    for a in (c0, c1, occ):
+    for a in arrays:
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
 
 
-def _sha256(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
+    return _sha256(c0, c1, occ)
 
 
 def _put_atomic(root: str, key: str, data: bytes) -> None:
@@ -215,12 +215,16 @@ class Dataset:
                 elif fs.exists(f"{base}/{key}"):
                     fs.rm(f"{base}/{key}")
 
-    def union_ok(self, k: int, record: dict) -> bool:
-        """Whether shard ``k``'s stored union (space usage) is the one its record vouches for."""
+    def _union(self, k: int, record: dict) -> np.ndarray | None:
+        """Shard ``k``'s stored union (space usage) if it is the one its record vouches for."""
         try:
-            return _sha256(self.group["shard_union"][k]) == record.get("union_sha256")
+            row = self.group["shard_union"][k]
         except Exception:
-            return False
+            return None
+        return row if _sha256(row) == record.get("union_sha256") else None
+
+    def union_ok(self, k: int, record: dict) -> bool:
+        return self._union(k, record) is not None
 
     def shard_ok(self, k: int, record: dict) -> bool:
         start, stop = self.spec.shard_range(k)
@@ -241,11 +245,11 @@ class Dataset:
             return 0.0
         union = np.zeros(self.occupancy.shape[1], np.uint8)
         for k in done:
-            if self.union_ok(k, records[k]):
-                union |= self.group["shard_union"][k]
-            else:  # damaged, or a store from before the union's checksum: from the shard
+            row = self._union(k, records[k])
+            if row is None:  # damaged, or a store from before the union's checksum: from the shard
                 a, b = self.spec.shard_range(k)
-                union |= np.bitwise_or.reduce(self.occupancy[a:b], axis=0)
+                row = np.bitwise_or.reduce(self.occupancy[a:b], axis=0)
+            union |= row
         return 100.0 * float(unpack_bits(union[None], self.grid_shape).mean())
 
 

@@ -17,25 +17,28 @@ def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
     ds = open_dataset(path)
     spec = ds.spec
     records = ds.records()
-    problems, unbuilt = [], []
+    problems, unbuilt, bad = [], [], set()
     for k in range(spec.num_shards):
         a, b = spec.shard_range(k)
         if k not in records:
             unbuilt.append(k)
-        elif not ds.shard_ok(k, records[k]):
-            problems.append(f"shard {k} (samples {a}..{b - 1}): checksum mismatch: corrupted; "
-                            "'factory build' with the same arguments rewrites it")
+            continue
+        if not ds.shard_ok(k, records[k]):
+            what = "checksum mismatch: corrupted"
         elif "union_sha256" in records[k] and not ds.union_ok(k, records[k]):
-            problems.append(f"shard {k} (samples {a}..{b - 1}): its union (space usage) is damaged; "
-                            "'factory build' with the same arguments rewrites it")
+            what = "its union (space usage) is damaged"
+        else:
+            continue
+        bad.add(k)
+        problems.append(f"shard {k} (samples {a}..{b - 1}): {what}; 'factory build' with the same "
+                        "arguments rewrites it")
     if recompute > 0:
         from .pipeline import Generator
 
-        done = [k for k in ds.complete_shards() if not any(p.startswith(f"shard {k} ")
-                                                         for p in problems)]
+        done = [k for k in ds.complete_shards() if k not in bad]
         if not done:
             raise ValueError(f"{path}: no intact shard to recompute samples of")
-        pool = np.concatenate([np.arange(*spec.shard_range(k)) for k in done]) if done else []
+        pool = np.concatenate([np.arange(*spec.shard_range(k)) for k in done])
         rng = np.random.default_rng(seed)
         picks = np.sort(rng.choice(pool, size=min(recompute, len(pool)), replace=False))
         try:
@@ -51,7 +54,6 @@ def verify(path: str, recompute: int = 0, device: str = "auto", seed: int = 0,
     if not quiet:
         for p in problems:
             print(p)
-        bad = {int(p.split()[1]) for p in problems if p.startswith("shard ")}
         ok = len([k for k in records if 0 <= k < spec.num_shards and k not in bad])
         left = f", {len(unbuilt)} not yet built ('factory build' resumes)" if unbuilt else ""
         print(f"{path}: {'OK' if not problems else f'{len(problems)} problem(s)'}: "

@@ -20,6 +20,8 @@ import trimesh
 import yourdfpy
 from yourdfpy import urdf as yu
 
+from .assets import file_sha256
+
 __all__ = ["URDFError", "Tree", "read_tree", "link_geometry", "resolve_mesh_path", "model_digests"]
 
 MOVABLE = ("revolute", "continuous", "prismatic")
@@ -85,8 +87,8 @@ def _path_to(parent_of: dict, base: str, tip: str, path: Path):
 
 
 def _check_tree(robot, path: Path) -> None:
-    """A URDF is a tree: every link has at most one parent joint, and no joint chain is a
-    cycle (checked iteratively: no recursion, whatever the depth)."""
+    """Every link has at most one parent joint (a URDF is a tree); cycles of single parents
+    are caught where the path to a tip is walked (:func:`_path_to`)."""
     parents: dict[str, list[str]] = {}
     for j in robot.joints:
         parents.setdefault(j.child, []).append(j.name)
@@ -220,14 +222,6 @@ def model_digests(path: str | os.PathLike, package_map: dict[str, str] | None = 
                 f = resolve_mesh_path(el.geometry.mesh.filename, path, package_map or {})
                 meshes[el.geometry.mesh.filename] = file_sha256(f) if f.is_file() else None
     return {"urdf": file_sha256(path), "meshes": dict(sorted(meshes.items()))}
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 _MESH_CACHE_VERSION = 1  # of a user file's processed mesh: bump when the processing below changes

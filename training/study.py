@@ -136,12 +136,11 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
     # a robot trained and evaluated (by an earlier run, maybe on another machine whose
     # folders were copied here without data/) needs no store
     if not (finished and (report / "summary.json").exists()):
-        if store.exists():
-            have = open_dataset(str(store)).spec
-            if have.content_key() != spec.content_key():
-                raise ValueError(f"{store}: built with other settings than this study's; delete it "
-                                 "to rebuild")
-        if not (store.exists() and open_dataset(str(store)).is_complete):
+        have = open_dataset(str(store)) if store.exists() else None
+        if have is not None and have.spec.content_key() != spec.content_key():
+            raise ValueError(f"{store}: built with other settings than this study's; delete it "
+                             "to rebuild")
+        if not (have is not None and have.is_complete):
             build(spec, str(store), device=cfg.device, workers=cfg.workers, progress=cfg.progress)
     if not finished:
         train(TrainConfig(dataset=str(store), out=str(run), model=cfg.model, device=cfg.device,
