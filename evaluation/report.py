@@ -35,10 +35,11 @@ def plot_curves(results: dict[str, dict], key: str, out, ylabel: str, title: str
     fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
     for name, m in results.items():
         ax.plot(m["tau"], 100 * np.asarray(m[key]), label=name)
-    return _save_tau_axes(plt, fig, ax, out, ylabel, title, ncol=2)
+    return _save_tau_axes(fig, ax, out, ylabel=ylabel, title=title, ncol=2)
 
 
-def _save_tau_axes(plt, fig, ax, out, ylabel: str, title: str, ncol: int = 1) -> str:
+def _save_tau_axes(fig, ax, out, *, ylabel: str, title: str, ncol: int = 1) -> str:
+    plt = _plt()
     ax.set(xlabel=r"threshold $\tau$", ylabel=ylabel, xlim=(0, 1), title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=ncol)
@@ -58,7 +59,7 @@ def plot_fp_fn(m: dict, out, title: str = "") -> str:
     tc = tau_balance(m)
     if math.isfinite(tc):
         ax.axvline(tc, color="0.5", ls="--", lw=1, label=rf"$\tau_c$ = {tc:.2f}")
-    return _save_tau_axes(plt, fig, ax, out, "% of the true volume", title)
+    return _save_tau_axes(fig, ax, out, ylabel="% of the true volume", title=title)
 
 
 def plot_error_hist(dist: dict, out, title: str = "") -> str:
@@ -142,7 +143,7 @@ def _fmt(v, spec=".1f"):
 
 
 def plot_points(points: dict[str, tuple[float, float]], out, xlabel: str, ylabel: str, title: str = "",
-                logx: bool = False, paper_points: dict[str, tuple[float, float]] | None = None) -> str:
+                *, logx: bool = False, paper_points: dict[str, tuple[float, float]] | None = None) -> str:
     """One labelled point per robot (ours filled; the paper's, where it states them, hollow and
     joined to ours), for the trends of Sec. V."""
     plt = _plt()
@@ -196,7 +197,7 @@ def comparison_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_report(folder, name: str, m: dict, dist: dict | None, examples=None,
+def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None,
                  timing: dict | None = None, usage: float | None = None, header: str = "",
                  fn_max: float = 0.001) -> dict:
     """Write ``report.md``, ``metrics.csv`` (per tau), ``summary.csv`` and the figures into

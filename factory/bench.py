@@ -119,7 +119,7 @@ def naive_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
-def bench(robots=None, devices=None, samples=None, naive: int = 2, out: str | None = None,
+def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str | None = None,
           workers: int = 1, layout: str = "auto"):
     robots = robots or ["sawyer"]
     if devices is None:

@@ -289,7 +289,7 @@ def _rank_device(device: str, local: int, world: int) -> str:
 # ------------------------------------------------------------------ driver
 
 
-def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
+def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
     """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
     from .pipeline import check_sizes, resolve_device, robot_for
@@ -318,7 +318,8 @@ def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
             raise error
         if rank > 0:
             ds = open_dataset(out, mode="r+")
-        done = _run_rank(spec, ds, out, device, workers, todo[rank::world], progress, rank, world)
+        done = _run_rank(spec, ds, out, device=device, workers=workers, todo=todo[rank::world],
+                         progress=progress, rank=rank, world=world)
         if world > 1:
             import torch.distributed as dist
 
@@ -332,7 +333,7 @@ def build(spec: BuildSpec, out: str, device: str = "auto", workers: int = 1,
     return ds
 
 
-def _run_rank(spec, ds, out, device, workers, todo, progress, rank, world) -> int:
+def _run_rank(spec, ds, out, *, device, workers, todo, progress, rank, world) -> int:
     """Compute and write ``todo`` shards; returns how many completed."""
     from tqdm import tqdm
 
@@ -354,7 +355,7 @@ def _run_rank(spec, ds, out, device, workers, todo, progress, rank, world) -> in
     old = signal.signal(signal.SIGINT, on_sigint)
     try:
         if device == "cpu" and workers > 1:
-            done += _run_workers(spec, ds, out, device, workers, todo, bar, stop)
+            done += _run_workers(spec, ds, out, device=device, workers=workers, todo=todo, bar=bar, stop=stop)
         else:
             done += _run_local(spec, ds, device, todo, bar, stop)
     finally:
@@ -422,7 +423,7 @@ def _collect(futures, bar) -> int:
     return n
 
 
-def _run_workers(spec, ds, out, device, workers, todo, bar, stop) -> int:
+def _run_workers(spec, ds, out, *, device, workers, todo, bar, stop) -> int:
     ctx = mp.get_context("spawn")
     done = 0
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,

@@ -660,7 +660,7 @@ def _validate_poses(poses, meshes: LinkMeshes):
     return shape[0], shape[1]
 
 
-def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "overlap",
+def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "overlap", *,
                     pad=None, layout: str = "auto", out: wp.array | None = None,
                     check: bool = True) -> wp.array:
     """Swept occupancy of B motions. Returns a ``wp.array`` uint8 ``(B, X, Y, Z)`` on
@@ -731,7 +731,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         for sw.stage in stages:
             wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep)
+        _launch_sparse(sw, out, counts, (box_lo, box_hi), stages, deep)
     return out.reshape((B, sx, sy, sz))
 
 
@@ -755,13 +755,16 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(counts, box_lo, box_hi, sw, out, dev, B, T, L, stages, deep):
-    c = counts.numpy().reshape(B, T, L)
+def _launch_sparse(sw, out, counts, boxes, stages, deep):
+    """The sparse launches of ``stages``; ``counts: (B*T*L,)`` voxels in each item's box
+    ``boxes = (box_lo, box_hi)``, ``deep``: the links the inside part asks."""
+    L = sw.num_links
+    c = counts.numpy().reshape(-1, sw.steps, L)
     for sw.stage in stages:
         # the inside part asks only links deep enough to hold a voxel no surface reaches
         links = np.arange(L) if sw.stage == 0 else deep
-        for mapping, total in _round_launches(c, links, box_lo, box_hi, dev, _MAX_THREADS):
-            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev)
+        for mapping, total in _round_launches(c, links, *boxes, out.device, _MAX_THREADS):
+            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=out.device)
 
 
 def _round_launches(c, links, box_lo, box_hi, dev, limit):

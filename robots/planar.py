@@ -64,9 +64,10 @@ def _box_link(name: str, size, centre) -> str:
             f'<collision>{org}{geom}</collision></link>\n')
 
 
-def _joint(name, kind, parent, child, xyz, axis, lo, hi) -> str:
+def _joint(name, kind, parent, child, *, xyz, axis, limits) -> str:
     x, y, z = xyz
     ax, ay, az = axis
+    lo, hi = limits
     return (f'  <joint name="{name}" type="{kind}"><parent link="{parent}"/>'
             f'<child link="{child}"/><origin xyz="{x} {y} {z}" rpy="0 0 0"/>'
             f'<axis xyz="{ax} {ay} {az}"/>'
@@ -80,8 +81,8 @@ def _planar_urdf() -> Path:
     for i in range(16):
         link = f"link{i + 1}"
         parts.append(_box_link(link, (t, PLANAR_LINK, w), (0, PLANAR_LINK / 2, 0)))
-        parts.append(_joint(f"joint{i + 1}", "revolute", parent, link, (0, offset, 0),
-                            (1, 0, 0), -PLANAR_RANGE, PLANAR_RANGE))
+        parts.append(_joint(f"joint{i + 1}", "revolute", parent, link, xyz=(0, offset, 0),
+                            axis=(1, 0, 0), limits=(-PLANAR_RANGE, PLANAR_RANGE)))
         parent, offset = link, PLANAR_LINK
     parts.append("</robot>\n")
     return _generated("planar", "".join(parts))
@@ -101,11 +102,11 @@ def _pr_urdf() -> Path:
     for i in range(4):
         rev, pri = f"rlink{i + 1}", f"plink{i + 1}"
         parts.append(_box_link(rev, (PR_REV, w, t), (PR_REV / 2, 0, 0)))
-        parts.append(_joint(f"rjoint{i + 1}", "revolute", parent, rev, (offset, 0, 0),
-                            (0, 0, 1), -math.pi, math.pi))
+        parts.append(_joint(f"rjoint{i + 1}", "revolute", parent, rev, xyz=(offset, 0, 0),
+                            axis=(0, 0, 1), limits=(-math.pi, math.pi)))
         parts.append(_box_link(pri, (PR_PRI, 0.8 * w, 0.8 * t), (PR_PRI / 2, 0, 0)))
-        parts.append(_joint(f"pjoint{i + 1}", "prismatic", rev, pri, (0, 0, 0),
-                            (1, 0, 0), 0.0, PR_TRAVEL))
+        parts.append(_joint(f"pjoint{i + 1}", "prismatic", rev, pri, xyz=(0, 0, 0),
+                            axis=(1, 0, 0), limits=(0.0, PR_TRAVEL)))
         parent, offset = pri, PR_PRI
     parts.append("</robot>\n")
     return _generated("pr", "".join(parts))
@@ -132,8 +133,8 @@ def _cl_urdf() -> Path:
             link, parent = f"leg{i + 1}_link{k + 1}", (f"leg{i + 1}_link{k}" if k else "ground")
             xyz = (bx, by, 0) if k == 0 else ((CL_L1 if k == 1 else CL_L2), 0, 0)
             parts.append(_box_link(link, (length, w, t), (length / 2, 0, 0)))
-            parts.append(_joint(f"leg{i + 1}_joint{k + 1}", "revolute", parent, link, xyz,
-                                (0, 0, 1), -math.pi, math.pi))
+            parts.append(_joint(f"leg{i + 1}_joint{k + 1}", "revolute", parent, link, xyz=xyz,
+                                axis=(0, 0, 1), limits=(-math.pi, math.pi)))
     if CL_PLATE > 0:  # the platform itself: a disc centred where the spokes meet
         geom = f'<geometry><cylinder radius="{CL_PLATE}" length="{0.8 * t}"/></geometry>'
         parts.append(f'  <link name="platform"><visual>{geom}</visual><collision>{geom}</collision></link>\n'

@@ -174,7 +174,7 @@ def _presets() -> dict[str, RobotSpec]:
 PRESETS: dict[str, RobotSpec] = _presets()
 
 
-def UserRobot(urdf: str, base: str, tip: str | tuple[str, ...], shape, voxel: float,
+def UserRobot(urdf: str, base: str, tip: str | tuple[str, ...], shape, voxel: float, *,
               origin=None, dt: float = 5e-3, package_map: dict[str, str] | None = None,
               name: str | None = None) -> RobotSpec:
     """A spec for any URDF. ``origin`` defaults to a grid centred on the base link."""

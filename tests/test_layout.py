@@ -48,3 +48,39 @@ def test_kernels_import_no_torch():
         mods |= {n.module.split(".")[0] for n in ast.walk(tree)
                  if isinstance(n, ast.ImportFrom) and n.module and n.level == 0}
         assert "torch" not in mods, py
+
+
+MAX_POSITIONAL = 6      # parameters a call may pass by position (self and cls not counted)
+MAX_LINES = 60          # lines of one function in training/ (the loop reads top to bottom)
+
+
+def _functions(package: str):
+    for py in sorted((ROOT / package).rglob("*.py")):
+        for node in ast.walk(ast.parse(py.read_text(), filename=str(py))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield f"{py.relative_to(ROOT)}:{node.lineno} {node.name}", node
+
+
+def _is_warp(node) -> bool:
+    """Warp kernels and functions take their arrays by position, as Warp launches them."""
+    return any(isinstance(d, ast.Attribute) and d.attr in ("kernel", "func")
+               or isinstance(d, ast.Call) and isinstance(d.func, ast.Attribute)
+               and d.func.attr in ("kernel", "func") for d in node.decorator_list)
+
+
+def _positional(node) -> int:
+    names = [a.arg for a in node.args.posonlyargs + node.args.args]
+    return len(names) - (names[:1] in (["self"], ["cls"]))
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_no_long_positional_signatures(package):
+    bad = [f"{where} takes {_positional(n)}" for where, n in _functions(package)
+           if not _is_warp(n) and _positional(n) > MAX_POSITIONAL]
+    assert not bad, f"more than {MAX_POSITIONAL} positional parameters (use keyword-only): {bad}"
+
+
+def test_training_functions_fit_a_screen():
+    bad = [f"{where} has {n.end_lineno - n.lineno + 1} lines" for where, n in _functions("training")
+           if n.end_lineno - n.lineno + 1 > MAX_LINES]
+    assert not bad, f"functions over {MAX_LINES} lines in training/: {bad}"

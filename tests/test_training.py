@@ -261,54 +261,76 @@ def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
     assert h[-1]["train_loss"] < h[0]["train_loss"]
 
 
+STUDY_ARGS = ["--samples", "10", "--steps", "3", "--epochs", "2", "--hidden", "16", "32", "--device",
+              "cpu", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def tiny_studies(tmp_path_factory):
+    """Both studies at 10 samples per robot, every robot of Table I (built once per module)."""
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("studies")
+    for study in ("resolution", "robots"):
+        cmd = [sys.executable, "-m", "factory", "study", study, "--out", str(root / study), *STUDY_ARGS]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+    return root
+
+
 @pytest.mark.parametrize("study", ["resolution", "robots"])
-def test_study_runs_end_to_end_and_resumes(tmp_path, study):
+def test_study_runs_end_to_end_and_resumes(tiny_studies, study):
     import shutil
     import subprocess
     import sys
 
     from training.study import STUDIES
 
-    out = tmp_path / study
-    cmd = [sys.executable, "-m", "factory", "study", study, "--samples", "10", "--steps", "3",
-           "--epochs", "2", "--hidden", "16", "32", "--device", "cpu", "--out", str(out),
-           "--no-progress"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
+    out = tiny_studies / study
     text = (out / "report.md").read_text()
     for name in STUDIES[study]:
         assert f"| {name} |" in text and (out / name / "report.md").exists()
+        assert json.loads((out / name / "run.json").read_text())["card"].startswith("cpu")
     assert (out / "f1.png").stat().st_size > 1000
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
     shutil.rmtree(out / "data")  # finished robots need no store (folders copied without data/)
+    cmd = [sys.executable, "-m", "factory", "study", study, "--out", str(out), *STUDY_ARGS]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert stamp == {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}, "finished steps are skipped"
     assert not list((out / "data").glob("*.zarr")), "no store is rebuilt for a finished robot"
 
 
-def test_combined_report_over_the_committed_studies(tmp_path):
-    """``factory report`` on the two committed CPU-scale studies: every robot of Table I once,
-    the trends' Spearman rho recomputed here from the per-robot summaries, both figures."""
-    import json
+def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
+    """``factory report`` writes each study's report.md again from its folder alone (the same
+    text the study wrote), and the combined report over both: every robot of Table I once, the
+    trends' Spearman rho recomputed here from the per-robot summaries, both figures."""
+    import shutil
     import subprocess
     import sys
-    from pathlib import Path
 
     from scipy import stats
 
     from evaluation import paper
 
-    root = Path(__file__).resolve().parents[1] / "reports"
-    dirs = [root / "robots-cpu-600", root / "resolution-cpu-600"]
+    dirs = [tmp_path / "robots", tmp_path / "resolution"]
+    for d in dirs:
+        shutil.copytree(tiny_studies / d.name, d, ignore=shutil.ignore_patterns("data", "*.pt"))
+    written = {d: (d / "report.md").read_text() for d in dirs}
+    for d in dirs:
+        (d / "report.md").unlink()
+        (d / "f1.png").unlink()
     out = tmp_path / "combined"
     r = subprocess.run([sys.executable, "-m", "factory", "report", *map(str, dirs), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
+    for d in dirs:
+        assert (d / "report.md").read_text() == written[d] and (d / "f1.png").stat().st_size > 1000
     text = (out / "report.md").read_text()
     for name in paper.TABLE_I:
         assert text.count(f"| {name} |") == 1, name
-    assert "kuka10 (robots-cpu-600)" in text  # the first folder wins
+    assert "kuka10 (robots)" in text  # the first folder wins
 
     def summary(name):
         d = dirs[0] if name in paper.BASE_SET else dirs[1]
@@ -325,7 +347,7 @@ def test_combined_report_over_the_committed_studies(tmp_path):
     r = subprocess.run([sys.executable, "-m", "factory", "report", str(tmp_path), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
-    assert r.returncode != 0 and len(lines) == 1 and "not a finished study folder" in lines[0], r.stderr
+    assert r.returncode != 0 and len(lines) == 1 and "not a study folder" in lines[0], r.stderr
 
 
 def test_study_jobs_and_settings_refusal(tmp_path):

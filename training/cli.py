@@ -55,16 +55,23 @@ def _cmd_study(a):
 
 
 def _cmd_report(a):
-    import shlex
-    import sys
+    from .study import combined_report, study_folders, study_report
 
-    from .study import combined_report
-
-    print(combined_report(a.dirs, a.out, command="factory " + shlex.join(sys.argv[1:])))
+    dirs = a.dirs or study_folders("reports")
+    if not dirs:
+        raise ValueError("no study folders under reports/ (folders with a study.json); name them")
+    for d in dirs:
+        print(study_report(d))
+    print(combined_report(dirs, a.out))
 
 
 def register(sub) -> None:
-    """Add ``train``, ``evaluate`` and ``study`` to the ``factory`` subcommands."""
+    """Add ``train``, ``evaluate``, ``study`` and ``report`` to the ``factory`` subcommands."""
+    for add in (_add_train, _add_evaluate, _add_study, _add_report):
+        add(sub)
+
+
+def _add_train(sub) -> None:
     from .models import MODELS
     from .trainer import LOSSES
 
@@ -101,6 +108,8 @@ def register(sub) -> None:
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_cmd_train)
 
+
+def _add_evaluate(sub) -> None:
     e = sub.add_parser(
         "evaluate", help="metrics, tables and figures of a trained model (the paper's Sec. V)",
         description="Predict DATASET's eval split (default: the store the checkpoint was trained "
@@ -119,6 +128,9 @@ def register(sub) -> None:
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
 
+
+def _add_study(sub) -> None:
+    from .models import MODELS
     from .study import STUDIES
 
     s = sub.add_parser(
@@ -144,11 +156,16 @@ def register(sub) -> None:
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_study)
 
+
+def _add_report(sub) -> None:
     r = sub.add_parser(
-        "report", help="one report over finished study folders: every robot, the paper's trends",
-        description="Joins 'factory study' folders (e.g. reports/robots reports/resolution): Table "
-                    "I-III rows of every robot, F1 against grid size (resolution set) and against "
-                    "space usage (base set), error distances, with figures.")
-    r.add_argument("dirs", nargs="+", help="study folders (each with its report.md)")
+        "report", help="write the study reports again from their folders, and one over them all",
+        description="Regenerates each 'factory study' folder's report.md and figures from what the "
+                    "folder holds (study.json, per-robot summaries), then joins them: Table I-III "
+                    "rows of every robot, F1 against grid size (resolution set) and against space "
+                    "usage (base set), error distances, with figures. A robot in several folders "
+                    "is taken from the first.")
+    r.add_argument("dirs", nargs="*", help="study folders (default: every folder under reports/ "
+                                           "with a study.json, the robots study first)")
     r.add_argument("--out", default="reports/combined", help="report folder (default reports/combined)")
     r.set_defaults(func=_cmd_report)

@@ -23,7 +23,7 @@ VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_d
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 
 
-def compare(store: str, minutes: float, out: str, device: str = "auto", patience: int = 100,
+def compare(store: str, minutes: float, out: str, device: str = "auto", *, patience: int = 100,
             variants=tuple(VARIANTS), progress: bool = True) -> list[dict]:
     root = Path(out)
     rows = []
@@ -78,7 +78,7 @@ def main(argv=None):
     p.add_argument("--variant", action="append", choices=list(VARIANTS))
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
-    compare(a.store, a.minutes, a.out, a.device, a.patience, tuple(a.variant or VARIANTS),
+    compare(a.store, a.minutes, a.out, a.device, patience=a.patience, variants=tuple(a.variant or VARIANTS),
             progress=not a.no_progress)
 
 

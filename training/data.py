@@ -79,7 +79,7 @@ class StoreStream(IterableDataset):
     (nbytes,)`` uint8, and the sample's row in the store. Call :meth:`set_epoch` before each
     epoch (as with DistributedSampler)."""
 
-    def __init__(self, path: str, split: str = "train", seed: int = 0, shuffle: bool = True,
+    def __init__(self, path: str, split: str = "train", seed: int = 0, *, shuffle: bool = True,
                  buffer_chunks: int = 8, rank: int | None = None, world: int | None = None):
         ds = open_for_training(path)
         self.path, self.split, self.seed, self.shuffle = path, split, seed, shuffle

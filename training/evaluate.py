@@ -12,7 +12,9 @@ import contextlib
 import csv
 import json
 import math
+import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +26,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, resolve_device, set_tf32
 
-__all__ = ["load_model", "evaluate", "prediction_timing", "training_times", "tf32_matmuls"]
+__all__ = ["load_model", "evaluate", "EvalConfig", "device_name", "prediction_timing", "training_times", "tf32_matmuls"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -125,98 +127,133 @@ def tf32_matmuls(device, enabled: bool):
 MIN_EVAL = 1  # eval samples below which no score is reported (an empty split scored F1 100 %)
 
 
+@dataclass(frozen=True)
+class EvalConfig:
+    """How an evaluation runs; nothing here changes a score but ``fn_max`` (the conservative
+    operating point) and ``distance_samples`` (how many samples the error distances take)."""
+
+    batch: int = 256                      # eval samples predicted at once (lowered to fit memory)
+    distance_samples: int | None = None   # samples for the error distances (None: all)
+    examples: int = 4                     # samples drawn in examples.png
+    timing: bool = True                   # time prediction (one pair, batched; GPU and CPU)
+    fn_max: float = 0.001                 # conservative point: FN <= this share of the volume
+    progress: bool = True
+    distance_workers: int | None = None   # processes for the distances (None: by size)
+
+    def __post_init__(self):
+        if self.batch < 1 or self.examples < 0:
+            raise ValueError(f"Expected batch >= 1 and examples >= 0. Got {self.batch}, {self.examples}")
+        if self.distance_samples is not None and self.distance_samples < 0:
+            raise ValueError(f"Expected distance_samples >= 0. Got {self.distance_samples}")
+        if not 0 < self.fn_max < 1:
+            raise ValueError(f"Expected fn_max in (0, 1). Got {self.fn_max}")
+
+
 @torch.no_grad()
-def evaluate(checkpoint, dataset: str | None = None, out: str | None = None, device: str = "auto",
-             batch: int = 256, distance_samples: int | None = None, examples: int = 4,
-             timing: bool = True, fn_max: float = 0.001, progress: bool = True,
-             distance_workers: int | None = None) -> dict:
+def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
+             device: str = "auto", **options) -> dict:
     """Evaluate ``checkpoint`` on ``dataset``'s eval split (default: the store it was trained
-    on). Returns the summary row; writes the report into ``out`` (default
-    ``<run folder>/eval``)."""
+    on). ``options``: the fields of :class:`EvalConfig`. Returns the summary row; writes the
+    report into ``out`` (default ``<run folder>/eval``)."""
+    cfg = EvalConfig(**options)
     device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
+    path, ds = _matching_store(checkpoint, ck, dataset)
+    out = Path(out) if out else run_folder(checkpoint) / "eval"
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
-        return _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_samples,
-                         examples, timing, fn_max, progress, distance_workers)
+        counts, dists, shown, seconds = _score(model, path, ds, device, cfg)
+        timings = _timings(model, ck, checkpoint, device, cfg) if cfg.timing else {}
+        header = _header(ck, checkpoint, path, ds, device)
+    rec = ds.records()
+    per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
+    timings["generation_ms_per_sample"] = 1e3 * float(np.mean(per)) if per else math.nan
+    timings["evaluation_seconds"] = seconds
+    timings.update(training_times(ck, checkpoint))
+    row = write_report(out, ds.spec.robot, counts.metrics(), dists.summary(), examples=shown,
+                       timing=timings, usage=ds.space_usage(), header=header, fn_max=cfg.fn_max)
+    row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
+                "eval_samples": len(ds.split()[1])})
+    (out / "summary.json").write_text(json.dumps(row, indent=2, default=str))
+    return row
 
 
-def _evaluate(model, ck, checkpoint, dataset, out, device, batch, distance_samples, examples,
-              timing, fn_max, progress, distance_workers) -> dict:
-    from tqdm import tqdm
-
+def _matching_store(checkpoint, ck: dict, dataset):
+    """(path, open store) of the evaluation; refuses a store of another robot, grid or joint
+    count, and an eval split too small to score."""
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
-    shape = tuple(ds.grid_shape)
-    if list(shape) != list(ck["config"]["grid_shape"]) or ds.attrs["robot"]["dof"] != ck["config"]["dof"]:
-        raise CheckpointError(f"{checkpoint}: trained for {ck['config']['dof']} joints and grid "
-                              f"{ck['config']['grid_shape']}; {path} has {ds.attrs['robot']['dof']} "
-                              f"and {list(shape)}")
-    trained = ck["dataset"]
-    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != ds.attrs["robot"]["grid"]:
+    c, trained, robot = ck["config"], ck["dataset"], ds.attrs["robot"]
+    if list(ds.grid_shape) != list(c["grid_shape"]) or robot["dof"] != c["dof"]:
+        raise CheckpointError(f"{checkpoint}: trained for {c['dof']} joints and grid "
+                              f"{c['grid_shape']}; {path} has {robot['dof']} and {list(ds.grid_shape)}")
+    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != robot["grid"]:
         raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r} on grid "
                               f"{trained['robot']['grid']}; {path} holds {ds.spec.robot!r} on "
-                              f"{ds.attrs['robot']['grid']}")
-    out = Path(out) if out else run_folder(checkpoint) / "eval"
-    batch = safe_batch(int(np.prod(shape)), device, batch)
+                              f"{robot['grid']}")
     n_eval = len(ds.split()[1])
     if n_eval < MIN_EVAL:
         raise CheckpointError(f"{path}: its eval split holds {n_eval} samples; scores need at least "
                               f"{MIN_EVAL} (build it with --eval-fraction > 0)")
-    limit = n_eval if distance_samples is None else min(distance_samples, n_eval)
-    if distance_workers is None:  # processes pay off once the transforms dominate
-        import os
+    return path, ds
 
-        big = limit * int(np.prod(shape)) > 50_000_000
-        distance_workers = max(1, min(8, (os.cpu_count() or 1) - 1)) if big else 1
-    counts, dists = ThresholdCounts(), ErrorDistances(workers=distance_workers)
+
+def _score(model, path, ds, device, cfg: EvalConfig):
+    """Threshold counts over the whole eval split, error distances at tau 0.5 over its first
+    ``cfg.distance_samples``, the first ``cfg.examples`` drawn: (counts, distances, shown,
+    seconds)."""
+    from tqdm import tqdm
+
+    shape = tuple(ds.grid_shape)
+    n_eval = len(ds.split()[1])
+    limit = n_eval if cfg.distance_samples is None else min(cfg.distance_samples, n_eval)
+    workers = cfg.distance_workers
+    if workers is None:  # processes pay off once the transforms dominate
+        big = limit * math.prod(shape) > 50_000_000
+        workers = max(1, min(8, (os.cpu_count() or 1) - 1)) if big else 1
+    counts, dists = ThresholdCounts(), ErrorDistances(workers=workers)
     seen, shown = 0, None
     t0 = time.perf_counter()
-    bar = tqdm(total=n_eval, unit="samples", disable=not progress, desc="evaluate")
-    for x, y, _ in _batches(path, device, batch):
-        prob = probabilities(model, model(x))
+    bar = tqdm(total=n_eval, unit="samples", disable=not cfg.progress, desc="evaluate")
+    for x, y, _ in _batches(path, device, safe_batch(math.prod(shape), device, cfg.batch)):
+        prob = probabilities(model, model(x))  # (b, voxels)
         counts.update(prob, y)
         if seen < limit:
             k = min(len(x), limit - seen)
-            p_on = (prob[:k] > 0.5).cpu().numpy().reshape(k, *shape)
-            dists.update(p_on, y[:k].bool().cpu().numpy().reshape(k, *shape))
-        if shown is None and examples:
-            k = min(examples, len(x))
+            dists.update((prob[:k] > 0.5).cpu().numpy().reshape(k, *shape),
+                         y[:k].bool().cpu().numpy().reshape(k, *shape))
+        if shown is None and cfg.examples:
+            k = min(cfg.examples, len(x))
             shown = (prob[:k].cpu().numpy().reshape(k, *shape),
                      y[:k].bool().cpu().numpy().reshape(k, *shape), 0.5)
         seen += len(x)
         bar.update(len(x))
     bar.close()
-    eval_seconds = time.perf_counter() - t0
-    timings = {}
-    if timing:
-        dof = int(ck["config"]["dof"])
-        voxels = int(np.prod(shape))
-        timings.update(prediction_timing(model, dof, voxels, device))
-        if torch.device(device).type != "cpu":
-            timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))
-    rec = ds.records()
-    per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
-    timings["generation_ms_per_sample"] = 1e3 * float(np.mean(per)) if per else math.nan
-    timings["evaluation_seconds"] = eval_seconds
-    timings.update(training_times(ck, checkpoint))
+    return counts, dists, shown, time.perf_counter() - t0
+
+
+def _timings(model, ck: dict, checkpoint, device, cfg: EvalConfig) -> dict:
+    """Prediction time of one pair and batched on ``device``, and on the CPU beside it."""
+    dof, voxels = int(ck["config"]["dof"]), math.prod(ck["config"]["grid_shape"])
+    timings = prediction_timing(model, dof, voxels, device)
+    if torch.device(device).type != "cpu":
+        timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))
+        model.to(device)
+    return timings
+
+
+def _header(ck: dict, checkpoint, path, ds, device) -> str:
     spec = ds.spec
-    header = (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
-              f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
-              f"samples, {n_eval} evaluated, {spec.semantics}); device {_device_name(device)}"
-              + (f", TF32 {'on' if torch.backends.cuda.matmul.allow_tf32 else 'off'}."
-                 if torch.device(device).type == "cuda" else "."))
-    row = write_report(out, spec.robot, counts.metrics(), dists.summary(), shown, timings,
-                       ds.space_usage(), header, fn_max)
-    row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
-                "eval_samples": n_eval})
-    (out / "summary.json").write_text(json.dumps(row, indent=2, default=str))
-    return row
+    return (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
+            f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
+            f"samples, {len(ds.split()[1])} evaluated, {spec.semantics}); device {device_name(device)}"
+            + (f", TF32 {'on' if torch.backends.cuda.matmul.allow_tf32 else 'off'}."
+               if torch.device(device).type == "cuda" else "."))
 
 
-def _device_name(device) -> str:
+def device_name(device) -> str:
     if torch.device(device).type == "cuda":
-        return f"{device} ({torch.cuda.get_device_name(torch.device(device))})"
+        return f"{device} ({torch.cuda.getdevice_name(torch.device(device))})"
     import platform
 
     return f"cpu ({platform.processor() or platform.machine()})"

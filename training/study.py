@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,7 +27,7 @@ from evaluation import paper
 from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
 from factory.files import atomic_write_text
 
-__all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "combined_report"]
+__all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report"]
 
 STUDIES = {"resolution": paper.RESOLUTION_SET,
            "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
@@ -149,6 +150,11 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
                           progress=cfg.progress))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
+        from .evaluate import device_name
+
+        atomic_write_text(report / "run.json", json.dumps(
+            {"card": device_name(cfg.device), "commit": _git_commit(),
+             "command": cfg.command or f"factory study {cfg.study}"}, indent=1) + "\n")
     return name
 
 
@@ -186,15 +192,8 @@ def run_study(cfg: StudyConfig) -> dict:
                        disable=not cfg.progress)
             for f in bar:
                 bar.set_postfix_str(f"{f.result()} done")
-    rows, metrics = {}, {}
-    for name in names:
-        report = cfg.root / name
-        rows[name] = json.loads((report / "summary.json").read_text())
-        m = np.genfromtxt(report / "metrics.csv", delimiter=",", names=True)
-        metrics[name] = {k: m[k] for k in m.dtype.names}
-    _write(cfg.study, cfg.root, rows, metrics, cfg.device, cfg.samples,
-           cfg.command or f"factory study {cfg.study}", cfg.model)
-    return rows
+    study_report(cfg.root)
+    return {n: json.loads((cfg.root / n / "summary.json").read_text()) for n in names}
 
 
 def _f1_against_size(rows: dict) -> str | None:
@@ -230,7 +229,7 @@ def _trend_lines(study: str, rows: dict) -> list[str]:
     return [ln for ln in lines if ln]
 
 
-def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
+def combined_report(dirs: list[str], out: str) -> Path:
     """One report over finished study folders (``factory study`` outputs): every robot they
     hold in Table I's order, the paper's three trends checked on the set each is about (F1
     against grid size on the resolution set, F1 against space usage on the base set, error
@@ -238,12 +237,10 @@ def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
     rows, source = {}, {}
     headers = []
     for d in map(Path, dirs):
-        report = d / "report.md"
-        if not report.exists():
-            raise ValueError(f"{d}: not a finished study folder (no report.md); run 'factory study' first")
-        head = [ln.rstrip() for ln in report.read_text().splitlines()
-                if ln.startswith(("Command:", "Commit:", "Card:", "Samples per robot:"))]
-        headers.append((d, head))
+        settings = _read(d / "study.json")
+        if settings.get("study") not in STUDIES:
+            raise ValueError(f"{d}: not a study folder (no study.json); run 'factory study' first")
+        headers.append((d, f"study {settings['study']}: " + _settings_line(settings)))
         for f in sorted(d.glob("*/summary.json")):
             name = f.parent.name
             if name in paper.TABLE_I and name not in rows:
@@ -268,12 +265,10 @@ def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
                     "resolution set: F1 against grid size", logx=True)
         figs.append("f1_vs_grid_size.png")
     missing = [n for n in paper.TABLE_I if n not in rows]
-    lines = ["# Our trends against the paper's (both studies)", ""]
-    if command:
-        lines += [f"Command: `{command}`  ", f"Commit: `{_git_commit()}`", ""]
-    lines += ["Sources:", ""]
+    lines = ["# Our trends against the paper's (both studies)", "",
+             f"Written by `factory report {' '.join(map(str, dirs))} --out {out}` from:", ""]
     for d, head in headers:
-        lines.append(f"- `{d.name}`: " + "; ".join(head))
+        lines.append(f"- [`{d.name}`]({os.path.relpath(d / 'report.md', root)}): {head}")
     lines += ["", "## Every robot of Table I, ours beside the paper's", "",
               comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
@@ -286,35 +281,80 @@ def combined_report(dirs: list[str], out: str, command: str = "") -> Path:
     return path
 
 
-def _write(study, root: Path, rows, metrics, device, samples, command, model):
-    from .evaluate import _device_name
+def study_folders(root) -> list[str]:
+    """The study folders under ``root`` (those with a ``study.json``), the robots study first
+    (a robot in both, kuka10, is reported from it)."""
+    found = [p.parent for p in sorted(Path(root).glob("*/study.json"))]
+    order = list(STUDIES)[::-1]  # robots, then resolution
+    return [str(d) for d in sorted(found, key=lambda d: order.index(_read(d / "study.json").get("study", "robots")))]
 
-    figs = []
-    if metrics:
-        which = "7" if study == "resolution" else "4"
-        plot_curves(metrics, "accuracy", root / "accuracy.png", "accuracy (%)",
-                    f"accuracy against tau (Fig. {which})")
-        which = "8" if study == "resolution" else "5"
-        plot_curves(metrics, "f1", root / "f1.png", "F1 (%)", f"F1 against tau (Fig. {which})")
-        figs += ["accuracy.png", "f1.png"]
-        for n in ("pr", "mico"):
-            if n in metrics:
-                plot_fp_fn(metrics[n], root / f"fp_fn_{n}.png", f"{n}: FP / FN (Fig. 6)")
-                figs.append(f"fp_fn_{n}.png")
-    lines = [f"# Study: {study}", "",
-             f"Command: `{command}`  ", f"Commit: `{_git_commit()}`  ",
-             f"Card: {_device_name(device)}  ", f"Samples per robot: {samples}", "",
-             "## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), "",
-             "## Training", "", "| robot | model | epochs | best epoch | stopped | training s (paper) "
-             "| batched pairs/s |", "|---|---|---:|---:|---|---:|---:|"]
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def study_report(root) -> Path:
+    """Write ``<root>/report.md`` and its figures from the folder alone: ``study.json`` (the
+    settings), and per finished robot its evaluation (``<robot>/summary.json``,
+    ``metrics.csv``, ``run.json``: card, commit, command) and training (``runs/<robot>/
+    summary.json``). ``factory report`` calls it again to regenerate a committed study."""
+    root = Path(root)
+    settings = _read(root / "study.json")
+    if settings.get("study") not in STUDIES:
+        raise ValueError(f"{root}: not a study folder (no study.json); run 'factory study' first")
+    study = settings["study"]
+    names = [n for n in STUDIES[study] if (root / n / "summary.json").exists()]
+    rows = {n: _read(root / n / "summary.json") for n in names}
+    metrics = {}
+    for n in names:
+        m = np.genfromtxt(root / n / "metrics.csv", delimiter=",", names=True)
+        metrics[n] = {k: m[k] for k in m.dtype.names}
+    figs = _study_figures(study, root, metrics)
+    missing = [n for n in STUDIES[study] if n not in rows]
+    runs = {n: _read(root / n / "run.json") for n in names}
+    commands = sorted({r["command"] for r in runs.values() if r.get("command")})
+    lines = [f"# Study: {study}", "", _settings_line(settings), ""]
+    lines += [f"Command: `{c}`  " for c in commands]
+    lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
+    lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), "",
+              "## Training", "", "| robot | model | epochs | best epoch | stopped | training s (paper) "
+              "| batched pairs/s | card | commit |", "|---|---|---:|---:|---|---:|---:|---|---|"]
     for n, r in rows.items():
-        s = json.loads((root / "runs" / n / "summary.json").read_text())
-        p2 = paper.TABLE_II.get(n, (None,))[0]
+        t, p2 = _read(root / "runs" / n / "summary.json"), paper.TABLE_II.get(n, (None,))[0]
         rate = r.get("pairs_per_s_cuda", r.get("pairs_per_s_cpu"))
-        lines.append(f"| {n} | {model} | {s['epochs']} | {s['best_epoch']} | "
-                     f"{s['stopped']} | {s['seconds']:.0f} ({p2}) | "
-                     f"{'-' if rate is None else f'{rate:,.0f}'} |")
+        commit = runs[n].get("commit", "-")
+        lines.append(f"| {n} | {settings.get('model')} | {t.get('epochs')} | {t.get('best_epoch')} | "
+                     f"{t.get('stopped')} | {t.get('seconds', math.nan):.0f} ({p2}) | "
+                     f"{'-' if rate is None else f'{rate:,.0f}'} | {runs[n].get('card', '-')} | "
+                     f"`{commit[:12]}{commit[40:]}` |")
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs]
     lines += ["", "Per-robot reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in rows), ""]
-    (root / "report.md").write_text("\n".join(lines))
+    path = root / "report.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path
+
+
+def _settings_line(s: dict) -> str:
+    steps = "Table II dt" if s.get("steps") is None else f"{s['steps']} steps"
+    stop = (f"early stop after {s.get('patience')} epochs without a lower eval loss"
+            + (f" or {s['max_minutes']} minutes" if s.get("max_minutes") else "")
+            + f" (at most {s.get('epochs')} epochs)")
+    return (f"{s.get('samples')} samples per robot ({steps}, generator revision {s.get('generator')}), "
+            f"model {s.get('model')}" + (f" {s['hidden']}" if s.get("hidden") else "") + f", {stop}.")
+
+
+def _study_figures(study: str, root: Path, metrics: dict) -> list[str]:
+    if not metrics:
+        return []
+    which = "7" if study == "resolution" else "4"
+    plot_curves(metrics, "accuracy", root / "accuracy.png", "accuracy (%)",
+                f"accuracy against tau (Fig. {which})")
+    which = "8" if study == "resolution" else "5"
+    plot_curves(metrics, "f1", root / "f1.png", "F1 (%)", f"F1 against tau (Fig. {which})")
+    figs = ["accuracy.png", "f1.png"]
+    for n in ("pr", "mico"):
+        if n in metrics:
+            plot_fp_fn(metrics[n], root / f"fp_fn_{n}.png", f"{n}: FP / FN (Fig. 6)")
+            figs.append(f"fp_fn_{n}.png")
+    return figs
