@@ -11,6 +11,7 @@ project: per pose and link, transform the trimesh and ``contains`` the voxel cen
 
 from __future__ import annotations
 
+import hashlib
 import sys
 import time
 
@@ -20,10 +21,11 @@ import warp as wp
 
 from kernels import pack_bits, swept_occupancy
 
+from .devices import card
 from .pipeline import Generator
 from .spec import BuildSpec
 
-__all__ = ["bench", "kernel_rate", "processes_rate", "naive_rate", "dt_study", "space_usage"]
+__all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "space_usage"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -119,8 +121,36 @@ def naive_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
+def end_to_end_rate(name: str, device: str, samples: int) -> float:
+    """Samples/s of ``factory build`` of ``samples`` into a temporary store, from the spec to
+    the last shard written (sampling, FK, kernels, packing, writes; the robot's meshes and
+    the kernels' module loaded once before the clock starts)."""
+    import tempfile
+
+    from .build import build
+
+    Generator(BuildSpec(robot=name, samples=1), device).compute(0, 1)  # loads and compiles
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = BuildSpec(robot=name, samples=samples)
+        t0 = time.perf_counter()
+        build(spec, f"{tmp}/bench.zarr", device=device, progress=False)
+        return samples / (time.perf_counter() - t0)
+
+
+def _row(name: str, device: str, n: int, rate: float, what: str = "kernel rate", **extra) -> dict:
+    return {"figure": f"{what}, {name}, {n:,} samples on {device}", "value": rate,
+            "unit": "samples/s", "robot": name, "device": device, "samples": n,
+            "card": card(device.split(" ")[0] if device.startswith(("cpu", "cuda")) else "cpu"),
+            **extra}
+
+
 def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str | None = None,
-          workers: int = 1, layout: str = "auto"):
+          workers: int = 1, layout: str = "auto", end_to_end: int = 0,
+          json_path: str | None = None) -> list[dict]:
+    """Kernel rate per robot and device (with the sha256 of the packed result, and whether
+    the first samples agree with the first device's), optionally CPU processes at once, the
+    naive reference and ``end_to_end`` samples through ``factory build``. Prints a table;
+    ``out`` appends it, ``json_path`` writes the rows (:mod:`factory.figures`)."""
     robots = robots or ["sawyer"]
     if devices is None:
         wp.init()
@@ -133,43 +163,52 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
             n = samples or _default_samples(gen)
             rate, packed = kernel_rate(gen, n, layout=layout)
             if ref is None:
-                ref = (dev, packed[:8])
-                agree = "-"
+                ref, agree = (gen.device, packed[:8]), "-"
             else:  # the samples both devices computed (the first 8 at most)
                 k = min(len(ref[1]), len(packed))
                 agree = "yes" if np.array_equal(ref[1][:k], packed[:k]) else "NO"
             label = gen.device if layout == "auto" else f"{gen.device} ({layout})"
-            rows.append((name, label, n, rate, agree, _card(gen.device)))
-            print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  "
+            sha = hashlib.sha256(packed.tobytes()).hexdigest()[:12]
+            rows.append(_row(name, label, n, rate, sha256=sha, agrees=agree))
+            print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  sha256 {sha}  "
                   f"agrees with {ref[0]}: {agree}", file=sys.stderr)
             if gen.device == "cpu" and workers > 1:
-                prate = processes_rate(name, n, workers)
-                rows.append((name, f"cpu x {workers} processes", workers * n, prate, "-",
-                             _card("cpu")))
-                print(f"{name:8} cpu x{workers} {workers * n:6d} samples  {prate:12.1f} samples/s",
-                      file=sys.stderr)
+                rows.append(_row(name, f"cpu x {workers} processes", workers * n,
+                                 processes_rate(name, n, workers)))
+            if end_to_end:
+                e2e = end_to_end_rate(name, gen.device, end_to_end)
+                rows.append(_row(name, gen.device, end_to_end, e2e, "end to end (factory build)",
+                                 of_kernel=e2e / rate))
+                print(f"{name:8} {gen.device:7} end to end {e2e:12.1f} samples/s = "
+                      f"{100 * e2e / rate:.0f} % of the kernel rate", file=sys.stderr)
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
-            rate = naive_rate(gen, naive)
-            rows.append((name, "naive (trimesh, cpu)", naive, rate, "-", _card("cpu")))
-            print(f"{name:8} naive   {naive:6d} samples  {rate:12.3f} samples/s", file=sys.stderr)
-    table = ["| robot | device | samples | samples/s | first 8 agree | card |",
-             "|---|---|---:|---:|---|---|"]
-    table += [f"| {r} | {d} | {n} | {s:.3g} | {a} | {c} |" for r, d, n, s, a, c in rows]
-    text = "\n".join(table)
+            rows.append(_row(name, "cpu", naive, naive_rate(gen, naive), "naive reference (trimesh)"))
+    text = _table(rows)
     print(text)
     if out:
         with open(out, "a") as f:
             f.write(text + "\n")
+    if json_path:
+        from .figures import write_figures
+
+        write_figures(json_path, rows)
     return rows
 
 
-def _card(device: str) -> str:
-    if device == "cpu":
-        import platform
+def _rate(v: float) -> str:
+    return f"{v:,.0f}" if v >= 100 else f"{v:.3g}"
 
-        return f"CPU {platform.processor() or platform.machine()}"
-    return torch.cuda.get_device_name(torch.device(device))
+
+def _table(rows: list[dict]) -> str:
+    lines = ["| robot | measure | device | samples | samples/s | sha256 (packed) | first 8 agree | card |",
+             "|---|---|---|---:|---:|---|---|---|"]
+    for r in rows:
+        what = r["figure"].split(",")[0]
+        extra = f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""
+        lines.append(f"| {r['robot']} | {what}{extra} | {r['device']} | {r['samples']} | {_rate(r['value'])} | "
+                     f"{r.get('sha256', '-')} | {r.get('agrees', '-')} | {r['card']} |")
+    return "\n".join(lines)
 
 
 def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> dict:

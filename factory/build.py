@@ -292,7 +292,8 @@ def _rank_device(device: str, local: int, world: int) -> str:
 def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
     """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
-    from .pipeline import check_sizes, resolve_device, robot_for
+    from .devices import resolve_device
+    from .pipeline import check_sizes, robot_for
 
     rank, world, local = _dist()
     device = resolve_device(_rank_device(device, local, world))

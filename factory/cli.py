@@ -169,7 +169,7 @@ def _cmd_bench(a):
     from .bench import bench
 
     bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers,
-          layout=a.layout)
+          layout=a.layout, end_to_end=a.end_to_end, json_path=a.json)
 
 
 def _cmd_show(a):
@@ -211,7 +211,12 @@ def _build_parser():
                    help="also time this many CPU processes at once (CPU parallelism is processes)")
     b.add_argument("--layout", choices=("auto", "sparse", "dense"), default="auto",
                    help="kernel layout (all give the same voxels; auto: the default)")
+    b.add_argument("--end-to-end", type=int, default=0, metavar="N",
+                   help="also build N samples with 'factory build' on each device and print the "
+                        "pipeline rate beside the kernel rate (0: skip)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
+    b.add_argument("--json", help="write the rows, card, commit and command to this JSON file "
+                                  "(docs/figures/*.json: 'factory report' renders docs/figures.md)")
     b.set_defaults(func=_cmd_bench)
     s = sub.add_parser("show", help="a PNG of one swept volume: 3D voxels, the robot at c0 and "
                                     "c1, and slices")

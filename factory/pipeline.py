@@ -17,28 +17,11 @@ import warp as wp
 from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy
 from robots import Robot, UserRobot, link_poses, load_robot, sample_pairs
 
+from .devices import resolve_device
 from .spec import GENERATOR, BuildSpec
 
-__all__ = ["Generator", "resolve_device", "robot_for", "certified_pad", "kernel_grid", "check_sizes",
+__all__ = ["Generator", "robot_for", "certified_pad", "kernel_grid", "check_sizes",
            "reach_outside"]
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` -> ``cuda:0`` when Warp and torch both see a GPU, else ``cpu``."""
-    wp.init()
-    if device == "auto":
-        return "cuda:0" if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else "cpu"
-    if device == "cuda":
-        device = "cuda:0"
-    if device.startswith("cuda"):
-        if wp.get_cuda_device_count() == 0 or not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: no CUDA device is visible to Warp and torch")
-        idx = int(device.split(":")[1]) if ":" in device else 0
-        if idx >= wp.get_cuda_device_count():
-            raise ValueError(f"--device {device}: only {wp.get_cuda_device_count()} CUDA devices")
-    elif device != "cpu":
-        raise ValueError(f"Expected --device auto, cpu or cuda[:N]. Got {device!r}")
-    return device
 
 
 def robot_for(spec: BuildSpec, device: str = "cpu") -> Robot:

@@ -21,10 +21,11 @@ import numpy as np
 import torch
 
 from evaluation import ErrorDistances, ThresholdCounts, write_report
+from factory.devices import card, resolve_device
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
-from .trainer import CheckpointError, load_checkpoint, resolve_device, set_tf32
+from .trainer import CheckpointError, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "device_name", "prediction_timing", "training_times", "tf32_matmuls"]
 
@@ -252,8 +253,6 @@ def _header(ck: dict, checkpoint, path, ds, device) -> str:
 
 
 def device_name(device) -> str:
-    if torch.device(device).type == "cuda":
-        return f"{device} ({torch.cuda.getdevice_name(torch.device(device))})"
-    import platform
-
-    return f"cpu ({platform.processor() or platform.machine()})"
+    """``cuda:0 (NVIDIA H100 80GB HBM3)``, ``cpu (x86_64)``."""
+    name = card(device)
+    return f"{device} ({name[4:] if name.startswith('CPU ') else name})"

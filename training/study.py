@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -25,27 +24,13 @@ from scipy import stats
 
 from evaluation import paper
 from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
+from factory.devices import git_commit, resolve_device
 from factory.files import atomic_write_text
 
 __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report"]
 
 STUDIES = {"resolution": paper.RESOLUTION_SET,
            "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
-
-
-def _git_commit() -> str:
-    """The checkout's commit, and whether its tracked files differ from it (a report made
-    from a changed tree must not claim the commit alone)."""
-    def git(*args):
-        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=Path(__file__).parent,
-                              timeout=10).stdout.strip()
-
-    try:
-        head = git("rev-parse", "HEAD") or "unknown"
-        changed = head != "unknown" and git("status", "--porcelain", "--untracked-files=no")
-        return f"{head} + uncommitted changes" if changed else head
-    except Exception:
-        return "unknown"
 
 
 @dataclass(frozen=True)
@@ -153,7 +138,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
         from .evaluate import device_name
 
         atomic_write_text(report / "run.json", json.dumps(
-            {"card": device_name(cfg.device), "commit": _git_commit(),
+            {"card": device_name(cfg.device), "commit": git_commit(),
              "command": cfg.command or f"factory study {cfg.study}"}, indent=1) + "\n")
     return name
 
@@ -170,8 +155,6 @@ def run_study(cfg: StudyConfig) -> dict:
 
     ``jobs > 1`` runs that many robots at once, each in its own process (on one GPU the
     paper's network at batch 100 leaves most of it idle)."""
-    from .trainer import resolve_device
-
     cfg = replace(cfg, device=resolve_device(cfg.device))
     _check_settings(cfg)
     names = list(cfg.robots or STUDIES[cfg.study])

@@ -33,6 +33,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from factory.devices import resolve_device
+
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model
 
@@ -141,16 +143,6 @@ def _setup_distributed(device: str):
     else:
         device = "cpu"
     return dist.get_rank(), dist.get_world_size(), device
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; a ``cuda`` request without one
-    is an error."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {device}: torch sees no CUDA device")
-    return device
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:

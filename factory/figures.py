@@ -1,0 +1,55 @@
+"""Current figures: every measuring command writes its rows as JSON (``factory bench --json``),
+and docs/figures.md is one table rendered from those files (``factory report``), so each
+figure names its card, commit and command and none is typed by hand.
+
+    factory bench --robot sawyer --device cuda:0 --json docs/figures/bench-sawyer-cuda.json
+    factory report                      # renders docs/figures.md from docs/figures/*.json
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from .devices import git_commit
+from .files import atomic_write_text
+
+__all__ = ["write_figures", "render_figures"]
+
+
+def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
+    """Write ``rows`` (each ``figure``, ``value``, ``unit``, ``card``; more keys are kept) with
+    the command line, the commit and the date."""
+    for r in rows:
+        missing = {"figure", "value", "card"} - set(r)
+        if missing:
+            raise ValueError(f"Expected a figure row with {sorted(missing)}. Got {sorted(r)}")
+    record = {"command": command or "factory " + shlex.join(sys.argv[1:]), "commit": git_commit(),
+              "date": time.strftime("%Y-%m-%d"), "rows": rows}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def _value(r: dict) -> str:
+    v = r["value"]
+    text = f"{v:,.0f}" if isinstance(v, (int, float)) and abs(v) >= 100 else (
+        f"{v:.3g}" if isinstance(v, float) else str(v))
+    return f"{text} {r['unit']}" if r.get("unit") else text
+
+
+def render_figures(paths) -> str:
+    """One Markdown table (figure, value, card, commit, command) over the JSON files, in the
+    order given; a commit with uncommitted changes says so."""
+    lines = ["| figure | value | card | commit | command |", "|---|---:|---|---|---|"]
+    for p in paths:
+        rec = json.loads(Path(p).read_text())
+        head, _, rest = rec["commit"].partition(" ")
+        commit = f"`{head[:7]}`" + (f" {rest}" if rest else "")
+        for r in rec["rows"]:
+            lines.append(f"| {r['figure']} | {_value(r)} | {r['card']} | {commit} | `{rec['command']}` |")
+    return "\n".join(lines) + "\n"
