@@ -19,6 +19,8 @@ def resolve_device(device: str) -> str:
     import torch
     import warp as wp
 
+    import kernels  # noqa: F401  (Warp set quiet before it initialises)
+
     wp.init()
     if device == "auto":
         return "cuda:0" if wp.get_cuda_device_count() > 0 and torch.cuda.is_available() else "cpu"

@@ -17,7 +17,7 @@ from pathlib import Path
 from .devices import git_commit
 from .files import atomic_write_text
 
-__all__ = ["write_figures", "render_figures"]
+__all__ = ["write_figures", "render_figures", "render_docs"]
 
 
 def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
@@ -53,3 +53,23 @@ def render_figures(paths) -> str:
         for r in rec["rows"]:
             lines.append(f"| {r['figure']} | {_value(r)} | {r['card']} | {commit} | `{rec['command']}` |")
     return "\n".join(lines) + "\n"
+
+
+_HEADER = """# Current figures
+
+Written by `factory report` from the JSON files in [figures/](figures/) (one per command:
+`factory bench --json FILE` writes one); do not edit by hand. Each row: the figure, the card
+or machine, the commit whose code produced it, and the command. "CPU x86_64 (2 cores)" is the
+CI-class machine; older commits stay named while a figure has not been measured again.
+
+"""
+
+
+def render_docs(docs="docs") -> Path:
+    """``<docs>/figures.md`` from ``<docs>/figures/*.json`` (in file-name order)."""
+    paths = sorted(Path(docs, "figures").glob("*.json"))
+    if not paths:
+        raise ValueError(f"{docs}/figures: no figure files (write one with 'factory bench --json')")
+    path = Path(docs, "figures.md")
+    atomic_write_text(path, _HEADER + render_figures(paths))
+    return path

@@ -41,12 +41,36 @@ SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
-_BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100 (docs/benchmarks.md)
+_BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100
 
 # Warp's start-up banner and module-load lines stay out of the output (and of progress bars)
 wp.config.quiet = True                       # Warp <= 1.19
 if hasattr(wp, "LOG_ERROR"):
     wp.config.log_level = wp.LOG_ERROR       # Warp >= 1.20
+
+
+def _init_warp() -> None:
+    """``wp.init()``; where no CUDA driver is installed, without the native warning that says
+    so (printed by Warp's C library, past its log level): the CPU path is the one meant there."""
+    import ctypes.util
+    import os
+    import sys
+
+    if ctypes.util.find_library("cuda") is not None:
+        wp.init()
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+_init_warp()
 # no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
 # threshold decisions (distance against w/2, the separating axes) agree across devices
 # one block size for every launch of the module: Warp compiles a module once per block size

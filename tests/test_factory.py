@@ -350,3 +350,30 @@ def test_bench_offers_every_kernel_layout(capsys):
         assert _build_parser().parse_args(["bench", "--layout", layout]).layout == layout
     with pytest.raises(SystemExit):
         _build_parser().parse_args(["bench", "--layout", "nope"])
+
+
+def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_path):
+    """``factory bench --json`` records the sha256 of the packed samples it timed: the same
+    bytes as samples 0..k of a store ``factory build`` writes (another code path), and with
+    them the card, the commit and the command; the figures page renders every row."""
+    import hashlib
+
+    from factory.figures import render_docs
+
+    fig = tmp_path / "docs" / "figures" / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "factory", "bench", "--robot", "kuka10", "--device", "cpu",
+                        "--samples", "3", "--naive", "0", "--end-to-end", "4", "--json", str(fig)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rec = json.loads(fig.read_text())
+    assert rec["command"].startswith("factory bench --robot kuka10") and rec["commit"]
+    kernel, e2e = rec["rows"]
+    ds = build(BuildSpec(robot="kuka10", samples=4, shard_size=4), str(tmp_path / "k.zarr"),
+               device="cpu", progress=False)
+    assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
+    assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
+    assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
+    page = render_docs(tmp_path / "docs").read_text()
+    for row in rec["rows"]:
+        assert f"| {row['figure']} |" in page
+    assert f"`{rec['command']}`" in page and f"`{rec['commit'][:7]}`" in page

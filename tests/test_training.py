@@ -348,6 +348,25 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
                        capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
     assert r.returncode != 0 and len(lines) == 1 and "not a study folder" in lines[0], r.stderr
+    # no folders named: every study under reports/, the figures page and the index again
+    work = tmp_path / "project"
+    for d in dirs:
+        shutil.copytree(d, work / "reports" / d.name)
+    (work / "docs" / "figures").mkdir(parents=True)
+    (work / "docs" / "figures" / "a.json").write_text(json.dumps(
+        {"command": "factory bench", "commit": "abc1234 + uncommitted changes", "date": "2026-12-16",
+         "rows": [{"figure": "kernel rate, x", "value": 12345.6, "unit": "samples/s", "card": "CPU x"}]}))
+    r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=work, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert ("| kernel rate, x | 12,346 samples/s | CPU x | `abc1234` + uncommitted changes | `factory bench` |"
+            in (work / "docs" / "figures.md").read_text())
+    index = (work / "reports" / "README.md").read_text()
+    for name in ("robots", "resolution", "combined"):
+        assert f"[{name}]({name}/report.md)" in index
+    again = (work / "reports" / "combined" / "report.md").read_text()
+    assert all(again.count(f"| {name} |") == 1 for name in paper.TABLE_I)
+    assert (work / "reports" / "robots" / "report.md").read_text() == written[dirs[0]]
 
 
 def test_study_jobs_and_settings_refusal(tmp_path):

@@ -55,14 +55,24 @@ def _cmd_study(a):
 
 
 def _cmd_report(a):
-    from .study import combined_report, study_folders, study_report
+    from pathlib import Path
+
+    from factory.figures import render_docs
+
+    from .study import combined_report, index_reports, study_folders, study_report
 
     dirs = a.dirs or study_folders("reports")
-    if not dirs:
-        raise ValueError("no study folders under reports/ (folders with a study.json); name them")
+    if not dirs and not a.dirs and not Path("docs/figures").is_dir():
+        raise ValueError("no study folders under reports/ (folders with a study.json) and no "
+                         "docs/figures/; name the study folders")
     for d in dirs:
         print(study_report(d))
-    print(combined_report(dirs, a.out))
+    if dirs:
+        print(combined_report(dirs, a.out))
+    if not a.dirs:  # every committed report: also the figures page and the index
+        if Path("docs/figures").is_dir():
+            print(render_docs("docs"))
+        print(index_reports("reports"))
 
 
 def register(sub) -> None:
@@ -166,6 +176,7 @@ def _add_report(sub) -> None:
                     "usage (base set), error distances, with figures. A robot in several folders "
                     "is taken from the first.")
     r.add_argument("dirs", nargs="*", help="study folders (default: every folder under reports/ "
-                                           "with a study.json, the robots study first)")
+                                           "with a study.json, the robots study first, and also "
+                                           "docs/figures.md and reports/README.md)")
     r.add_argument("--out", default="reports/combined", help="report folder (default reports/combined)")
     r.set_defaults(func=_cmd_report)

@@ -190,9 +190,9 @@ class StoreStream(IterableDataset):
         Workers hand over groups of whole batches (about ``group_bytes`` packed; default 4 MB
         on CUDA, and on the CPU, where the unpacking is the cost, one batch): a hand-over costs
         the main process about the same whatever its size, and one per batch of 100 held eight
-        workers at the step rate (H100, sawyer: 59k samples/s; 191k with groups and shard reads,
-        docs/benchmarks.md). Each worker's batches are those of :meth:`batched`;
-        only the interleaving of workers is coarser."""
+        workers near the paper network's step rate (``python -m training.bench`` measures
+        both). Each worker's batches are those of :meth:`batched`; only the interleaving of
+        workers is coarser."""
         from torch.utils.data import DataLoader
 
         cuda = torch.device(device).type == "cuda"

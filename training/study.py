@@ -27,7 +27,8 @@ from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_po
 from factory.devices import git_commit, resolve_device
 from factory.files import atomic_write_text
 
-__all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report"]
+__all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report", "study_folders",
+           "index_reports"]
 
 STUDIES = {"resolution": paper.RESOLUTION_SET,
            "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
@@ -341,3 +342,22 @@ def _study_figures(study: str, root: Path, metrics: dict) -> list[str]:
             plot_fp_fn(metrics[n], root / f"fp_fn_{n}.png", f"{n}: FP / FN (Fig. 6)")
             figs.append(f"fp_fn_{n}.png")
     return figs
+
+
+_MAIN = ("report.md", "README.md", "comparison.md")  # a report folder's page, in this order
+
+
+def index_reports(root="reports") -> Path:
+    """``<root>/README.md``: every report folder under ``root`` with its page's title."""
+    root = Path(root)
+    lines = ["# Reports", "", "Written by `factory report`; each folder's page names its card, commit and "
+             "command.", "", "| report | what |", "|---|---|"]
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        page = next((d / m for m in _MAIN if (d / m).exists()), None)
+        if page is None:
+            continue
+        title = next((ln.lstrip("# ").strip() for ln in page.read_text().splitlines() if ln.startswith("#")), d.name)
+        lines.append(f"| [{d.name}]({d.name}/{page.name}) | {title} |")
+    path = root / "README.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
