@@ -219,7 +219,11 @@ def _die_with_parent() -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _worker_init(spec_dict: dict, out: str, device: str):
+class _Abandon(Exception):
+    """A shard given up at a stop request: nothing of it is written (a resume computes it)."""
+
+
+def _worker_init(spec_dict: dict, out: str, device: str, counts, stop):
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     import torch
@@ -228,19 +232,23 @@ def _worker_init(spec_dict: dict, out: str, device: str):
     from .pipeline import Generator
 
     spec = BuildSpec.from_dict(spec_dict)
-    _WORKER["gen"] = Generator(spec, device)
-    _WORKER["ds"] = open_dataset(out, mode="r+")
+    _WORKER.update(gen=Generator(spec, device), ds=open_dataset(out, mode="r+"), counts=counts, stop=stop)
+
+
+def _worker_progress(n: int) -> None:
+    _WORKER["counts"].put(n)  # the parent's bar
+    if _WORKER["stop"].is_set():
+        raise _Abandon
 
 
 def _run_shard(k: int) -> dict:
-    gen, ds = _WORKER["gen"], _WORKER["ds"]
-    return _compute_and_write(gen, ds, k)
+    return _compute_and_write(_WORKER["gen"], _WORKER["ds"], k, _worker_progress)
 
 
-def _compute_and_write(gen, ds: Dataset, k: int) -> dict:
+def _compute_and_write(gen, ds: Dataset, k: int, progress=None) -> dict:
     start, stop = ds.spec.shard_range(k)
     t0 = time.perf_counter()
-    c0, c1, packed = gen.compute(start, stop - start)
+    c0, c1, packed = gen.compute(start, stop - start, progress)
     seconds = time.perf_counter() - t0
     return ds.write_shard(k, c0, c1, packed, _record(gen, stop - start, seconds))
 
@@ -291,7 +299,10 @@ def _rank_device(device: str, local: int, world: int) -> str:
 
 def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
-    """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`."""
+    """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`.
+
+    ``workers``: CPU processes, each computing whole shards (the bar's first line says when
+    more would use idle cores)."""
     from .devices import resolve_device
     from .pipeline import check_sizes, robot_for
 
@@ -342,16 +353,22 @@ def _run_rank(spec, ds, out, *, device, workers, todo, progress, rank, world) ->
     initial = 0 if world > 1 else sum(_size(spec, k) for k in range(spec.num_shards)
                                       if k not in todo)
     total = sum(_size(spec, k) for k in todo) if world > 1 else spec.samples
-    desc = f"{spec.robot} {device}" + (f" rank {rank}/{world}" if world > 1 else "")
+    desc = (f"{spec.robot} {device}" + (f" x {workers} processes" if device == "cpu" and workers > 1 else "")
+            + (f" rank {rank}/{world}" if world > 1 else ""))
     bar = tqdm(total=total, initial=initial, unit="sample", disable=not progress or rank > 0,
                file=sys.stderr, smoothing=0.1, desc=desc)
     stop = {"now": False}
+    cores = min(os.cpu_count() or 1, len(todo))
+    if device == "cpu" and workers < cores and progress and rank == 0:
+        bar.write(f"{workers} CPU process{'es' if workers > 1 else ''} of {os.cpu_count()} cores: "
+                  f"--workers {cores} computes {cores} shards at once")
 
     def on_sigint(signum, frame):
         if stop["now"]:
             raise KeyboardInterrupt
         stop["now"] = True
-        bar.write("interrupt: finishing the shards in flight (Ctrl-C again to abort)")
+        bar.write("interrupt: stopping after the current batch; shards already computed are "
+                  "written (Ctrl-C again to abort)")
 
     old = signal.signal(signal.SIGINT, on_sigint)
     try:
@@ -391,6 +408,12 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
     gen = Generator(spec, device)
     slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
     done = 0
+
+    def progress(n: int) -> None:
+        bar.update(n)
+        if stop["now"]:
+            raise _Abandon
+
     # compute on the device in this thread; compress and write in threads, one shard each
     with ThreadPoolExecutor(max_workers=4) as pool:
         pending = set()
@@ -399,7 +422,10 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
                 break
             start, end = spec.shard_range(group[0])[0], spec.shard_range(group[-1])[1]
             t0 = time.perf_counter()
-            c0, c1, packed = gen.compute(start, end - start)
+            try:
+                c0, c1, packed = gen.compute(start, end - start, progress)
+            except _Abandon:
+                break
             seconds = time.perf_counter() - t0
             for k in group:
                 time.sleep(slow)
@@ -407,28 +433,47 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
                 rec = _record(gen, b - a, seconds * (b - a) / (end - start))
                 while len(pending) >= 4:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    done += _collect(finished, bar)
+                    done += _collect(finished)
                 part = slice(a - start, b - start)
                 pending.add(pool.submit(ds.write_shard, k, c0[part], c1[part], packed[part], rec))
         finished, _ = wait(pending)
-        done += _collect(finished, bar)
+        done += _collect(finished)
     return done
 
 
-def _collect(futures, bar) -> int:
+def _collect(futures) -> int:
+    """Shards written among ``futures``; a write error is raised (its shard stays unrecorded),
+    an abandoned shard is not counted."""
     n = 0
     for f in futures:
-        rec = f.result()  # re-raises a write error: its shard stays unrecorded
-        bar.update(rec["stop"] - rec["start"])
+        try:
+            f.result()
+        except _Abandon:
+            continue
         n += 1
     return n
 
 
+def _drain(counts, bar) -> None:
+    import queue
+
+    n = 0
+    while True:
+        try:
+            n += counts.get_nowait()
+        except queue.Empty:
+            break
+    bar.update(n)
+
+
 def _run_workers(spec, ds, out, *, device, workers, todo, bar, stop) -> int:
+    """Shards in ``workers`` processes; their batches move the bar, a stop reaches them
+    within one batch."""
     ctx = mp.get_context("spawn")
+    counts, halt = ctx.Queue(), ctx.Event()
     done = 0
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(spec.to_dict(), out, device)) as pool:
+                             initargs=(spec.to_dict(), out, device, counts, halt)) as pool:
         queue = list(todo)
         pending = set()
         while queue or pending:
@@ -436,6 +481,10 @@ def _run_workers(spec, ds, out, *, device, workers, todo, bar, stop) -> int:
                 pending.add(pool.submit(_run_shard, queue.pop(0)))
             if not pending:
                 break
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            done += _collect(finished, bar)
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            if stop["now"]:
+                halt.set()
+            _drain(counts, bar)
+            done += _collect(finished)
+        _drain(counts, bar)
     return done

@@ -68,7 +68,8 @@ def _add_build(sub):
                    help="overlap: voxel cell meets the robot; center: voxel centre inside it")
     p.add_argument("--geometry", choices=("visual", "collision"), default="visual",
                    help="which URDF elements make the robot's solid")
-    p.add_argument("--workers", type=int, default=1, help="CPU worker processes")
+    p.add_argument("--workers", type=int, default=1,
+                   help="CPU processes, each computing whole shards (one per core is the fastest)")
     p.add_argument("--eval-fraction", type=float, default=0.1, help="last fraction for evaluation")
     p.add_argument("--overwrite", action="store_true", help="replace a store with another spec")
     p.add_argument("--no-progress", action="store_true")

@@ -9,6 +9,7 @@ The one place where robots (torch, pytorch-kinematics) meet kernels (Warp).
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import torch
@@ -77,6 +78,7 @@ class Generator:
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3
         budget = (1 << 29) if self.device != "cpu" else (1 << 26)
         self.batch = batch or max(1, min(4096, budget // per_sample))
+        self._rate = None  # samples/s of the last batch (sizes the CPU's next one)
 
     def poses(self, c0: np.ndarray, c1: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
         q = self.robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), self.steps)
@@ -91,17 +93,35 @@ class Generator:
             torch.cuda.synchronize(P.device)  # Warp runs on its own stream
         return swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
 
-    def compute(self, start: int, count: int):
-        """Samples ``start .. start+count-1``: ``c0, c1 (n, D) float32``, packed occupancy."""
+    def compute(self, start: int, count: int, progress=None):
+        """Samples ``start .. start+count-1``: ``c0, c1 (n, D) float32``, packed occupancy.
+
+        ``progress(n)`` is called after each batch of ``n`` samples (it may raise to abandon
+        the rest). On the CPU a batch is sized to take about ``CPU_BATCH_SECONDS`` (the
+        samples do not depend on it), so a progress bar moves and a stop is heard soon."""
         c0, c1 = sample_pairs(self.robot, self.spec.seed, start, count)
         out = np.empty((count, self.grid.packed_size), np.uint8)
-        for b in range(0, count, self.batch):
-            e = min(count, b + self.batch)
+        b = 0
+        while b < count:
+            e = min(count, b + self._next_batch())
+            t0 = time.perf_counter()
             occ = self.occupancy(c0[b:e], c1[b:e])
             out[b:e] = pack_bits(occ).numpy()
+            self._rate = (e - b) / max(time.perf_counter() - t0, 1e-6)
+            if progress is not None:
+                progress(e - b)
+            b = e
         return c0, c1, out
 
+    def _next_batch(self) -> int:
+        if self.device != "cpu":
+            return self.batch
+        if self._rate is None:  # a first small batch measures the rate
+            return min(self.batch, 4)
+        return max(1, min(self.batch, int(self._rate * CPU_BATCH_SECONDS)))
 
+
+CPU_BATCH_SECONDS = 2.0  # target time of one CPU batch (progress and stops between batches)
 MAX_STEPS = 100_000     # poses per sample
 MAX_SHARDS = 1_000_000  # completion records per store
 

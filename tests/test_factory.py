@@ -377,3 +377,42 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     for row in rec["rows"]:
         assert f"| {row['figure']} |" in page
     assert f"`{rec['command']}`" in page and f"`{rec['commit'][:7]}`" in page
+
+
+def _bar_updates(stderr: str) -> list[tuple[int, int]]:
+    """(samples done, elapsed seconds) of every refresh of the build's progress bar."""
+    import re
+
+    return [(int(n), 60 * int(m) + int(s)) for n, m, s in
+            re.findall(r"\| *(\d+)/\d+ \[(\d+):(\d+)<", stderr.replace("\r", "\n"))]
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_cpu_bar_moves_within_seconds_and_ctrl_c_stops_soon(tmp_path, workers):
+    """On the CPU the bar moves at least every 5 s (batches sized to ~2 s) though a shard takes
+    far longer, with one process or several; a Ctrl-C stops the build within seconds, with
+    one line saying how to resume, and the resume completes the store."""
+    out = str(tmp_path / "k80.zarr")
+    args = [sys.executable, "-m", "factory", "build", "--robot", "kuka80", "--samples", "16",
+            "--shard-size", "8", "--device", "cpu", "--workers", workers, "--out", out]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ups = _bar_updates(r.stderr)
+    assert ups[-1][0] == 16 and len({n for n, _ in ups}) >= 4, ups
+    gaps = [b[1] - a[1] for a, b in zip(ups, ups[1:])]
+    assert ups[-1][1] > 5 and max(gaps) <= 5, ups  # a shard alone takes longer than 5 s
+    again = str(tmp_path / "again.zarr")
+    p = subprocess.Popen(args[:-1] + [again], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    seen = ""
+    while time.time() < deadline and not any(n > 0 for n, _ in _bar_updates(seen)):
+        seen += os.read(p.stderr.fileno(), 4096).decode()
+    p.send_signal(signal.SIGINT)
+    t0 = time.time()
+    _, err = p.communicate(timeout=60)
+    assert time.time() - t0 < 8 and p.returncode != 0
+    assert "resume with" in (seen + err).splitlines()[-1], (seen + err)[-500:]
+    r = subprocess.run(args[:-1] + [again], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and open_dataset(again).is_complete, r.stderr[-2000:]
+    for name in ("c0", "c1", "occupancy"):
+        np.testing.assert_array_equal(open_dataset(again).group[name][:], open_dataset(out).group[name][:])
