@@ -12,7 +12,7 @@ project: per pose and link, transform the trimesh and ``contains`` the voxel cen
 from __future__ import annotations
 
 import hashlib
-import sys
+import logging
 import time
 
 import numpy as np
@@ -24,6 +24,8 @@ from kernels import pack_bits, swept_occupancy
 from .devices import card
 from .pipeline import Generator
 from .spec import BuildSpec
+
+log = logging.getLogger(__name__)
 
 __all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "space_usage"]
 
@@ -170,8 +172,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
             label = gen.device if layout == "auto" else f"{gen.device} ({layout})"
             sha = hashlib.sha256(packed.tobytes()).hexdigest()[:12]
             rows.append(_row(name, label, n, rate, sha256=sha, agrees=agree))
-            print(f"{name:8} {gen.device:7} {n:6d} samples  {rate:12.1f} samples/s  sha256 {sha}  "
-                  f"agrees with {ref[0]}: {agree}", file=sys.stderr)
+            log.info("%-8s %-7s %6d samples  %12.1f samples/s  sha256 %s  agrees with %s: %s",
+                     name, gen.device, n, rate, sha, ref[0], agree)
             if gen.device == "cpu" and workers > 1:
                 rows.append(_row(name, f"cpu x {workers} processes", workers * n,
                                  processes_rate(name, n, workers)))
@@ -179,8 +181,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 e2e = end_to_end_rate(name, gen.device, end_to_end)
                 rows.append(_row(name, gen.device, end_to_end, e2e, "end to end (factory build)",
                                  of_kernel=e2e / rate))
-                print(f"{name:8} {gen.device:7} end to end {e2e:12.1f} samples/s = "
-                      f"{100 * e2e / rate:.0f} % of the kernel rate", file=sys.stderr)
+                log.info("%-8s %-7s end to end %12.1f samples/s = %.0f %% of the kernel rate",
+                         name, gen.device, e2e, 100 * e2e / rate)
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
             rows.append(_row(name, "cpu", naive, naive_rate(gen, naive), "naive reference (trimesh)"))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib.metadata as md
+import logging
 import multiprocessing as mp
 import os
 import platform
@@ -31,10 +32,12 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
 
-from .spec import BuildSpec
+from .spec import BuildSpec, StoreRobot
 from .store import Dataset, StoreError, create_store, open_dataset, store_kind
 
 __all__ = ["build", "BuildInterrupted", "lock_path", "robot_attrs", "software_versions"]
+
+log = logging.getLogger(__name__)
 
 
 class BuildInterrupted(RuntimeError):
@@ -58,15 +61,13 @@ def robot_attrs(spec: BuildSpec, robot=None) -> dict:
 
     r = robot if robot is not None else robot_for(spec, "cpu")
     g = r.grid
-    return {
-        "name": r.name, "dof": r.dof, "joint_names": r.joint_names,
-        "joint_types": r.joint_types, "lower": r.lower.tolist(), "upper": r.upper.tolist(),
-        "links": r.link_names, "geometry": spec.geometry, "kind": r.spec.kind,
-        "grid": {"shape": list(g.shape), "voxel": g.voxel, "origin": list(g.origin)},
-        "dt": r.dt if spec.dt is None and spec.steps is None else spec.dt,
-        "steps": spec.resolve_steps(r.dt), "levers": r.levers.tolist(),
-        "source": r.spec.source, "space_usage_paper": r.spec.space_usage_paper,
-    }
+    return StoreRobot(
+        name=r.name, dof=r.dof, joint_names=tuple(r.joint_names), joint_types=tuple(r.joint_types),
+        lower=tuple(r.lower.tolist()), upper=tuple(r.upper.tolist()), links=tuple(r.link_names),
+        geometry=spec.geometry, kind=r.spec.kind, shape=tuple(g.shape), voxel=g.voxel,
+        origin=tuple(g.origin), dt=r.dt if spec.dt is None and spec.steps is None else spec.dt,
+        steps=spec.resolve_steps(r.dt), levers=tuple(r.levers.tolist()), source=r.spec.source,
+        space_usage_paper=r.spec.space_usage_paper).to_attrs()
 
 
 def lock_path(path: str) -> Path:
@@ -160,11 +161,8 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool, robot=None) -> D
     attrs = {"robot": robot_attrs(spec, robot), "software": software_versions(),
              "split": {"train": [0, spec.samples - spec.num_eval],
                        "eval": [spec.samples - spec.num_eval, spec.samples]}}
-    from kernels import Grid
-
-    g = attrs["robot"]["grid"]
-    packed = Grid(tuple(g["origin"]), g["voxel"], tuple(g["shape"])).packed_size
-    return create_store(out, spec, attrs, packed, attrs["robot"]["dof"])
+    r = StoreRobot.from_attrs(attrs["robot"])
+    return create_store(out, spec, attrs, (r.voxels + 7) // 8, r.dof)
 
 
 def _warn_if_clipped(spec: BuildSpec, robot) -> None:
@@ -178,9 +176,9 @@ def _warn_if_clipped(spec: BuildSpec, robot) -> None:
         w = robot.grid.voxel
         origin = np.floor(lo / w) * w
         shape = np.ceil((hi - origin) / w).astype(int)
-        print(f"warning: {outside} of the first {n} sweeps ({100 * outside / n:.0f} %) reach outside the "
-              f"grid and are clipped; --origin {' '.join(f'{x:.3f}' for x in origin)} --grid "
-              f"{' '.join(map(str, shape))} would hold them", file=sys.stderr)
+        log.warning("warning: %d of the first %d sweeps (%.0f %%) reach outside the grid and are "
+                    "clipped; --origin %s --grid %s would hold them", outside, n, 100 * outside / n,
+                    " ".join(f"{x:.3f}" for x in origin), " ".join(map(str, shape)))
 
 
 def _todo(ds: Dataset) -> list[int]:

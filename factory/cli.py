@@ -137,15 +137,15 @@ def _print_info(ds):
     done = ds.complete_shards()
     n_done = sum(rec[k]["stop"] - rec[k]["start"] for k in done)
     secs = np.array([rec[k]["per_sample_seconds"] for k in done]) if done else np.array([])
-    r = attrs["robot"]
-    print(f"{ds.path}: robot {spec.robot} ({r['dof']} DOF), grid {'x'.join(map(str, r['grid']['shape']))} "
-          f"at {r['grid']['voxel']} m, {r['steps']} steps, {spec.semantics}"
+    r = ds.robot
+    print(f"{ds.path}: robot {spec.robot} ({r.dof} DOF), grid {'x'.join(map(str, r.shape))} "
+          f"at {r.voxel} m, {r.steps} steps, {spec.semantics}"
           f"{', certified' if spec.certified else ''}, {spec.geometry} geometry, seed {spec.seed}")
     print(f"  progress: {len(done)}/{spec.num_shards} shards, {n_done}/{spec.samples} samples")
     if len(secs):
         print(f"  generation: {secs.mean() * 1e3:.3f} ms/sample ({1 / secs.mean():.1f} samples/s "
               f"per writer) on {rec[done[0]]['device']}")
-    paper = r.get("space_usage_paper")
+    paper = r.space_usage_paper
     paper_s = f" (paper: {paper} %)" if paper is not None else ""
     print(f"  space usage: {ds.space_usage():.1f} % of the grid{paper_s}")
     tr, ev = attrs["split"]["train"], attrs["split"]["eval"]
@@ -188,6 +188,8 @@ def _cmd_export(a):
 def _build_parser():
     p = argparse.ArgumentParser(
         prog="factory", description="Robot swept-volume datasets at GPU speed.")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="also Warp's own messages (module loads, compilation) and debug lines")
     sub = p.add_subparsers(dest="command", required=True)
     _add_build(sub)
     r = sub.add_parser("robots", help="list the presets (Table I)")
@@ -257,8 +259,27 @@ def _add_plugins(sub) -> None:
         register(sub)
 
 
+PACKAGES = ("kernels", "robots", "factory", "training", "evaluation")
+
+
+def _setup_logging(verbose: bool) -> None:
+    """The project's messages on stderr, as plain lines (the CLI's; libraries only log)."""
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    for name in PACKAGES:
+        logger = logging.getLogger(name)
+        logger.handlers = [handler]
+        logger.setLevel(logging.DEBUG if verbose else logging.INFO)
+        logger.propagate = False
+    if verbose:  # Warp's own messages too (kernels reads it when first imported)
+        os.environ["FACTORY_VERBOSE"] = "1"
+
+
 def main(argv=None) -> int:
     args = _build_parser().parse_args(argv)
+    _setup_logging(args.verbose)
     try:
         args.func(args)
     except KeyboardInterrupt:

@@ -42,7 +42,7 @@ def robot_for(spec: BuildSpec, device: str = "cpu") -> Robot:
 
 def kernel_grid(robot: Robot) -> Grid:
     g = robot.grid
-    return Grid(origin=g.origin, voxel=g.voxel, shape=g.shape)
+    return Grid(shape=g.shape, voxel=g.voxel, origin=g.origin)
 
 
 def certified_pad(q: torch.Tensor, levers: torch.Tensor) -> torch.Tensor:

@@ -23,8 +23,8 @@ EXPORT_FORMATS = (".stl", ".obj", ".npz")
 
 
 def _grid(ds: Dataset) -> tuple[np.ndarray, float, tuple[int, int, int]]:
-    g = ds.attrs["robot"]["grid"]
-    return np.asarray(g["origin"], float), float(g["voxel"]), tuple(g["shape"])
+    r = ds.robot
+    return np.asarray(r.origin, float), r.voxel, r.shape
 
 
 def _sample(ds: Dataset, index: int) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["BuildSpec", "SEMANTICS", "GEOMETRIES", "GENERATOR", "default_chunk_size"]
+__all__ = ["BuildSpec", "StoreRobot", "SEMANTICS", "GEOMETRIES", "GENERATOR", "default_chunk_size"]
 
 SEMANTICS = ("overlap", "center")
 GEOMETRIES = ("visual", "collision")
@@ -125,3 +125,62 @@ class BuildSpec:
         for k in ("shard_size", "chunk_size"):
             d.pop(k)
         return d
+
+
+@dataclass(frozen=True)
+class StoreRobot:
+    """The store's ``robot`` attribute as a value: the robot and grid its samples are of.
+
+    Written once by the build (:meth:`to_attrs`, keys in this order), read by every consumer
+    through :meth:`from_attrs` (``Dataset.robot``) instead of string keys."""
+
+    name: str
+    dof: int
+    joint_names: tuple[str, ...]
+    joint_types: tuple[str, ...]
+    lower: tuple[float, ...]          # joint limits (rad, m)
+    upper: tuple[float, ...]
+    links: tuple[str, ...]
+    geometry: str
+    kind: str
+    shape: tuple[int, int, int]       # the grid: voxels (X, Y, Z) of width voxel (m), lower
+    voxel: float                      # corner at origin (m)
+    origin: tuple[float, float, float]
+    dt: float | None
+    steps: int
+    levers: tuple[float, ...]
+    source: dict = field(default_factory=dict)
+    space_usage_paper: float | None = None
+
+    def __post_init__(self):
+        if self.dof < 1 or len(self.lower) != self.dof or len(self.upper) != self.dof:
+            raise ValueError(f"Expected dof >= 1 and {self.dof} joint limits each. Got "
+                             f"{len(self.lower)} and {len(self.upper)}")
+        if len(self.shape) != 3 or min(self.shape) < 1:
+            raise ValueError(f"Expected a grid shape of 3 positive sizes. Got {self.shape}")
+
+    @property
+    def voxels(self) -> int:
+        return math.prod(self.shape)
+
+    @property
+    def grid(self) -> dict:
+        return {"shape": list(self.shape), "voxel": self.voxel, "origin": list(self.origin)}
+
+    def to_attrs(self) -> dict:
+        d = {k: getattr(self, k) for k in ("name", "dof")}
+        d.update({k: list(getattr(self, k)) for k in ("joint_names", "joint_types", "lower", "upper", "links")})
+        d.update(geometry=self.geometry, kind=self.kind, grid=self.grid, dt=self.dt, steps=self.steps,
+                 levers=list(self.levers), source=dict(self.source), space_usage_paper=self.space_usage_paper)
+        return d
+
+    @classmethod
+    def from_attrs(cls, d: dict) -> StoreRobot:
+        g = d["grid"]
+        return cls(name=d["name"], dof=int(d["dof"]), joint_names=tuple(d["joint_names"]),
+                   joint_types=tuple(d["joint_types"]), lower=tuple(d["lower"]), upper=tuple(d["upper"]),
+                   links=tuple(d["links"]), geometry=d["geometry"], kind=d["kind"],
+                   shape=tuple(int(s) for s in g["shape"]), voxel=float(g["voxel"]),
+                   origin=tuple(float(o) for o in g["origin"]), dt=d.get("dt"), steps=int(d["steps"]),
+                   levers=tuple(d.get("levers", ())), source=dict(d.get("source") or {}),
+                   space_usage_paper=d.get("space_usage_paper"))

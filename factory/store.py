@@ -28,7 +28,7 @@ import numpy as np
 import zarr
 
 from .files import atomic_write_bytes
-from .spec import BuildSpec
+from .spec import BuildSpec, StoreRobot
 
 __all__ = ["Dataset", "StoreError", "create_store", "open_dataset", "store_kind", "shard_checksum",
            "FORMAT_VERSION"]
@@ -105,8 +105,13 @@ class Dataset:
         return BuildSpec.from_dict(self.attrs["spec"])
 
     @property
+    def robot(self) -> StoreRobot:
+        """The robot and grid of the samples (the ``robot`` attribute as a value)."""
+        return StoreRobot.from_attrs(self.attrs["robot"])
+
+    @property
     def grid_shape(self) -> tuple[int, int, int]:
-        return tuple(self.attrs["robot"]["grid"]["shape"])
+        return self.robot.shape
 
     @property
     def c0(self) -> zarr.Array:

@@ -1,7 +1,7 @@
 """NVIDIA Warp kernels for swept-volume occupancy grids (CUDA and CPU, exact).
 
     from kernels import Grid, LinkMeshes, swept_occupancy, pack_bits
-    occ = swept_occupancy(LinkMeshes(links, device="cuda"), poses, Grid(origin, voxel, shape))
+    occ = swept_occupancy(LinkMeshes(links, device="cuda"), poses, Grid(shape, voxel, origin))
 
 Imports only Warp and numpy: it knows no other project package.
 """

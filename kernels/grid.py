@@ -1,6 +1,7 @@
-"""The voxel grid as a small value: origin (lower corner, m), voxel width (m), shape (X, Y, Z).
+"""The voxel grid as a small value: shape (X, Y, Z), voxel width (m), origin (lower corner, m),
+in the order of ``robots.GridSpec`` and of the stores' ``grid`` attribute.
 
-    g = Grid(origin=(-1.3, -1.3, -1.0), voxel=0.1, shape=(26, 26, 26))
+    g = Grid(shape=(26, 26, 26), voxel=0.1, origin=(-1.3, -1.3, -1.0))
     g.centers()                       # (X, Y, Z, 3) voxel centres, metres
     g.points_to_indices(points)       # (N, 3) int64, the voxel holding each point
 
@@ -20,9 +21,9 @@ __all__ = ["Grid"]
 
 @dataclass(frozen=True)
 class Grid:
-    origin: tuple[float, float, float]
-    voxel: float
     shape: tuple[int, int, int]
+    voxel: float
+    origin: tuple[float, float, float]
 
     def __post_init__(self):
         shape = tuple(self.shape)

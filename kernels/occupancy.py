@@ -27,6 +27,7 @@ that no surface reaches.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,20 +44,21 @@ _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
 _BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100
 
-# Warp's start-up banner and module-load lines stay out of the output (and of progress bars)
-wp.config.quiet = True                       # Warp <= 1.19
-if hasattr(wp, "LOG_ERROR"):
-    wp.config.log_level = wp.LOG_ERROR       # Warp >= 1.20
+# Warp's start-up banner and module-load lines stay out of the output (and of progress bars),
+# unless FACTORY_VERBOSE is set (``factory --verbose`` sets it, for its workers too)
+if not os.environ.get("FACTORY_VERBOSE"):
+    wp.config.quiet = True                   # Warp <= 1.19
+    if hasattr(wp, "LOG_ERROR"):
+        wp.config.log_level = wp.LOG_ERROR   # Warp >= 1.20
 
 
 def _init_warp() -> None:
     """``wp.init()``; where no CUDA driver is installed, without the native warning that says
     so (printed by Warp's C library, past its log level): the CPU path is the one meant there."""
     import ctypes.util
-    import os
     import sys
 
-    if ctypes.util.find_library("cuda") is not None:
+    if ctypes.util.find_library("cuda") is not None or os.environ.get("FACTORY_VERBOSE"):
         wp.init()
         return
     sys.stderr.flush()

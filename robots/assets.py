@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -28,6 +29,7 @@ from filelock import FileLock
 
 __all__ = ["AssetError", "WheelSource", "SOURCES", "asset_root", "cache_dir"]
 
+log = logging.getLogger(__name__)
 MODEL_SUFFIXES = (".urdf", ".xacro", ".gazebo", ".stl", ".dae", ".obj")
 
 
@@ -138,7 +140,7 @@ def _find_or_download(src: WheelSource) -> Path:
             if file_sha256(cand) == src.sha256:
                 return cand
     tmp = Path(tempfile.mkdtemp(prefix="factory-wheel-"))
-    print(f"fetching {src.spec} from PyPI (once; cached in {cache_dir()})", file=sys.stderr)
+    log.info("fetching %s from PyPI (once; cached in %s)", src.spec, cache_dir())
     cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
            "--progress-bar", "on", "-d", str(tmp), src.spec]
     proc = subprocess.run(cmd, stdout=sys.stderr, stderr=subprocess.PIPE, text=True)

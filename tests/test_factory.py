@@ -416,3 +416,29 @@ def test_cpu_bar_moves_within_seconds_and_ctrl_c_stops_soon(tmp_path, workers):
     assert r.returncode == 0 and open_dataset(again).is_complete, r.stderr[-2000:]
     for name in ("c0", "c1", "occupancy"):
         np.testing.assert_array_equal(open_dataset(again).group[name][:], open_dataset(out).group[name][:])
+
+
+def test_warp_is_quiet_unless_verbose(tmp_path):
+    """A CPU build writes no Warp line (banner, module loads, the missing CUDA driver) to the
+    terminal; ``factory --verbose`` lets Warp's own messages through."""
+    base = ["build", "--robot", "kuka10", "--samples", "2", "--device", "cpu", "--no-progress"]
+    quiet = _cli(*base, "--out", str(tmp_path / "a.zarr"))
+    assert quiet.returncode == 0 and not [ln for ln in quiet.stderr.splitlines()
+                                          if ln.startswith(("Warp", "Module"))], quiet.stderr
+    loud = _cli("--verbose", *base, "--out", str(tmp_path / "b.zarr"))
+    assert loud.returncode == 0 and "Warp " in loud.stderr, loud.stderr
+
+
+def test_store_robot_round_trips_the_written_attribute(reference):
+    """The typed ``robot`` attribute reads back what the build wrote, key for key and in the
+    written order (``to_attrs`` is what stores hold)."""
+    from factory.spec import StoreRobot
+
+    written = reference.attrs["robot"]
+    r = reference.robot
+    assert r.to_attrs() == written and list(r.to_attrs()) == list(written)
+    assert StoreRobot.from_attrs(r.to_attrs()) == r
+    assert r.shape == reference.grid_shape and r.dof == reference.c0.shape[1]
+    assert r.voxels * 1 == int(np.prod(r.shape)) and (r.voxels + 7) // 8 == reference.occupancy.shape[1]
+    with pytest.raises(ValueError, match="joint limits"):
+        StoreRobot.from_attrs({**written, "lower": written["lower"][:-1]})

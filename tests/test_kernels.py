@@ -241,9 +241,9 @@ def test_bad_meshes_and_grids():
     with pytest.raises(ValueError, match="at least one"):
         LinkMeshes([])
     with pytest.raises(ValueError, match="positive sizes"):
-        Grid((0, 0, 0), 0.1, (4, 0, 4))
+        Grid((4, 0, 4), 0.1, (0, 0, 0))
     with pytest.raises(ValueError, match="positive voxel"):
-        Grid((0, 0, 0), -0.1, (4, 4, 4))
+        Grid((4, 4, 4), -0.1, (0, 0, 0))
 
 
 @pytest.mark.parametrize("robot, link, voxel, margin", [("sawyer", "right_l1", 0.01, 0.03),

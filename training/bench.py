@@ -45,7 +45,7 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
     ds = open_for_training(path)
     shape = tuple(ds.grid_shape)
     voxels = int(np.prod(shape))
-    dof = int(ds.attrs["robot"]["dof"])
+    dof = ds.robot.dof
     rows = []
     net = build_model(model, dof, shape).to(device)
     cfg = TrainConfig(dataset=path, model=model)

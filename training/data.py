@@ -46,8 +46,8 @@ def open_for_training(path: str) -> Dataset:
 
 def normalizer(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
     """``(offset, scale)`` with ``x = (q - offset) * scale`` in [-1, 1] per joint."""
-    r = ds.attrs["robot"]
-    lo, hi = np.asarray(r["lower"], np.float32), np.asarray(r["upper"], np.float32)
+    r = ds.robot
+    lo, hi = np.asarray(r.lower, np.float32), np.asarray(r.upper, np.float32)
     return 0.5 * (lo + hi), 2.0 / np.maximum(hi - lo, 1e-9)
 
 

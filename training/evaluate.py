@@ -184,14 +184,14 @@ def _matching_store(checkpoint, ck: dict, dataset):
     count, and an eval split too small to score."""
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
-    c, trained, robot = ck["config"], ck["dataset"], ds.attrs["robot"]
-    if list(ds.grid_shape) != list(c["grid_shape"]) or robot["dof"] != c["dof"]:
+    c, trained, robot = ck["config"], ck["dataset"], ds.robot
+    if list(robot.shape) != list(c["grid_shape"]) or robot.dof != c["dof"]:
         raise CheckpointError(f"{checkpoint}: trained for {c['dof']} joints and grid "
-                              f"{c['grid_shape']}; {path} has {robot['dof']} and {list(ds.grid_shape)}")
-    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != robot["grid"]:
+                              f"{c['grid_shape']}; {path} has {robot.dof} and {list(robot.shape)}")
+    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != robot.grid:
         raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r} on grid "
                               f"{trained['robot']['grid']}; {path} holds {ds.spec.robot!r} on "
-                              f"{robot['grid']}")
+                              f"{robot.grid}")
     n_eval = len(ds.split()[1])
     if n_eval < MIN_EVAL:
         raise CheckpointError(f"{path}: its eval split holds {n_eval} samples; scores need at least "

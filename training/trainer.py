@@ -348,12 +348,12 @@ class _Parts:
 def _checkpoint(p: _Parts, st: _State, epoch: int, params=None) -> dict:
     """``last.pt``'s content (``params`` None: the model's, with the optimizer state) or
     ``best.pt``'s (``params``: the best epoch's, no optimizer state)."""
-    cfg, spec, robot = p.cfg, p.ds.spec, p.ds.attrs["robot"]
+    cfg, spec, robot = p.cfg, p.ds.spec, p.ds.robot
     state = {"model_state": p.model.state_dict() if params is None else params,
              "config": {**dataclasses.asdict(cfg), "model_key": json.loads(json.dumps(cfg.model_key())),
-                        "grid_shape": list(robot["grid"]["shape"]), "dof": int(robot["dof"])},
+                        "grid_shape": list(robot.shape), "dof": robot.dof},
              "dataset": {"path": cfg.dataset, "spec": spec.to_dict(),
-                         "content_key": spec.content_key(), "robot": robot},
+                         "content_key": spec.content_key(), "robot": robot.to_attrs()},
              "epoch": epoch, "step": st.step, "best_loss": st.best_loss, "best_epoch": st.best_epoch,
              "history": st.history}
     if params is None:
@@ -383,10 +383,10 @@ def train(cfg: TrainConfig) -> dict:
 
     rank, world, device = _setup_distributed(resolve_device(cfg.device))
     ds = open_for_training(cfg.dataset)
-    robot = ds.attrs["robot"]
+    robot = ds.robot
     run = RunFolder(cfg, is_main=rank == 0)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, int(robot["dof"]), tuple(robot["grid"]["shape"]), cfg.hidden).to(device)
+    model = build_model(cfg.model, robot.dof, robot.shape, cfg.hidden).to(device)
     opt = make_optimizer(cfg, model, device)
     st = _State()
     ck = run.resume_state(ds.spec, device)
