@@ -32,6 +32,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
 
+from .distributed import broadcast, join, rank_device
 from .spec import BuildSpec, StoreRobot
 from .store import Dataset, StoreError, create_store, open_dataset, store_kind
 
@@ -257,41 +258,6 @@ def _record(gen, n: int, seconds: float) -> dict:
             "finished_at": time.time()}
 
 
-# ------------------------------------------------------------------ distributed (torchrun)
-
-
-def _dist():
-    """(rank, world size, local rank); joins torchrun's process group (gloo) when N > 1."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, 0
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        dist.init_process_group("gloo")
-    return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0"))
-
-
-def _broadcast(obj, world: int):
-    """Rank 0's ``obj`` on every rank (an exception on rank 0 is re-raised on all)."""
-    if world <= 1:
-        return obj
-    import torch.distributed as dist
-
-    box = [obj]
-    dist.broadcast_object_list(box, src=0)
-    return box[0]
-
-
-def _rank_device(device: str, local: int, world: int) -> str:
-    if world > 1 and device in ("auto", "cuda"):
-        import torch
-
-        if torch.cuda.is_available():
-            return f"cuda:{local % torch.cuda.device_count()}"
-    return device
-
-
 # ------------------------------------------------------------------ driver
 
 
@@ -304,8 +270,8 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
     from .devices import resolve_device
     from .pipeline import check_sizes, robot_for
 
-    rank, world, local = _dist()
-    device = resolve_device(_rank_device(device, local, world))
+    rank, world, local = join("gloo")
+    device = resolve_device(rank_device(device, local, world))
     spec = with_model_digests(spec)
     if workers < 1:
         raise ValueError(f"Expected --workers >= 1. Got {workers}")
@@ -323,7 +289,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
                     _warn_if_clipped(spec, robot)
             except Exception as exc:  # every rank fails with rank 0's message
                 error = exc
-        error, todo = _broadcast((error, todo), world)
+        error, todo = broadcast((error, todo), world)
         if error is not None:
             raise error
         if rank > 0:

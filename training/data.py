@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from factory.distributed import rank_world
 from factory.store import Dataset, StoreError, open_dataset
 
 __all__ = ["StoreStream", "DeviceSplit", "collate", "unpack_bits_torch", "normalizer",
@@ -66,12 +67,6 @@ def _split_range(ds: Dataset, split: str) -> range:
     return train if split == "train" else ev
 
 
-def _dist_rank_world() -> tuple[int, int]:
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank(), torch.distributed.get_world_size()
-    return 0, 1
-
-
 class StoreStream(IterableDataset):
     """Samples of one split of a store, read chunk by chunk (the store's read unit).
 
@@ -92,7 +87,7 @@ class StoreStream(IterableDataset):
         self.voxels = int(np.prod(ds.grid_shape))
         self.nbytes = int(ds.occupancy.shape[1])  # one packed grid
         self.offset, self.scale = normalizer(ds)
-        r, w = _dist_rank_world()
+        r, w = rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
         # the epoch in shared memory: persistent DataLoader workers (device_batches) keep their
         # copy of the stream across epochs and read it from there
@@ -237,7 +232,7 @@ class DeviceSplit:
         # of batches pays the launches of one (its rate: python -m training.bench); on the CPU
         # one batch at a time measured 2x faster (a 64 MB block leaves the cache)
         self.block_bytes = (64 << 20) if self.x.device.type == "cuda" else 0
-        r, w = _dist_rank_world()
+        r, w = rank_world()
         self.rank, self.world = (r if rank is None else rank), (w if world is None else world)
 
     def __len__(self) -> int:

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from factory.devices import resolve_device
+from factory.distributed import join
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model
@@ -128,21 +129,14 @@ def _loss(cfg: TrainConfig, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 def _setup_distributed(device: str):
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, device
-    import torch.distributed as dist
-
-    local = int(os.environ.get("LOCAL_RANK", "0"))
+    """(rank, world, this rank's device): under torchrun each rank joins the group (NCCL on
+    CUDA) and takes its own GPU."""
     use_cuda = device != "cpu" and torch.cuda.is_available()
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if use_cuda else "gloo")
-    if use_cuda:
+    rank, world, local = join("nccl" if use_cuda else "gloo")
+    if world > 1 and use_cuda:
         torch.cuda.set_device(local)
         device = f"cuda:{local}"
-    else:
-        device = "cpu"
-    return dist.get_rank(), dist.get_world_size(), device
+    return rank, world, device
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
