@@ -197,15 +197,32 @@ def comparison_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def collision_rows(cc, m: dict, fn_max: float = 0.001) -> dict:
+    """Collision rates (:class:`~evaluation.CollisionCounts`) at the best-F1 tau and at the
+    conservative point, as summary fields ``collision_*``."""
+    row = {"collision_queries": None}
+    points = {"best": best_f1(m)[1], "conservative": conservative(m, fn_max)["tau"]}
+    for key, tau in points.items():
+        r = cc.rates(tau) if tau is not None else {}
+        row["collision_queries"] = r.get("queries", row["collision_queries"])
+        row[f"collision_missed_pct_{key}"] = r.get("missed_pct")
+        row[f"collision_false_alarm_pct_{key}"] = r.get("false_alarm_pct")
+    row["collision_true_pct"] = 100.0 * float(cc.hits.mean()) if cc.hits.size else None
+    row["collision_sets"] = f"{cc.count} (seed {cc.seed})"
+    return row
+
+
 def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None,
                  timing: dict | None = None, usage: float | None = None, header: str = "",
-                 fn_max: float = 0.001) -> dict:
+                 fn_max: float = 0.001, collisions=None) -> dict:
     """Write ``report.md``, ``metrics.csv`` (per tau), ``summary.csv`` and the figures into
     ``folder``. ``examples``: ``(prob, truth, tau)`` for :func:`plot_examples`. Returns the
     summary row."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     row = summary_row(name, m, dist, timing, usage, fn_max)
+    if collisions is not None:
+        row.update(collision_rows(collisions, m, fn_max))
     keys = ["tau", "accuracy", "precision", "recall", "f1", "fp_rel", "fn_rel", "volume_error_rel",
             "tp", "fp", "fn", "tn"]
     with open(folder / "metrics.csv", "w", newline="") as f:
@@ -249,6 +266,18 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
             lines.append(f"| {k.upper()} | {d['count']} | {_fmt(d['within1_pct'])} | "
                          f"{_fmt(d['within3_pct'])} | {_fmt(d['max'], '.2f')} |")
         lines.append("")
+    if collisions is not None:
+        lines += ["## Collision queries", "",
+                  f"Every eval pair against {row['collision_sets']} obstacle sets (half boxes of 1-4 "
+                  f"voxels a side, half clusters of 8 points; `evaluation/collision.py`): "
+                  f"{row['collision_queries']:,} queries, {_fmt(row['collision_true_pct'])} % of them true hits.", "",
+                  "| operating point | tau | missed collisions % of hits | false alarms % of free |",
+                  "|---|---:|---:|---:|",
+                  f"| best F1 | {row['tau_best_f1']:.2f} | {_fmt(row['collision_missed_pct_best'], '.3f')} | "
+                  f"{_fmt(row['collision_false_alarm_pct_best'], '.2f')} |",
+                  f"| conservative (FN <= {100 * fn_max:.2g} %) | {_fmt(row['conservative_tau'], '.2f')} | "
+                  f"{_fmt(row['collision_missed_pct_conservative'], '.3f')} | "
+                  f"{_fmt(row['collision_false_alarm_pct_conservative'], '.2f')} |", ""]
     if timing:
         lines += ["## Timing", "", "| measure | value |", "|---|---:|"]
         lines += [f"| {k} | {_fmt(v, '.4g')} |" for k, v in timing.items()]

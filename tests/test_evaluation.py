@@ -100,8 +100,10 @@ def test_report_from_tiny_checkpoint(tiny_store, tmp_path):
     row = evaluate(str(tmp_path / "run"), device="cpu", progress=False)
     folder = tmp_path / "run" / "eval"
     assert row["eval_samples"] == 12 and 0 <= row["best_f1_pct"] <= 100
+    assert row["collision_queries"] == 12 * 64 and 0 <= row["collision_missed_pct_best"] <= 100
     text = (folder / "report.md").read_text()
     assert "Ours beside the paper" in text and "error distance" in text.lower()
+    assert "## Collision queries" in text and "768 queries" in text
     pngs = sorted(folder.glob("*.png"))
     assert {p.name for p in pngs} >= {"f1.png", "accuracy.png", "fp_fn.png", "error_distance.png",
                                       "examples.png"}
@@ -175,3 +177,57 @@ def test_error_distances_in_worker_processes_equal_serial(rng):
         b.update(pred[s], truth[s])
     assert a.summary() == b.summary()
     assert a.summary()["fp"]["count"] == int((pred & ~truth).sum())
+
+
+def test_obstacles_are_seeded_boxes_and_clusters_inside_the_grid():
+    from evaluation import make_obstacles
+
+    shape = (10, 9, 8)
+    a, b = make_obstacles(shape, 20, seed=3), make_obstacles(shape, 20, seed=3)
+    assert len(a) == 20 and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert any(not np.array_equal(x, y) for x, y in zip(a, make_obstacles(shape, 20, seed=4)))
+    for s in a[:10]:  # boxes: a whole block of 1-4 voxels a side
+        ijk = np.stack(np.unravel_index(s, shape), 1)
+        side = ijk.max(0) - ijk.min(0) + 1
+        assert (1 <= side).all() and (side <= 4).all() and len(s) == side.prod()
+    for s in a[10:]:  # clusters: at most 8 voxels
+        assert 1 <= len(s) <= 8
+    assert all(((0 <= s) & (s < 720)).all() for s in a)
+    flat = make_obstacles((1, 30, 30), 6, seed=0)  # a planar grid: boxes one voxel thick
+    assert all((np.unravel_index(s, (1, 30, 30))[0] == 0).all() for s in flat)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_collision_rates_equal_a_brute_force_reference(backend):
+    """Missed collisions and false alarms at several taus against a direct loop over pairs and
+    obstacle sets (is any obstacle voxel on in the truth; in the prediction above tau)."""
+    from evaluation import CollisionCounts
+
+    rng = np.random.default_rng(0)
+    shape, n = (8, 7, 6), 40
+    truth = rng.random((n, 336)) < 0.3
+    prob = np.clip(truth * 0.6 + rng.random((n, 336)) * 0.5, 0, 1).astype(np.float32)
+    cc = CollisionCounts(shape, count=16, seed=1)
+    for b in range(0, n, 16):  # in batches
+        p, t = prob[b:b + 16], truth[b:b + 16]
+        cc.update(*(map(torch.from_numpy, (p, t)) if backend == "torch" else (p, t)))
+    for tau in (0.1, 0.5, 0.9):
+        hits = missed = alarms = free = 0
+        for i in range(n):
+            for s in cc.sets:
+                mask = np.zeros(336, bool)
+                mask[s] = True
+                true_hit, said = (truth[i] & mask).any(), ((prob[i] > tau) & mask).any()
+                hits += true_hit
+                free += not true_hit
+                missed += true_hit and not said
+                alarms += said and not true_hit
+        r = cc.rates(tau)
+        assert (r["collisions"], r["missed"], r["false_alarms"], r["queries"]) == (hits, missed, alarms, n * 16)
+        assert r["missed_pct"] == pytest.approx(100 * missed / hits)
+        assert r["false_alarm_pct"] == pytest.approx(100 * alarms / free)
+    exact = CollisionCounts(shape, count=16, seed=1)
+    exact.update(truth.astype(np.float32), truth)  # the truth as prediction: no error at any tau
+    assert exact.rates(0.5)["missed"] == 0 and exact.rates(0.5)["false_alarms"] == 0
+    with pytest.raises(ValueError, match="Expected prob and truth"):
+        exact.update(prob[:, :10], truth[:, :10])

@@ -35,7 +35,8 @@ def _cmd_evaluate(a):
 
     row = evaluate(a.checkpoint, a.dataset, out=a.out, device=a.device, batch=a.batch,
                    distance_samples=a.distance_samples, timing=not a.no_timing,
-                   fn_max=a.fn_max, progress=not a.no_progress)
+                   fn_max=a.fn_max, obstacles=a.obstacles, obstacle_seed=a.obstacle_seed,
+                   progress=not a.no_progress)
     print(f"{row['report']}/report.md: best F1 {row['best_f1_pct']:.2f} % at tau "
           f"{row['tau_best_f1']:.2f}, tau_c {row['tau_c']:.3f}")
 
@@ -134,6 +135,10 @@ def _add_evaluate(sub) -> None:
                    help="error distances from the first N eval samples (default all)")
     e.add_argument("--fn-max", type=float, default=0.001,
                    help="conservative operating point: FN at most this fraction of the volume")
+    e.add_argument("--obstacles", type=int, default=64,
+                   help="seeded obstacle sets (half boxes, half point clusters) each eval pair is "
+                        "queried against: missed collisions and false alarms (0: skip)")
+    e.add_argument("--obstacle-seed", type=int, default=0)
     e.add_argument("--no-timing", action="store_true")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=_cmd_evaluate)

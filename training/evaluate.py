@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from evaluation import ErrorDistances, ThresholdCounts, write_report
+from evaluation import CollisionCounts, ErrorDistances, ThresholdCounts, write_report
 from factory.devices import card, resolve_device
 
 from .data import DeviceSplit, StoreStream, open_for_training
@@ -140,12 +140,16 @@ class EvalConfig:
     fn_max: float = 0.001                 # conservative point: FN <= this share of the volume
     progress: bool = True
     distance_workers: int | None = None   # processes for the distances (None: by size)
+    obstacles: int = 64                   # obstacle sets per pair for the collision queries (0: none)
+    obstacle_seed: int = 0
 
     def __post_init__(self):
         if self.batch < 1 or self.examples < 0:
             raise ValueError(f"Expected batch >= 1 and examples >= 0. Got {self.batch}, {self.examples}")
         if self.distance_samples is not None and self.distance_samples < 0:
             raise ValueError(f"Expected distance_samples >= 0. Got {self.distance_samples}")
+        if self.obstacles < 0:
+            raise ValueError(f"Expected obstacles >= 0. Got {self.obstacles}")
         if not 0 < self.fn_max < 1:
             raise ValueError(f"Expected fn_max in (0, 1). Got {self.fn_max}")
 
@@ -163,7 +167,7 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     out = Path(out) if out else run_folder(checkpoint) / "eval"
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
-        counts, dists, shown, seconds = _score(model, path, ds, device, cfg)
+        counts, dists, shown, seconds, hits = _score(model, path, ds, device, cfg)
         timings = _timings(model, ck, checkpoint, device, cfg) if cfg.timing else {}
         header = _header(ck, checkpoint, path, ds, device)
     rec = ds.records()
@@ -172,7 +176,8 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     timings["evaluation_seconds"] = seconds
     timings.update(training_times(ck, checkpoint))
     row = write_report(out, ds.spec.robot, counts.metrics(), dists.summary(), examples=shown,
-                       timing=timings, usage=ds.space_usage(), header=header, fn_max=cfg.fn_max)
+                       timing=timings, usage=ds.space_usage(), header=header, fn_max=cfg.fn_max,
+                       collisions=hits)
     row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
                 "eval_samples": len(ds.split()[1])})
     (out / "summary.json").write_text(json.dumps(row, indent=2, default=str))
@@ -201,8 +206,8 @@ def _matching_store(checkpoint, ck: dict, dataset):
 
 def _score(model, path, ds, device, cfg: EvalConfig):
     """Threshold counts over the whole eval split, error distances at tau 0.5 over its first
-    ``cfg.distance_samples``, the first ``cfg.examples`` drawn: (counts, distances, shown,
-    seconds)."""
+    ``cfg.distance_samples``, the first ``cfg.examples`` drawn, the collision queries: (counts,
+    distances, shown, seconds, collisions)."""
     from tqdm import tqdm
 
     shape = tuple(ds.grid_shape)
@@ -213,12 +218,15 @@ def _score(model, path, ds, device, cfg: EvalConfig):
         big = limit * math.prod(shape) > 50_000_000
         workers = max(1, min(8, (os.cpu_count() or 1) - 1)) if big else 1
     counts, dists = ThresholdCounts(), ErrorDistances(workers=workers)
+    hits = CollisionCounts(shape, cfg.obstacles, cfg.obstacle_seed) if cfg.obstacles else None
     seen, shown = 0, None
     t0 = time.perf_counter()
     bar = tqdm(total=n_eval, unit="samples", disable=not cfg.progress, desc="evaluate")
     for x, y, _ in _batches(path, device, safe_batch(math.prod(shape), device, cfg.batch)):
         prob = probabilities(model, model(x))  # (b, voxels)
         counts.update(prob, y)
+        if hits is not None:
+            hits.update(prob, y)
         if seen < limit:
             k = min(len(x), limit - seen)
             dists.update((prob[:k] > 0.5).cpu().numpy().reshape(k, *shape),
@@ -230,7 +238,7 @@ def _score(model, path, ds, device, cfg: EvalConfig):
         seen += len(x)
         bar.update(len(x))
     bar.close()
-    return counts, dists, shown, time.perf_counter() - t0
+    return counts, dists, shown, time.perf_counter() - t0, hits
 
 
 def _timings(model, ck: dict, checkpoint, device, cfg: EvalConfig) -> dict:
