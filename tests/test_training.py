@@ -416,3 +416,46 @@ def test_evaluate_refuses_another_robot_and_an_empty_eval_split(tiny_store, tmp_
     assert not (tmp_path / "e1").exists() and not (tmp_path / "e2").exists()
     row = evaluate(str(run), tiny_store, out=str(tmp_path / "e3"), device="cpu", progress=False, timing=False)
     assert 0 <= row["best_f1_pct"] <= 100
+
+
+def test_a_training_set_size_reads_the_first_rows_of_the_train_split(tiny_store):
+    import itertools
+
+    train_rows, _ = open_dataset(tiny_store).split()
+    split = DeviceSplit(tiny_store, "train", "cpu", limit=5)
+    rows = sorted(r for _, _, rr in split.batches(2, 0) for r in rr.tolist())
+    assert len(split) == 5 and rows == list(range(train_rows.start, train_rows.start + 5))
+    stream = StoreStream(tiny_store, "train", limit=7, buffer_chunks=2)
+    got = sorted(int(r) for _, _, r in itertools.islice(iter(stream), 100))
+    assert got == list(range(train_rows.start, train_rows.start + 7))
+    with pytest.raises(ValueError, match="train size in"):
+        DeviceSplit(tiny_store, "train", "cpu", limit=len(train_rows) + 1)
+
+
+def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
+    """``factory study data``: one store of the largest size plus the eval set; every (model,
+    size) trained on that many rows and scored on the same eval rows; the report has a row and
+    a point each; a rerun trains nothing again."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "factory", "study", "data", "--robot", "kuka10", "--sizes", "16", "8",
+           "--models", "paper", "--eval-samples", "8", "--max-minutes", "0.01", "--steps", "3",
+           "--hidden", "16", "32", "--device", "cpu", "--out", str(out), "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ds = open_dataset(str(out / "data" / "kuka10.zarr"))
+    assert len(ds) == 24 and ds.split()[1] == range(16, 24)
+    for n in (8, 16):
+        ck = load_checkpoint(out / "runs" / f"paper-{n}" / "last.pt")
+        assert ck["config"]["train_samples"] == n
+        ev = json.loads((out / f"paper-{n}" / "summary.json").read_text())
+        assert ev["eval_samples"] == 8 and ev["dataset"] == str(out / "data" / "kuka10.zarr")
+    text = (out / "report.md").read_text()
+    assert "| paper | 8 |" in text and "| paper | 16 |" in text
+    assert text.index("| paper | 8 |") < text.index("| paper | 16 |")
+    assert (out / "f1_vs_size.png").stat().st_size > 5000
+    stamp = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and stamp == {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}

@@ -47,12 +47,28 @@ def _cmd_study(a):
 
     from .study import StudyConfig, run_study
 
+    command = "factory " + shlex.join(sys.argv[1:])
+    if a.study == "data":
+        return _cmd_data_scale(a, command)
+    if a.sizes or a.models or a.eval_samples:
+        raise ValueError("--sizes, --models and --eval-samples belong to 'factory study data'")
     run_study(StudyConfig(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
                           steps=a.steps, max_minutes=a.max_minutes, patience=a.patience,
                           epochs=a.epochs, hidden=a.hidden, model=a.model, workers=a.workers,
-                          jobs=a.jobs, command="factory " + shlex.join(sys.argv[1:]),
-                          progress=not a.no_progress))
+                          jobs=a.jobs, command=command, progress=not a.no_progress))
     print(f"{a.out or 'reports/' + a.study}/report.md")
+
+
+def _cmd_data_scale(a, command: str) -> None:
+    from .datascale import DataScaleConfig, run_data_scale
+
+    if not a.robot or len(a.robot) != 1:
+        raise ValueError("factory study data takes one --robot (e.g. --robot sawyer)")
+    opts = {k: v for k, v in (("sizes", a.sizes), ("models", a.models), ("max_minutes", a.max_minutes),
+                              ("eval_samples", a.eval_samples)) if v is not None}
+    print(run_data_scale(DataScaleConfig(a.robot[0], out=a.out, device=a.device, patience=a.patience,
+                                         steps=a.steps, hidden=a.hidden, command=command,
+                                         progress=not a.no_progress, **opts)))
 
 
 def _cmd_report(a):
@@ -149,11 +165,13 @@ def _add_study(sub) -> None:
     from .study import STUDIES
 
     s = sub.add_parser(
-        "study", help="build, train and evaluate a robot set: the resolution study or the base set",
+        "study", help="build, train and evaluate a robot set (resolution, robots) or one robot "
+                      "against training-set size (data)",
         description="resolution: kuka10, kuka15, kuka20, kuka25, kuka30, kuka80 (Figs 7/8, Table "
-                    "III rows); robots: the base set (Tables I-III, Figs 4-6). Finished steps are "
-                    "skipped, so rerunning resumes.")
-    s.add_argument("study", choices=list(STUDIES))
+                    "III rows); robots: the base set (Tables I-III, Figs 4-6); data: one --robot, "
+                    "F1 against --sizes for --models on one fixed eval set, each run given "
+                    "--max-minutes (default 10). Finished steps are skipped, so rerunning resumes.")
+    s.add_argument("study", choices=[*STUDIES, "data"])
     s.add_argument("--samples", type=int, default=100_000, help="samples per robot (paper: 100000)")
     s.add_argument("--out", help="report folder (default reports/<study>)")
     s.add_argument("--robot", action="append", help="only these robots (repeat)")
@@ -168,6 +186,12 @@ def _add_study(sub) -> None:
     s.add_argument("--jobs", type=int, default=1,
                    help="robots built, trained and evaluated at once, each in its own process; on "
                         "one GPU several paper networks train faster together (default: 1)")
+    s.add_argument("--sizes", type=int, nargs="+", default=None,
+                   help="data: training-set sizes (default 10000 100000 1000000)")
+    s.add_argument("--models", nargs="+", choices=("paper", "conv"), default=None,
+                   help="data: the models compared (default paper conv)")
+    s.add_argument("--eval-samples", type=int, default=None,
+                   help="data: the fixed eval set every run is scored on (default 10000)")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_study)
 

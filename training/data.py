@@ -60,11 +60,18 @@ def unpack_bits_torch(packed: torch.Tensor, voxels: int) -> torch.Tensor:
     return bits.reshape(packed.shape[0], -1)[:, :voxels].float()
 
 
-def _split_range(ds: Dataset, split: str) -> range:
+def _split_range(ds: Dataset, split: str, limit: int | None = None) -> range:
+    """The rows of ``split``; ``limit``: only its first ``limit`` (a training-set size)."""
     train, ev = ds.split()
     if split not in ("train", "eval"):
         raise ValueError(f"Expected split 'train' or 'eval'. Got {split!r}")
-    return train if split == "train" else ev
+    rows = train if split == "train" else ev
+    if limit is not None:
+        if not 1 <= limit <= len(rows):
+            raise ValueError(f"Expected a {split} size in [1, {len(rows)}] (the store's {split} split). "
+                             f"Got {limit}")
+        rows = range(rows.start, rows.start + limit)
+    return rows
 
 
 class StoreStream(IterableDataset):
@@ -75,11 +82,11 @@ class StoreStream(IterableDataset):
     epoch (as with DistributedSampler)."""
 
     def __init__(self, path: str, split: str = "train", seed: int = 0, *, shuffle: bool = True,
-                 buffer_chunks: int = 8, rank: int | None = None, world: int | None = None):
+                 limit: int | None = None, buffer_chunks: int = 8, rank: int | None = None, world: int | None = None):
         ds = open_for_training(path)
         self.path, self.split, self.seed, self.shuffle = path, split, seed, shuffle
         self.buffer_chunks = buffer_chunks
-        self.rows = _split_range(ds, split)
+        self.rows = _split_range(ds, split, limit)
         # the read unit: a whole shard is one Zarr call (and read 3x faster than its chunks
         # one call each); chunks where the store is not sharded
         shards = getattr(ds.occupancy, "shards", None)
@@ -217,9 +224,9 @@ class DeviceSplit:
     unpacked on the device, and the store rows. Order depends only on (seed, epoch, rank); ranks get disjoint slices."""
 
     def __init__(self, path: str, split: str, device, seed: int = 0, rank: int | None = None,
-                 world: int | None = None):
+                 world: int | None = None, limit: int | None = None):
         ds = open_for_training(path)
-        rows = _split_range(ds, split)
+        rows = _split_range(ds, split, limit)
         self.voxels = int(np.prod(ds.grid_shape))
         offset, scale = normalizer(ds)
         c0, c1, packed = ds.verified_rows(rows.start, rows.stop)  # every shard's checksum
@@ -257,10 +264,13 @@ class DeviceSplit:
                 yield xs[b:b + batch], ys[b:b + batch], rows[b:b + batch]
 
     @staticmethod
-    def fits(path: str, device, fraction: float = 0.25) -> bool:
-        """Whether the packed store takes under ``fraction`` of the device's free memory."""
+    def fits(path: str, device, fraction: float = 0.25, samples: int | None = None) -> bool:
+        """Whether the packed store (or ``samples`` of it) takes under ``fraction`` of the
+        device's free memory."""
         ds = open_dataset(path)
         need = ds.occupancy.nbytes + 2 * ds.c0.nbytes
+        if samples is not None:
+            need = need * min(samples, len(ds)) // len(ds)
         dev = torch.device(device)
         if dev.type == "cuda":
             free, _ = torch.cuda.mem_get_info(dev)

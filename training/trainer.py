@@ -67,6 +67,7 @@ class TrainConfig:
     max_minutes: float | None = None  # wall-clock budget; stops after the epoch that passes it
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
+    train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
     tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
     resume: bool = False
@@ -93,8 +94,11 @@ class TrainConfig:
 
     def model_key(self) -> dict:
         """What must match for a resume to continue the same run."""
-        return {k: getattr(self, k) for k in ("model", "loss", "batch", "lr", "betas", "eps",
-                                               "seed", "pos_weight", "hidden")}
+        key = {k: getattr(self, k) for k in ("model", "loss", "batch", "lr", "betas", "eps",
+                                              "seed", "pos_weight", "hidden")}
+        if self.train_samples is not None:
+            key["train_samples"] = self.train_samples
+        return key
 
 
 def set_tf32(enabled: bool) -> tuple[bool, bool]:
@@ -271,12 +275,13 @@ class Batches:
 
 
 def make_batches(cfg: TrainConfig, device) -> Batches:
-    in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device))
+    n = None if cfg.train_samples is None else cfg.train_samples + len(open_for_training(cfg.dataset).split()[1])
+    in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device, samples=n))
     if in_memory:
-        tr = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed)
+        tr = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed, limit=cfg.train_samples)
         ev = DeviceSplit(cfg.dataset, "eval", device, seed=cfg.seed)
         return Batches(lambda epoch: tr.batches(cfg.batch, epoch), lambda: ev.batches(cfg.batch), len(tr), True)
-    stream = StoreStream(cfg.dataset, "train", seed=cfg.seed)
+    stream = StoreStream(cfg.dataset, "train", seed=cfg.seed, limit=cfg.train_samples)
     evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False)
 
     def train_batches(epoch):

@@ -1,0 +1,157 @@
+"""``factory study data``: accuracy against training-set size, every model on one fixed,
+unseen eval set, each training given the same wall-clock budget.
+
+    factory study data --robot sawyer --sizes 10000 100000 1000000 --max-minutes 10 \\
+        --models paper conv --out reports/data-scale
+
+One store holds ``max(sizes)`` training samples followed by ``eval_samples`` evaluation
+samples (the same rows for every size and model); a training of size N reads the first N
+rows of the train split. Per (model, size): ``runs/<model>-<N>`` and its evaluation
+``<model>-<N>/``; then ``report.md`` (best F1, tau_c, FP/FN within one voxel, epochs and
+seconds per run) and ``f1_vs_size.png``. Finished runs and evaluations are not redone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from factory.devices import card, git_commit, resolve_device
+from factory.files import atomic_write_text
+
+__all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
+
+# the models a data-scale study compares: the paper's optimiser for its network, ours at 1e-3
+VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_dice", lr=1e-3)}
+
+
+@dataclass(frozen=True)
+class DataScaleConfig:
+    robot: str
+    sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
+    models: tuple[str, ...] = ("paper", "conv")
+    max_minutes: float = 10.0          # training budget of every run (the equal GPU-time budget)
+    eval_samples: int = 10_000
+    patience: int = 100
+    out: str | None = None
+    device: str = "auto"
+    steps: int | None = None
+    hidden: tuple[int, ...] | None = None
+    command: str = ""
+    progress: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "sizes", tuple(sorted({int(s) for s in self.sizes})))
+        object.__setattr__(self, "models", tuple(self.models))
+        if not self.sizes or self.sizes[0] < 1 or self.eval_samples < 1:
+            raise ValueError(f"Expected sizes >= 1 and eval samples >= 1. Got {self.sizes}, {self.eval_samples}")
+        unknown = [m for m in self.models if m not in VARIANTS]
+        if unknown or not self.models:
+            raise ValueError(f"Expected models among {', '.join(VARIANTS)}. Got {', '.join(self.models) or 'none'}")
+        if not self.max_minutes > 0:
+            raise ValueError(f"Expected --max-minutes > 0 (the budget of every run). Got {self.max_minutes}")
+
+    @property
+    def root(self) -> Path:
+        return Path(self.out or "reports/data-scale")
+
+    def spec(self):
+        from factory.spec import BuildSpec, default_chunk_size
+
+        total = self.sizes[-1] + self.eval_samples
+        shard = max(1, min(1000, total // 8 or 1))
+        return BuildSpec(robot=self.robot, samples=total, shard_size=shard, steps=self.steps,
+                         chunk_size=default_chunk_size(shard), eval_fraction=self.eval_samples / total)
+
+
+def run_data_scale(cfg: DataScaleConfig) -> Path:
+    """Build the store, train and evaluate every (model, size), write the report."""
+    from factory.build import build
+    from factory.store import open_dataset
+
+    from .evaluate import evaluate
+    from .trainer import TrainConfig, train
+
+    cfg = DataScaleConfig(**{**cfg.__dict__, "device": resolve_device(cfg.device)})
+    root, spec = cfg.root, cfg.spec()
+    if spec.num_eval != cfg.eval_samples:
+        raise ValueError(f"{cfg.eval_samples} eval samples do not divide into {spec.samples} samples exactly")
+    store = root / "data" / f"{cfg.robot}.zarr"
+    have = open_dataset(str(store)) if store.exists() else None
+    if have is not None and have.spec.content_key() != spec.content_key():
+        raise ValueError(f"{store}: built with other settings than this study's; delete it or choose another --out")
+    if not (have is not None and have.is_complete):
+        build(spec, str(store), device=cfg.device, progress=cfg.progress)
+    for model in cfg.models:
+        for n in cfg.sizes:
+            run, report = root / "runs" / f"{model}-{n}", root / f"{model}-{n}"
+            if not (run / "summary.json").exists():
+                train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, train_samples=n,
+                                  max_minutes=cfg.max_minutes, patience=cfg.patience, hidden=cfg.hidden,
+                                  save_every=10, resume=(run / "last.pt").exists(), progress=cfg.progress,
+                                  **VARIANTS[model]))
+            if not (report / "summary.json").exists():
+                evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
+                atomic_write_text(report / "run.json", json.dumps(
+                    {"card": card(cfg.device), "commit": git_commit(), "command": cfg.command}, indent=1) + "\n")
+    atomic_write_text(root / "study.json", json.dumps(
+        {"study": "data", "robot": cfg.robot, "sizes": list(cfg.sizes), "models": list(cfg.models),
+         "max_minutes": cfg.max_minutes, "eval_samples": cfg.eval_samples, "patience": cfg.patience,
+         "steps": cfg.steps, "hidden": None if cfg.hidden is None else list(cfg.hidden)}, indent=1) + "\n")
+    return data_scale_report(root)
+
+
+def data_scale_report(root) -> Path:
+    """``report.md`` and ``f1_vs_size.png`` from the folder's evaluations alone."""
+    root = Path(root)
+    s = json.loads((root / "study.json").read_text())
+    rows = []
+    for model in s["models"]:
+        for n in s["sizes"]:
+            e, t = root / f"{model}-{n}" / "summary.json", root / "runs" / f"{model}-{n}" / "summary.json"
+            if e.exists() and t.exists():
+                run = root / f"{model}-{n}" / "run.json"
+                rows.append({"model": model, "size": n, **json.loads(t.read_text()),
+                             **json.loads(e.read_text()), **(json.loads(run.read_text()) if run.exists() else {})})
+    lines = [f"# Accuracy against training-set size: {s['robot']}", "",
+             f"Every run trained for at most {s['max_minutes']} minutes (early stop after {s['patience']} "
+             f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
+    lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
+                     for r in rows if r.get("command")}) + [""]
+    lines += ["| model | training samples | epochs | stopped | training s | best F1 % (tau) | tau_c "
+              "| FP/FN within 1 voxel % | missed collisions % (best F1) |",
+              "|---|---:|---:|---|---:|---|---:|---|---:|"]
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['size']:,} | {r['epochs']} | {r['stopped']} | {r['seconds']:.0f} | "
+                     f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f}) | {_num(r.get('tau_c'), '.2f')} | "
+                     f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')} | "
+                     f"{_num(r.get('collision_missed_pct_best'), '.2f')} |")
+    if rows:
+        _plot(rows, root / "f1_vs_size.png", s["robot"])
+        lines += ["", "![F1 against training-set size](f1_vs_size.png)"]
+    path = root / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _num(v, spec: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def _plot(rows: list[dict], out: Path, robot: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+    for model in dict.fromkeys(r["model"] for r in rows):
+        mine = [r for r in rows if r["model"] == model]
+        ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o-", label=model)
+    ax.set(xscale="log", xlabel="training samples", ylabel="best F1 (%)", title=f"{robot}: F1 against data")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
