@@ -116,7 +116,7 @@ def test_ranks_partition_the_split(tiny_store, world):
         rows.append([int(i) for _, _, i in s])
         assert len(rows[-1]) == len(s) > 0
     assert sorted(sum(rows, [])) == list(range(48))
-    d_rows = [torch.cat([i for _, _, i in DeviceSplit(tiny_store, "train", "cpu", 1, r, 2)
+    d_rows = [torch.cat([i for _, _, i in DeviceSplit(tiny_store, "train", "cpu", 1, rank=r, world=2)
                          .batches(8, epoch=0)]).tolist() for r in range(2)]
     assert sorted(d_rows[0] + d_rows[1]) == list(range(48))
 

@@ -223,7 +223,7 @@ class DeviceSplit:
     ``for x, y, rows in split.batches(100, epoch)``: ``x (B, 2*dof)``, ``y (B, V)`` float32
     unpacked on the device, and the store rows. Order depends only on (seed, epoch, rank); ranks get disjoint slices."""
 
-    def __init__(self, path: str, split: str, device, seed: int = 0, rank: int | None = None,
+    def __init__(self, path: str, split: str, device, seed: int = 0, *, rank: int | None = None,
                  world: int | None = None, limit: int | None = None):
         ds = open_for_training(path)
         rows = _split_range(ds, split, limit)
