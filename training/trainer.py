@@ -48,7 +48,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used for what was asked; the message says why."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     dataset: str
     out: str = "runs/run"
@@ -77,7 +77,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.loss is None:
-            self.loss = "mse" if self.model == "paper" else "bce_dice"
+            object.__setattr__(self, "loss", "mse" if self.model == "paper" else "bce_dice")
         if self.loss not in LOSSES:
             raise ValueError(f"Expected --loss one of {', '.join(LOSSES)}. Got {self.loss!r}")
         if self.model == "paper" and self.loss != "mse":
@@ -89,8 +89,10 @@ class TrainConfig:
         for name in ("epochs", "patience", "batch"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"Expected --{name} > 0. Got {getattr(self, name)}")
-        self.betas = tuple(self.betas)
-        self.hidden = None if self.hidden is None else tuple(int(h) for h in self.hidden)
+        if self.train_samples is not None and self.train_samples < 1:
+            raise ValueError(f"Expected train_samples >= 1 (or None: the whole train split). Got {self.train_samples}")
+        object.__setattr__(self, "betas", tuple(self.betas))
+        object.__setattr__(self, "hidden", None if self.hidden is None else tuple(int(h) for h in self.hidden))
 
     def model_key(self) -> dict:
         """What must match for a resume to continue the same run."""
