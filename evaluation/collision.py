@@ -58,25 +58,27 @@ class CollisionCounts:
         self.sets = make_obstacles(shape, count, seed, **sizes)
         self.voxels = math.prod(self.shape)
         self._hit, self._peak = [], []
+        self._on_device = {}  # the sets' indices as tensors, per device (copied once)
 
     def update(self, prob, truth) -> None:
         """``prob (B, V)`` floats, ``truth (B, V)`` bool/0-1, numpy or torch (same device)."""
         if tuple(prob.shape) != tuple(truth.shape) or prob.shape[-1] != self.voxels:
             raise ValueError(f"Expected prob and truth of shape (B, {self.voxels}). Got "
                              f"{tuple(prob.shape)} and {tuple(truth.shape)}")
-        hit, peak = [], []
-        for idx in self.sets:
-            if hasattr(prob, "amax"):  # torch: the index on the tensors' device
-                import torch
+        if hasattr(prob, "amax"):  # torch: reduced on the tensors' device, one copy back a batch
+            import torch
 
-                i = torch.as_tensor(idx, device=prob.device)
-                peak.append(prob[:, i].amax(1).float().cpu().numpy())
-                hit.append(truth[:, i].bool().any(1).cpu().numpy())
-            else:
-                peak.append(np.asarray(prob)[:, idx].max(1))
-                hit.append(np.asarray(truth)[:, idx].astype(bool).any(1))
-        self._hit.append(np.stack(hit, 1))
-        self._peak.append(np.stack(peak, 1).astype(np.float64))
+            sets = self._on_device.get(prob.device)
+            if sets is None:
+                sets = self._on_device[prob.device] = [torch.as_tensor(i, device=prob.device) for i in self.sets]
+            peak = torch.stack([prob[:, i].amax(1) for i in sets], 1).float().cpu().numpy()
+            hit = torch.stack([truth[:, i].bool().any(1) for i in sets], 1).cpu().numpy()
+        else:
+            prob, truth = np.asarray(prob), np.asarray(truth)
+            peak = np.stack([prob[:, i].max(1) for i in self.sets], 1)
+            hit = np.stack([truth[:, i].astype(bool).any(1) for i in self.sets], 1)
+        self._hit.append(hit)
+        self._peak.append(peak.astype(np.float64))
 
     @property
     def hits(self) -> np.ndarray:

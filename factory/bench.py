@@ -22,6 +22,7 @@ import warp as wp
 from kernels import pack_bits, swept_occupancy
 
 from .devices import card
+from .figures import format_value, write_figures
 from .pipeline import Generator
 from .spec import BuildSpec
 
@@ -125,8 +126,9 @@ def naive_rate(gen: Generator, samples: int) -> float:
 
 def end_to_end_rate(name: str, device: str, samples: int) -> float:
     """Samples/s of ``factory build`` of ``samples`` into a temporary store, from the spec to
-    the last shard written (sampling, FK, kernels, packing, writes; the robot's meshes and
-    the kernels' module loaded once before the clock starts)."""
+    the last shard written: what a user's build pays (its robot setup and BVHs, sampling, FK,
+    kernels, packing, writes) but the kernels' compilation and the robot model's first load,
+    done once before the clock starts."""
     import tempfile
 
     from .build import build
@@ -142,7 +144,7 @@ def end_to_end_rate(name: str, device: str, samples: int) -> float:
 def _row(name: str, device: str, n: int, rate: float, what: str = "kernel rate", **extra) -> dict:
     return {"figure": f"{what}, {name}, {n:,} samples on {device}", "value": rate,
             "unit": "samples/s", "robot": name, "device": device, "samples": n,
-            "card": card(device.split(" ")[0] if device.startswith(("cpu", "cuda")) else "cpu"),
+            "card": card(device.split(" ")[0]),  # labels: "cpu x 2 processes", "cuda:0 (dense)"
             **extra}
 
 
@@ -192,14 +194,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
         with open(out, "a") as f:
             f.write(text + "\n")
     if json_path:
-        from .figures import write_figures
-
         write_figures(json_path, rows)
     return rows
-
-
-def _rate(v: float) -> str:
-    return f"{v:,.0f}" if v >= 100 else f"{v:.3g}"
 
 
 def _table(rows: list[dict]) -> str:
@@ -208,7 +204,7 @@ def _table(rows: list[dict]) -> str:
     for r in rows:
         what = r["figure"].split(",")[0]
         extra = f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""
-        lines.append(f"| {r['robot']} | {what}{extra} | {r['device']} | {r['samples']} | {_rate(r['value'])} | "
+        lines.append(f"| {r['robot']} | {what}{extra} | {r['device']} | {r['samples']} | {format_value(r['value'])} | "
                      f"{r.get('sha256', '-')} | {r.get('agrees', '-')} | {r['card']} |")
     return "\n".join(lines)
 

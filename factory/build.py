@@ -58,6 +58,12 @@ def software_versions() -> dict:
 
 def robot_attrs(spec: BuildSpec, robot=None) -> dict:
     """The store's ``robot`` attribute; ``robot``: the spec's robot if already loaded."""
+    return store_robot(spec, robot).to_attrs()
+
+
+def store_robot(spec: BuildSpec, robot=None) -> StoreRobot:
+    """What a store of ``spec`` says of its robot and grid; ``robot``: the spec's robot if
+    already loaded."""
     from .pipeline import robot_for
 
     r = robot if robot is not None else robot_for(spec, "cpu")
@@ -68,7 +74,7 @@ def robot_attrs(spec: BuildSpec, robot=None) -> dict:
         geometry=spec.geometry, kind=r.spec.kind, shape=tuple(g.shape), voxel=g.voxel,
         origin=tuple(g.origin), dt=r.dt if spec.dt is None and spec.steps is None else spec.dt,
         steps=spec.resolve_steps(r.dt), levers=tuple(r.levers.tolist()), source=r.spec.source,
-        space_usage_paper=r.spec.space_usage_paper).to_attrs()
+        space_usage_paper=r.spec.space_usage_paper)
 
 
 def lock_path(path: str) -> Path:
@@ -159,10 +165,10 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool, robot=None) -> D
                          "(--overwrite replaces only stores this factory wrote): choose another --out")
     if kind in ("store", "unfinished"):  # ours: replaced when asked to, or never finished
         _remove(out)
-    attrs = {"robot": robot_attrs(spec, robot), "software": software_versions(),
+    r = store_robot(spec, robot)
+    attrs = {"robot": r.to_attrs(), "software": software_versions(),
              "split": {"train": [0, spec.samples - spec.num_eval],
                        "eval": [spec.samples - spec.num_eval, spec.samples]}}
-    r = StoreRobot.from_attrs(attrs["robot"])
     return create_store(out, spec, attrs, (r.voxels + 7) // 8, r.dof)
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from .devices import git_commit
 from .files import atomic_write_text
 
-__all__ = ["write_figures", "render_figures", "render_docs"]
+__all__ = ["write_figures", "render_figures", "render_docs", "format_value"]
 
 
 def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
@@ -35,10 +35,16 @@ def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
     return path
 
 
+def format_value(v) -> str:
+    """A figure's number as the tables print it: thousands separated from 100 up, else three
+    significant digits; anything else as it is."""
+    if isinstance(v, (int, float)) and abs(v) >= 100:
+        return f"{v:,.0f}"
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
 def _value(r: dict) -> str:
-    v = r["value"]
-    text = f"{v:,.0f}" if isinstance(v, (int, float)) and abs(v) >= 100 else (
-        f"{v:.3g}" if isinstance(v, float) else str(v))
+    text = format_value(r["value"])
     return f"{text} {r['unit']}" if r.get("unit") else text
 
 

@@ -439,7 +439,7 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     import subprocess
     import sys
 
-    out = tmp_path / "ds"
+    out = tmp_path / "reports" / "data-scale"
     cmd = [sys.executable, "-m", "factory", "study", "data", "--robot", "kuka10", "--sizes", "16", "8",
            "--models", "paper", "--eval-samples", "8", "--max-minutes", "0.01", "--steps", "3",
            "--hidden", "16", "32", "--device", "cpu", "--out", str(out), "--no-progress"]
@@ -459,3 +459,8 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and stamp == {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
+    (out / "report.md").unlink()  # factory report writes it again from the folder
+    r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and (out / "report.md").read_text() == text, r.stderr[-2000:]
+    assert "[data-scale](data-scale/report.md)" in (tmp_path / "reports" / "README.md").read_text()

@@ -76,17 +76,21 @@ def _cmd_report(a):
 
     from factory.figures import render_docs
 
+    from .datascale import data_scale_report
     from .study import combined_report, index_reports, study_folders, study_report
 
     dirs = a.dirs or study_folders("reports")
-    if not dirs and not a.dirs and not Path("docs/figures").is_dir():
+    data = [] if a.dirs else study_folders("reports", "data")
+    if not dirs and not data and not Path("docs/figures").is_dir():
         raise ValueError("no study folders under reports/ (folders with a study.json) and no "
                          "docs/figures/; name the study folders")
     for d in dirs:
         print(study_report(d))
     if dirs:
         print(combined_report(dirs, a.out))
-    if not a.dirs:  # every committed report: also the figures page and the index
+    if not a.dirs:  # every committed report: also the data-scale studies, figures and the index
+        for d in data:
+            print(data_scale_report(d))
         if Path("docs/figures").is_dir():
             print(render_docs("docs"))
         print(index_reports("reports"))

@@ -15,16 +15,15 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from factory.devices import card, git_commit, resolve_device
+from factory.devices import resolve_device
 from factory.files import atomic_write_text
 
-__all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
+from .compare import VARIANTS  # the paper's optimiser for its network, ours at 1e-3
 
-# the models a data-scale study compares: the paper's optimiser for its network, ours at 1e-3
-VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_dice", lr=1e-3)}
+__all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
 
 
 @dataclass(frozen=True)
@@ -68,22 +67,16 @@ class DataScaleConfig:
 
 def run_data_scale(cfg: DataScaleConfig) -> Path:
     """Build the store, train and evaluate every (model, size), write the report."""
-    from factory.build import build
-    from factory.store import open_dataset
-
     from .evaluate import evaluate
+    from .study import ensure_store, write_run_record
     from .trainer import TrainConfig, train
 
-    cfg = DataScaleConfig(**{**cfg.__dict__, "device": resolve_device(cfg.device)})
+    cfg = replace(cfg, device=resolve_device(cfg.device))
     root, spec = cfg.root, cfg.spec()
     if spec.num_eval != cfg.eval_samples:
         raise ValueError(f"{cfg.eval_samples} eval samples do not divide into {spec.samples} samples exactly")
     store = root / "data" / f"{cfg.robot}.zarr"
-    have = open_dataset(str(store)) if store.exists() else None
-    if have is not None and have.spec.content_key() != spec.content_key():
-        raise ValueError(f"{store}: built with other settings than this study's; delete it or choose another --out")
-    if not (have is not None and have.is_complete):
-        build(spec, str(store), device=cfg.device, progress=cfg.progress)
+    ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
     for model in cfg.models:
         for n in cfg.sizes:
             run, report = root / "runs" / f"{model}-{n}", root / f"{model}-{n}"
@@ -94,8 +87,7 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
                                   **VARIANTS[model]))
             if not (report / "summary.json").exists():
                 evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
-                atomic_write_text(report / "run.json", json.dumps(
-                    {"card": card(cfg.device), "commit": git_commit(), "command": cfg.command}, indent=1) + "\n")
+                write_run_record(report, cfg.device, cfg.command)
     atomic_write_text(root / "study.json", json.dumps(
         {"study": "data", "robot": cfg.robot, "sizes": list(cfg.sizes), "models": list(cfg.models),
          "max_minutes": cfg.max_minutes, "eval_samples": cfg.eval_samples, "patience": cfg.patience,

@@ -168,7 +168,7 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
         counts, dists, shown, seconds, hits = _score(model, path, ds, device, cfg)
-        timings = _timings(model, ck, checkpoint, device, cfg) if cfg.timing else {}
+        timings = _timings(model, ck, device) if cfg.timing else {}
         header = _header(ck, checkpoint, path, ds, device)
     rec = ds.records()
     per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
@@ -241,7 +241,7 @@ def _score(model, path, ds, device, cfg: EvalConfig):
     return counts, dists, shown, time.perf_counter() - t0, hits
 
 
-def _timings(model, ck: dict, checkpoint, device, cfg: EvalConfig) -> dict:
+def _timings(model, ck: dict, device) -> dict:
     """Prediction time of one pair and batched on ``device``, and on the CPU beside it."""
     dof, voxels = int(ck["config"]["dof"]), math.prod(ck["config"]["grid_shape"])
     timings = prediction_timing(model, dof, voxels, device)

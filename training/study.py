@@ -110,9 +110,6 @@ def _check_settings(cfg: StudyConfig) -> None:
 
 def run_robot(cfg: StudyConfig, name: str) -> str:
     """Build, train and evaluate one robot of the study (each step skipped when finished)."""
-    from factory.build import build
-    from factory.store import open_dataset
-
     from .evaluate import evaluate
     from .trainer import TrainConfig, train
 
@@ -123,12 +120,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
     # a robot trained and evaluated (by an earlier run, maybe on another machine whose
     # folders were copied here without data/) needs no store
     if not (finished and (report / "summary.json").exists()):
-        have = open_dataset(str(store)) if store.exists() else None
-        if have is not None and have.spec.content_key() != spec.content_key():
-            raise ValueError(f"{store}: built with other settings than this study's; delete it "
-                             "to rebuild")
-        if not (have is not None and have.is_complete):
-            build(spec, str(store), device=cfg.device, workers=cfg.workers, progress=cfg.progress)
+        ensure_store(store, spec, device=cfg.device, workers=cfg.workers, progress=cfg.progress)
     if not finished:
         train(TrainConfig(dataset=str(store), out=str(run), model=cfg.model, device=cfg.device,
                           patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
@@ -136,12 +128,29 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
                           progress=cfg.progress))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
-        from .evaluate import device_name
-
-        atomic_write_text(report / "run.json", json.dumps(
-            {"card": device_name(cfg.device), "commit": git_commit(),
-             "command": cfg.command or f"factory study {cfg.study}"}, indent=1) + "\n")
+        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
     return name
+
+
+def ensure_store(store: Path, spec, *, device: str, workers: int = 1, progress: bool = True) -> None:
+    """Build (or finish) the store a study needs; one made with other settings is refused."""
+    from factory.build import build
+    from factory.store import open_dataset
+
+    have = open_dataset(str(store)) if store.exists() else None
+    if have is not None and have.spec.content_key() != spec.content_key():
+        raise ValueError(f"{store}: built with other settings than this study's; delete it "
+                         "to rebuild")
+    if not (have is not None and have.is_complete):
+        build(spec, str(store), device=device, workers=workers, progress=progress)
+
+
+def write_run_record(report: Path, device: str, command: str) -> None:
+    """``<report>/run.json``: the card, commit and command that produced an evaluation."""
+    from .evaluate import device_name
+
+    atomic_write_text(report / "run.json", json.dumps(
+        {"card": device_name(device), "commit": git_commit(), "command": command}, indent=1) + "\n")
 
 
 def _run_robot_quiet(cfg: StudyConfig, name: str) -> str:
@@ -221,9 +230,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
     rows, source = {}, {}
     headers = []
     for d in map(Path, dirs):
-        settings = _read(d / "study.json")
-        if settings.get("study") not in STUDIES:
-            raise ValueError(f"{d}: not a study folder (no study.json); run 'factory study' first")
+        settings = _study_settings(d)
         headers.append((d, f"study {settings['study']}: " + _settings_line(settings)))
         for f in sorted(d.glob("*/summary.json")):
             name = f.parent.name
@@ -265,16 +272,26 @@ def combined_report(dirs: list[str], out: str) -> Path:
     return path
 
 
-def study_folders(root) -> list[str]:
-    """The study folders under ``root`` (those with a ``study.json``), the robots study first
-    (a robot in both, kuka10, is reported from it)."""
-    found = [p.parent for p in sorted(Path(root).glob("*/study.json"))]
+def study_folders(root, study: str | None = None) -> list[str]:
+    """The folders under ``root`` whose ``study.json`` names ``study`` (None: a robot-set
+    study, the robots study first: a robot in both, kuka10, is reported from it)."""
+    kinds = {p.parent: _read(p).get("study") for p in sorted(Path(root).glob("*/study.json"))}
+    if study is not None:
+        return [str(d) for d, k in kinds.items() if k == study]
     order = list(STUDIES)[::-1]  # robots, then resolution
-    return [str(d) for d in sorted(found, key=lambda d: order.index(_read(d / "study.json").get("study", "robots")))]
+    return [str(d) for d in sorted((d for d, k in kinds.items() if k in STUDIES), key=lambda d: order.index(kinds[d]))]
 
 
 def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _study_settings(folder: Path) -> dict:
+    """A study folder's ``study.json``; a folder without one is refused."""
+    settings = _read(folder / "study.json")
+    if settings.get("study") not in STUDIES:
+        raise ValueError(f"{folder}: not a study folder (no study.json); run 'factory study' first")
+    return settings
 
 
 def study_report(root) -> Path:
@@ -283,9 +300,7 @@ def study_report(root) -> Path:
     ``metrics.csv``, ``run.json``: card, commit, command) and training (``runs/<robot>/
     summary.json``). ``factory report`` calls it again to regenerate a committed study."""
     root = Path(root)
-    settings = _read(root / "study.json")
-    if settings.get("study") not in STUDIES:
-        raise ValueError(f"{root}: not a study folder (no study.json); run 'factory study' first")
+    settings = _study_settings(root)
     study = settings["study"]
     names = [n for n in STUDIES[study] if (root / n / "summary.json").exists()]
     rows = {n: _read(root / n / "summary.json") for n in names}
