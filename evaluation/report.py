@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from tabulate import tabulate
 
 from . import paper
 from .metrics import best_f1, conservative, tau_balance
@@ -170,9 +171,7 @@ def plot_points(points: dict[str, tuple[float, float]], out, xlabel: str, ylabel
 
 def comparison_table(rows: list[dict]) -> str:
     """Markdown: ours beside the paper's for every robot in ``rows`` (Tables I-III, F1)."""
-    lines = ["| robot | space usage % (paper) | best F1 % at tau | tau_c (paper) | FP/FN within 1 voxel % "
-             "(paper) | FP/FN within 3 % (paper) | FP/FN max dist (paper) | predict 1 pair ms (paper) |",
-             "|---|---|---|---|---|---|---|---|"]
+    body = []
     for r in rows:
         n = r["robot"]
         p1 = paper.TABLE_I.get(n, (None,) * 4)[3]
@@ -183,18 +182,26 @@ def comparison_table(rows: list[dict]) -> str:
         f1 = f"{_fmt(r['best_f1_pct'])} at {_fmt(r['tau_best_f1'], '.2f')}"
         if pf1:
             f1 += f" (paper {pf1[0]} at {pf1[1]})"
-        lines.append(
-            f"| {n} | {_fmt(r.get('space_usage_pct'))} ({_fmt(p1)}) | {f1} | "
-            f"{_fmt(r['tau_c'], '.2f')} ({_fmt(tc, '.2f')}) | "
+        body.append([
+            n, f"{_fmt(r.get('space_usage_pct'))} ({_fmt(p1)})", f1,
+            f"{_fmt(r['tau_c'], '.2f')} ({_fmt(tc, '.2f')})",
             f"{_fmt(r.get('fp_within1_pct'), '.0f')}/{_fmt(r.get('fn_within1_pct'), '.0f')} "
-            f"({'/'.join(map(str, p3[:2])) if p3 else '-'}) | "
+            f"({'/'.join(map(str, p3[:2])) if p3 else '-'})",
             f"{_fmt(r.get('fp_within3_pct'), '.0f')}/{_fmt(r.get('fn_within3_pct'), '.0f')} "
-            f"({'/'.join(map(str, p3[2:4])) if p3 else '-'}) | "
+            f"({'/'.join(map(str, p3[2:4])) if p3 else '-'})",
             f"{_fmt(r.get('fp_max_dist'), '.1f')}/{_fmt(r.get('fn_max_dist'), '.1f')} "
-            f"({'/'.join(map(str, p3[4:])) if p3 else '-'}) | "
-            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')} "
-            f"({_fmt(p2[1] if p2 else None)}) |")
-    return "\n".join(lines)
+            f"({'/'.join(map(str, p3[4:])) if p3 else '-'})",
+            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')} ({_fmt(p2[1] if p2 else None)})"])
+    return _table(body, ["robot", "space usage % (paper)", "best F1 % at tau", "tau_c (paper)",
+                         "FP/FN within 1 voxel % (paper)", "FP/FN within 3 % (paper)",
+                         "FP/FN max dist (paper)", "predict 1 pair ms (paper)"])
+
+
+def _table(rows, headers, align: str = "") -> str:
+    """A Markdown (pipe) table, cells as given; ``align`` one letter per column (l, r)."""
+    align = align.ljust(len(headers), "l")
+    return tabulate(rows, headers, tablefmt="pipe", disable_numparse=True,
+                    colalign=["right" if c == "r" else "left" for c in align])
 
 
 def collision_rows(cc, m: dict, fn_max: float = 0.001) -> dict:
@@ -259,29 +266,25 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
                 if cons["tau"] is not None else
                 f"not reached by any tau (lowest FN {100 * cons['fn_rel']:.3f} %)"), ""]
     if dist:
+        body = [[k.upper(), dist[k]["count"], _fmt(dist[k]["within1_pct"]), _fmt(dist[k]["within3_pct"]),
+                 _fmt(dist[k]["max"], ".2f")] for k in ("fp", "fn")]
         lines += ["## Error distance (Table III; voxels from the true surface, at tau 0.5)", "",
-                  "| | count | within 1 % | within 3 % | max |", "|---|---:|---:|---:|---:|"]
-        for k in ("fp", "fn"):
-            d = dist[k]
-            lines.append(f"| {k.upper()} | {d['count']} | {_fmt(d['within1_pct'])} | "
-                         f"{_fmt(d['within3_pct'])} | {_fmt(d['max'], '.2f')} |")
-        lines.append("")
+                  _table(body, ["", "count", "within 1 %", "within 3 %", "max"], "lrrrr"), ""]
     if collisions is not None:
         lines += ["## Collision queries", "",
                   f"Every eval pair against {row['collision_sets']} obstacle sets (half boxes of 1-4 "
                   f"voxels a side, half clusters of 8 points; `evaluation/collision.py`): "
                   f"{row['collision_queries']:,} queries, {_fmt(row['collision_true_pct'])} % of them true hits.", "",
-                  "| operating point | tau | missed collisions % of hits | false alarms % of free |",
-                  "|---|---:|---:|---:|",
-                  f"| best F1 | {row['tau_best_f1']:.2f} | {_fmt(row['collision_missed_pct_best'], '.3f')} | "
-                  f"{_fmt(row['collision_false_alarm_pct_best'], '.2f')} |",
-                  f"| conservative (FN <= {100 * fn_max:.2g} %) | {_fmt(row['conservative_tau'], '.2f')} | "
-                  f"{_fmt(row['collision_missed_pct_conservative'], '.3f')} | "
-                  f"{_fmt(row['collision_false_alarm_pct_conservative'], '.2f')} |", ""]
+                  _table([["best F1", f"{row['tau_best_f1']:.2f}", _fmt(row["collision_missed_pct_best"], ".3f"),
+                           _fmt(row["collision_false_alarm_pct_best"], ".2f")],
+                          [f"conservative (FN <= {100 * fn_max:.2g} %)", _fmt(row["conservative_tau"], ".2f"),
+                           _fmt(row["collision_missed_pct_conservative"], ".3f"),
+                           _fmt(row["collision_false_alarm_pct_conservative"], ".2f")]],
+                         ["operating point", "tau", "missed collisions % of hits", "false alarms % of free"],
+                         "lrrr"), ""]
     if timing:
-        lines += ["## Timing", "", "| measure | value |", "|---|---:|"]
-        lines += [f"| {k} | {_fmt(v, '.4g')} |" for k, v in timing.items()]
-        lines.append("")
+        lines += ["## Timing", "", _table([[k, _fmt(v, ".4g")] for k, v in timing.items()],
+                                          ["measure", "value"], "lr"), ""]
     lines += ["## Figures", ""] + [f"![{k}]({k})" for k in figs] + [""]
     (folder / "report.md").write_text("\n".join(lines))
     return row

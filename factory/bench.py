@@ -2,7 +2,8 @@
 and the time-step study (what the paper's fixed dt misses against a 16x finer sweep).
 
     factory bench --robot sawyer --robot kuka80 --device cuda --device cpu
-    python -m factory.bench --dt-study --device cuda      # every preset
+    factory bench --dt-study --device cuda      # every preset
+    factory bench --space-usage --robot pr      # Table I's space usage
 
 Kernel time only: poses are computed first; the timed part is the Warp occupancy kernels and
 bit packing, synchronised. The naive reference is what a user would write without this
@@ -22,13 +23,14 @@ import warp as wp
 from kernels import pack_bits, swept_occupancy
 
 from .devices import card
-from .figures import format_value, write_figures
+from .figures import format_value, markdown_table, write_figures
 from .pipeline import Generator
 from .spec import BuildSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "space_usage"]
+__all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
+           "space_usage", "space_usage_table"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -199,14 +201,12 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
 
 
 def _table(rows: list[dict]) -> str:
-    lines = ["| robot | measure | device | samples | samples/s | sha256 (packed) | first 8 agree | card |",
-             "|---|---|---|---:|---:|---|---|---|"]
-    for r in rows:
-        what = r["figure"].split(",")[0]
-        extra = f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""
-        lines.append(f"| {r['robot']} | {what}{extra} | {r['device']} | {r['samples']} | {format_value(r['value'])} | "
-                     f"{r.get('sha256', '-')} | {r.get('agrees', '-')} | {r['card']} |")
-    return "\n".join(lines)
+    body = [[r["robot"], r["figure"].split(",")[0]
+             + (f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""),
+             r["device"], r["samples"], format_value(r["value"]), r.get("sha256", "-"),
+             r.get("agrees", "-"), r["card"]] for r in rows]
+    return markdown_table(body, ["robot", "measure", "device", "samples", "samples/s", "sha256 (packed)",
+                                 "first 8 agree", "card"], "lllrrlll")
 
 
 def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> dict:
@@ -270,35 +270,25 @@ def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample
             "curve": curve, "seconds": time.perf_counter() - t0}
 
 
-if __name__ == "__main__":
-    import argparse
+def dt_table(names, device: str = "auto", samples: int = 256) -> str:
+    """:func:`dt_study` for each preset in ``names``, as a Markdown table."""
+    rows = []
+    for name in names:
+        r = dt_study(name, device, samples)
+        rows.append([name, r["steps"], r["fine_steps"], r["samples"], f"{r['missed_pct']:.3f}",
+                     f"{r['samples_with_miss_pct']:.1f}", r["certified_contains_fine"],
+                     f"{r['certified_extra_pct']:.1f}"])
+    return markdown_table(rows, ["robot", "steps", "fine steps", "samples", "missed % of fine volume",
+                                 "samples with a miss %", "certified contains fine", "certified extra %"],
+                          "lrrrrrlr")
 
-    p = argparse.ArgumentParser()
-    p.add_argument("--dt-study", action="store_true")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--samples", type=int, default=256)
-    p.add_argument("--robot", action="append")
-    p.add_argument("--space-usage", action="store_true",
-                   help="Table I space usage from --samples samples (16 steps each)")
-    a = p.parse_args()
-    if a.space_usage:
-        from robots import PRESETS
 
-        print("| robot | samples | space usage % | paper % | at 1/16, 1/8, 1/4, 1/2 of the samples | s |")
-        print("|---|---:|---:|---:|---|---:|")
-        for name in a.robot or list(PRESETS):
-            r = space_usage(name, a.device, a.samples)
-            c = ", ".join(f"{v:.1f}" for _, v in sorted(r["curve"].items())[:-1])
-            print(f"| {name} | {r['samples']} | {r['usage_pct']:.1f} | {r['paper_pct']} | {c} | "
-                  f"{r['seconds']:.0f} |", flush=True)
-    if a.dt_study:
-        from robots import PRESETS
-
-        print("| robot | steps | fine steps | samples | missed % of fine volume | samples with a miss % "
-              "| certified contains fine | certified extra % |")
-        print("|---|---:|---:|---:|---:|---:|---|---:|")
-        for name in a.robot or list(PRESETS):
-            r = dt_study(name, a.device, a.samples)
-            print(f"| {name} | {r['steps']} | {r['fine_steps']} | {r['samples']} | "
-                  f"{r['missed_pct']:.3f} | {r['samples_with_miss_pct']:.1f} | "
-                  f"{r['certified_contains_fine']} | {r['certified_extra_pct']:.1f} |", flush=True)
+def space_usage_table(names, device: str = "auto", samples: int = 256) -> str:
+    """:func:`space_usage` for each preset in ``names`` (Table I), as a Markdown table."""
+    rows = []
+    for name in names:
+        r = space_usage(name, device, samples)
+        curve = ", ".join(f"{v:.1f}" for _, v in sorted(r["curve"].items())[:-1])
+        rows.append([name, r["samples"], f"{r['usage_pct']:.1f}", r["paper_pct"], curve, f"{r['seconds']:.0f}"])
+    return markdown_table(rows, ["robot", "samples", "space usage %", "paper %",
+                                 "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "lrrrlr")

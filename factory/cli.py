@@ -167,8 +167,18 @@ def _cmd_verify(a):
 
 
 def _cmd_bench(a):
-    from .bench import bench
+    from .bench import bench, dt_table, space_usage_table
 
+    if a.dt_study or a.space_usage:
+        from robots import PRESETS
+
+        names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
+        n = a.samples or 256
+        if a.space_usage:
+            print(space_usage_table(names, device, n))
+        if a.dt_study:
+            print(dt_table(names, device, n))
+        return
     bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers,
           layout=a.layout, end_to_end=a.end_to_end, json_path=a.json)
 
@@ -217,6 +227,11 @@ def _build_parser():
     b.add_argument("--end-to-end", type=int, default=0, metavar="N",
                    help="also build N samples with 'factory build' on each device and print the "
                         "pipeline rate beside the kernel rate (0: skip)")
+    b.add_argument("--dt-study", action="store_true",
+                   help="instead: what the paper's fixed dt misses against a 16x finer sweep, per "
+                        "robot (default every preset; --samples default 256)")
+    b.add_argument("--space-usage", action="store_true",
+                   help="instead: Table I's space usage per robot from --samples samples")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.add_argument("--json", help="write the rows, card, commit and command to this JSON file "
                                   "(docs/figures/*.json: 'factory report' renders docs/figures.md)")

@@ -14,10 +14,12 @@ import sys
 import time
 from pathlib import Path
 
+from tabulate import tabulate
+
 from .devices import git_commit
 from .files import atomic_write_text
 
-__all__ = ["write_figures", "render_figures", "render_docs", "format_value"]
+__all__ = ["write_figures", "render_figures", "render_docs", "format_value", "markdown_table"]
 
 
 def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
@@ -33,6 +35,14 @@ def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(record, indent=1) + "\n")
     return path
+
+
+def markdown_table(rows, headers, align: str = "") -> str:
+    """A Markdown (pipe) table of ``rows`` under ``headers``, cells as given (no number parsing);
+    ``align``: one letter per column, ``l`` or ``r`` (missing letters: left)."""
+    align = align.ljust(len(headers), "l")
+    return tabulate(rows, headers, tablefmt="pipe", disable_numparse=True,
+                    colalign=["right" if c == "r" else "left" for c in align])
 
 
 def format_value(v) -> str:
@@ -51,14 +61,13 @@ def _value(r: dict) -> str:
 def render_figures(paths) -> str:
     """One Markdown table (figure, value, card, commit, command) over the JSON files, in the
     order given; a commit with uncommitted changes says so."""
-    lines = ["| figure | value | card | commit | command |", "|---|---:|---|---|---|"]
+    rows = []
     for p in paths:
         rec = json.loads(Path(p).read_text())
         head, _, rest = rec["commit"].partition(" ")
         commit = f"`{head[:7]}`" + (f" {rest}" if rest else "")
-        for r in rec["rows"]:
-            lines.append(f"| {r['figure']} | {_value(r)} | {r['card']} | {commit} | `{rec['command']}` |")
-    return "\n".join(lines) + "\n"
+        rows += [[r["figure"], _value(r), r["card"], commit, f"`{rec['command']}`"] for r in rec["rows"]]
+    return markdown_table(rows, ["figure", "value", "card", "commit", "command"], "lr") + "\n"
 
 
 _HEADER = """# Current figures

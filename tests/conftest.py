@@ -80,3 +80,13 @@ def tiny_store(tmp_path_factory):
     urdf = root / "tiny.urdf"
     urdf.write_text(TINY_URDF)
     return build(tiny_spec(urdf), str(root / "tiny.zarr"), device="cpu", progress=False).path
+
+
+def table_rows(text: str) -> list[list[str]]:
+    """The cells of every row of the Markdown tables in ``text`` (header rows included,
+    separator rows not), stripped of their padding."""
+    rows = []
+    for line in text.splitlines():
+        if line.startswith("|") and not set(line) <= set("|:- "):
+            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import table_rows
 
 from factory.build import build
 from factory.pipeline import Generator
@@ -374,8 +375,9 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
     page = render_docs(tmp_path / "docs").read_text()
+    figures = [r[0] for r in table_rows(page)]
     for row in rec["rows"]:
-        assert f"| {row['figure']} |" in page
+        assert row["figure"] in figures
     assert f"`{rec['command']}`" in page and f"`{rec['commit'][:7]}`" in page
 
 

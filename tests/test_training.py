@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import table_rows
 from torch.utils.data import DataLoader
 
 from factory.store import open_dataset
@@ -289,8 +290,9 @@ def test_study_runs_end_to_end_and_resumes(tiny_studies, study):
 
     out = tiny_studies / study
     text = (out / "report.md").read_text()
+    firsts = [r[:1] for r in table_rows(text)]
     for name in STUDIES[study]:
-        assert f"| {name} |" in text and (out / name / "report.md").exists()
+        assert [name] in firsts and (out / name / "report.md").exists()
         assert json.loads((out / name / "run.json").read_text())["card"].startswith("cpu")
     assert (out / "f1.png").stat().st_size > 1000
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
@@ -328,8 +330,9 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
     for d in dirs:
         assert (d / "report.md").read_text() == written[d] and (d / "f1.png").stat().st_size > 1000
     text = (out / "report.md").read_text()
+    firsts = [r[0] for r in table_rows(text)]
     for name in paper.TABLE_I:
-        assert text.count(f"| {name} |") == 1, name
+        assert firsts.count(name) == 1, name
     assert "kuka10 (robots)" in text  # the first folder wins
 
     def summary(name):
@@ -359,13 +362,13 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
     r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=work, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert ("| kernel rate, x | 12,346 samples/s | CPU x | `abc1234` + uncommitted changes | `factory bench` |"
-            in (work / "docs" / "figures.md").read_text())
+    assert (["kernel rate, x", "12,346 samples/s", "CPU x", "`abc1234` + uncommitted changes", "`factory bench`"]
+            in table_rows((work / "docs" / "figures.md").read_text()))
     index = (work / "reports" / "README.md").read_text()
     for name in ("robots", "resolution", "combined"):
         assert f"[{name}]({name}/report.md)" in index
     again = (work / "reports" / "combined" / "report.md").read_text()
-    assert all(again.count(f"| {name} |") == 1 for name in paper.TABLE_I)
+    assert all([r[0] for r in table_rows(again)].count(name) == 1 for name in paper.TABLE_I)
     assert (work / "reports" / "robots" / "report.md").read_text() == written[dirs[0]]
 
 
@@ -385,7 +388,7 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     assert r1.returncode == 0 and r2.returncode == 0, (r1.stderr[-2000:], r2.stderr[-2000:])
     a, b = (json.loads((tmp_path / d / "kuka10" / "summary.json").read_text()) for d in ("one", "two"))
     assert a["best_f1_pct"] == b["best_f1_pct"] and a["space_usage_pct"] == b["space_usage_pct"]
-    assert "| kuka15 |" in (tmp_path / "two" / "report.md").read_text()
+    assert ["kuka15"] in [r[:1] for r in table_rows((tmp_path / "two" / "report.md").read_text())]
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):
@@ -453,8 +456,8 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
         ev = json.loads((out / f"paper-{n}" / "summary.json").read_text())
         assert ev["eval_samples"] == 8 and ev["dataset"] == str(out / "data" / "kuka10.zarr")
     text = (out / "report.md").read_text()
-    assert "| paper | 8 |" in text and "| paper | 16 |" in text
-    assert text.index("| paper | 8 |") < text.index("| paper | 16 |")
+    sizes = [r[1] for r in table_rows(text) if r[0] == "paper"]
+    assert sizes == ["8", "16"]
     assert (out / "f1_vs_size.png").stat().st_size > 5000
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)

@@ -14,6 +14,8 @@ import time
 import numpy as np
 import torch
 
+from factory.figures import markdown_table
+
 from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
@@ -90,12 +92,9 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=4)
     a = p.parse_args(argv)
     rows, train_rate, timing = data_rates(a.dataset, a.device, a.model, workers=a.workers)
-    print("| path | samples/s | x training |")
-    print("|---|---:|---:|")
-    for name, rate in rows:
-        print(f"| {name} | {rate:,.0f} | {rate / train_rate:.1f} |")
-    for k, v in timing.items():
-        print(f"| prediction {k} | {v:,.4g} | |")
+    body = [[name, f"{rate:,.0f}", f"{rate / train_rate:.1f}"] for name, rate in rows]
+    body += [[f"prediction {k}", f"{v:,.4g}", ""] for k, v in timing.items()]
+    print(markdown_table(body, ["path", "samples/s", "x training"], "lrr"))
 
 
 if __name__ == "__main__":

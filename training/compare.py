@@ -13,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+from factory.figures import markdown_table
+
 from .evaluate import evaluate
 from .trainer import TrainConfig, train
 
@@ -41,19 +43,20 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
     for name in done:  # earlier calls' variants stay in the table
         rows.append({"variant": name, **json.loads((root / "runs" / name / "summary.json").read_text())})
     lines = [f"# Same data, same budget: `{store}`, {minutes} min of training each", "",
-             "| model | epochs | stopped | best F1 % (tau) | F1 at 0.5 % | tau_c | FN % at tau 0.5 "
-             "| conservative tau (FN <= 0.1 %) | precision there % | 1 pair ms | pairs/s |",
-             "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             ]
+    body = []
     for r in rows:
         m = json.loads((root / r["variant"] / "summary.json").read_text())
         fn05 = _fn_at(root / r["variant"] / "metrics.csv", 0.5)
         dev = "cuda" if "latency_ms_cuda" in m else "cpu"
         ct, cp = m.get("conservative_tau"), m.get("conservative_precision_pct")
-        lines.append(
-            f"| {r['variant']} | {r['epochs']} | {r['stopped']} | {m['best_f1_pct']:.2f} "
-            f"({m['tau_best_f1']:.2f}) | {m['f1_at_0.5_pct']:.2f} | {m['tau_c']:.3f} | {fn05:.2f} | "
-            f"{'-' if ct is None else f'{ct:.2f}'} | {'-' if cp is None else f'{cp:.1f}'} | "
-            f"{m[f'latency_ms_{dev}']:.3f} | {m[f'pairs_per_s_{dev}']:,.0f} |")
+        body.append([r["variant"], r["epochs"], r["stopped"], f"{m['best_f1_pct']:.2f} ({m['tau_best_f1']:.2f})",
+                     f"{m['f1_at_0.5_pct']:.2f}", f"{m['tau_c']:.3f}", f"{fn05:.2f}",
+                     "-" if ct is None else f"{ct:.2f}", "-" if cp is None else f"{cp:.1f}",
+                     f"{m[f'latency_ms_{dev}']:.3f}", f"{m[f'pairs_per_s_{dev}']:,.0f}"])
+    lines.append(markdown_table(body, ["model", "epochs", "stopped", "best F1 % (tau)", "F1 at 0.5 %", "tau_c",
+                                       "FN % at tau 0.5", "conservative tau (FN <= 0.1 %)", "precision there %",
+                                       "1 pair ms", "pairs/s"], "lrllrrrrrrr"))
     (root / "comparison.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return rows

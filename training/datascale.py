@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from factory.devices import resolve_device
+from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
 from .compare import VARIANTS  # the paper's optimiser for its network, ours at 1e-3
@@ -112,14 +113,13 @@ def data_scale_report(root) -> Path:
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
-    lines += ["| model | training samples | epochs | stopped | training s | best F1 % (tau) | tau_c "
-              "| FP/FN within 1 voxel % | missed collisions % (best F1) |",
-              "|---|---:|---:|---|---:|---|---:|---|---:|"]
-    for r in rows:
-        lines.append(f"| {r['model']} | {r['size']:,} | {r['epochs']} | {r['stopped']} | {r['seconds']:.0f} | "
-                     f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f}) | {_num(r.get('tau_c'), '.2f')} | "
-                     f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')} | "
-                     f"{_num(r.get('collision_missed_pct_best'), '.2f')} |")
+    body = [[r["model"], f"{r['size']:,}", r["epochs"], r["stopped"], f"{r['seconds']:.0f}",
+             f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
+             f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
+             _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
+    lines.append(markdown_table(body, ["model", "training samples", "epochs", "stopped", "training s",
+                                       "best F1 % (tau)", "tau_c", "FP/FN within 1 voxel %",
+                                       "missed collisions % (best F1)"], "lrrlrlrlr"))
     if rows:
         _plot(rows, root / "f1_vs_size.png", s["robot"])
         lines += ["", "![F1 against training-set size](f1_vs_size.png)"]

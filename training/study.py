@@ -25,6 +25,7 @@ from scipy import stats
 from evaluation import paper
 from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
 from factory.devices import git_commit, resolve_device
+from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
 __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report", "study_folders",
@@ -316,16 +317,17 @@ def study_report(root) -> Path:
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
     lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), "",
-              "## Training", "", "| robot | model | epochs | best epoch | stopped | training s (paper) "
-              "| batched pairs/s | card | commit |", "|---|---|---:|---:|---|---:|---:|---|---|"]
+              "## Training", ""]
+    body = []
     for n, r in rows.items():
         t, p2 = _read(root / "runs" / n / "summary.json"), paper.TABLE_II.get(n, (None,))[0]
         rate = r.get("pairs_per_s_cuda", r.get("pairs_per_s_cpu"))
         commit = runs[n].get("commit", "-")
-        lines.append(f"| {n} | {settings.get('model')} | {t.get('epochs')} | {t.get('best_epoch')} | "
-                     f"{t.get('stopped')} | {t.get('seconds', math.nan):.0f} ({p2}) | "
-                     f"{'-' if rate is None else f'{rate:,.0f}'} | {runs[n].get('card', '-')} | "
-                     f"`{commit[:12]}{commit[40:]}` |")
+        body.append([n, settings.get("model"), t.get("epochs"), t.get("best_epoch"), t.get("stopped"),
+                     f"{t.get('seconds', math.nan):.0f} ({p2})", "-" if rate is None else f"{rate:,.0f}",
+                     runs[n].get("card", "-"), f"`{commit[:12]}{commit[40:]}`"])
+    lines.append(markdown_table(body, ["robot", "model", "epochs", "best epoch", "stopped", "training s (paper)",
+                                       "batched pairs/s", "card", "commit"], "llrrlrrll"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs]
     lines += ["", "Per-robot reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in rows), ""]
@@ -366,13 +368,15 @@ def index_reports(root="reports") -> Path:
     """``<root>/README.md``: every report folder under ``root`` with its page's title."""
     root = Path(root)
     lines = ["# Reports", "", "Written by `factory report`; each folder's page names its card, commit and "
-             "command.", "", "| report | what |", "|---|---|"]
+             "command.", ""]
+    body = []
     for d in sorted(p for p in root.iterdir() if p.is_dir()):
         page = next((d / m for m in _MAIN if (d / m).exists()), None)
         if page is None:
             continue
         title = next((ln.lstrip("# ").strip() for ln in page.read_text().splitlines() if ln.startswith("#")), d.name)
-        lines.append(f"| [{d.name}]({d.name}/{page.name}) | {title} |")
+        body.append([f"[{d.name}]({d.name}/{page.name})", title])
+    lines.append(markdown_table(body, ["report", "what"]))
     path = root / "README.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
