@@ -99,6 +99,32 @@ def test_bench_streams_a_whole_epoch(tiny_store, workers):
     assert 0 < first < float("inf") and 0 < later < float("inf")
 
 
+def test_bench_train_rows_and_json(tiny_store, tmp_path):
+    """factory bench --robot R --train STORE: the kernel rows and the training rows in one JSON
+    file; each data path's ratio is its rate over the step's, prediction rows in ms and pairs/s."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, "-m", "factory", "bench", "--robot", "planar", "--device", "cpu",
+                        "--naive", "0", "--samples", "2", "--train", tiny_store, "--batch", "4",
+                        "--steps", "3", "--loader-workers", "0", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert rows[0]["figure"].startswith("kernel rate, planar") and rows[0]["card"].startswith("CPU")
+    step = rows[1]
+    name = open_dataset(tiny_store).robot.name
+    assert step["figure"] == f"training step, paper network, {name}, batch 4" and step["value"] > 0
+    paths = [x for x in rows if "x_training" in x]
+    assert [x["figure"].split(",")[0] for x in paths] == [
+        "in-memory device split (shuffled", "Zarr stream", "Zarr stream"]
+    for x in paths:
+        assert x["x_training"] == pytest.approx(x["value"] / step["value"])
+    assert [x["unit"] for x in rows[-2:]] == ["ms", "pairs/s"] and all(x["value"] > 0 for x in rows[-2:])
+    assert [r[0] for r in table_rows(r.stdout)][-2:] == [x["figure"] for x in rows[-2:]]
+
+
 def test_inputs_are_the_stores_normalized_pairs(tiny_store):
     ds = open_dataset(tiny_store)
     x, packed, row = next(iter(StoreStream(tiny_store, "train", seed=0)))

@@ -1,27 +1,28 @@
-"""Does the data path keep the GPU busy? Samples/s that each data path delivers (unpacked on
-the device) against samples/s that a training step consumes, and prediction timing.
+"""``factory bench --train STORE``: does the data path keep the GPU busy? Samples/s that a
+training step consumes, samples/s each data path delivers (unpacked on the device), and
+prediction timing, as figure rows (:mod:`factory.figures`).
 
-    python -m training.bench datasets/sawyer.zarr --device cuda --workers 4
+    factory bench --train datasets/sawyer.zarr --device cuda --loader-workers 4
 
-Prints a Markdown table; the ratio column is data samples/s over training samples/s.
+The ``x training`` column is a data path's samples/s over the training step's.
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
 
-from factory.figures import markdown_table
+from factory.devices import card, resolve_device
+from factory.figures import format_value, markdown_table
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .trainer import TrainConfig, _loss, make_optimizer
 
-__all__ = ["data_rates", "main", "stream_rates"]
+__all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
 
 def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int, float, float]:
@@ -42,18 +43,12 @@ def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int,
     return n, rates[0], rates[1]
 
 
-def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, workers: int = 4,
-               steps: int = 200) -> list[tuple[str, float]]:
-    ds = open_for_training(path)
-    shape = tuple(ds.grid_shape)
-    voxels = int(np.prod(shape))
-    dof = ds.robot.dof
-    rows = []
-    net = build_model(model, dof, shape).to(device)
-    cfg = TrainConfig(dataset=path, model=model)
+def step_rate(net, cfg: TrainConfig, *, dof: int, voxels: int, device: str, steps: int = 200) -> float:
+    """Samples/s of the trainer's step (forward, loss, backward, optimizer) on random batches,
+    after 10 warm-up steps."""
     opt = make_optimizer(cfg, net, device)
-    x = torch.rand(batch, 2 * dof, device=device)
-    y = (torch.rand(batch, voxels, device=device) < 0.1).float()
+    x = torch.rand(cfg.batch, 2 * dof, device=device)
+    y = (torch.rand(cfg.batch, voxels, device=device) < 0.1).float()
     for i in range(steps + 10):
         if i == 10:
             _sync(device)
@@ -63,39 +58,53 @@ def data_rates(path: str, device: str, model: str = "paper", batch: int = 100, w
         loss.backward()
         opt.step()
     _sync(device)
-    train_rate = steps * batch / (time.perf_counter() - t0)
-    rows.append((f"training step ({model}, batch {batch})", train_rate))
+    return steps * cfg.batch / (time.perf_counter() - t0)
 
+
+def _split_rate(path: str, device: str, batch: int) -> float:
+    split = DeviceSplit(path, "train", device)
+    n = 0
+    _sync(device)
+    t0 = time.perf_counter()
+    for xb, _yb, _ in split.batches(batch, epoch=0):
+        n += len(xb)
+    _sync(device)
+    return n / (time.perf_counter() - t0)
+
+
+def training_rows(path: str, device: str = "auto", *, model: str = "paper", batch: int = 100,
+                  workers: int = 4, steps: int = 200) -> list[dict]:
+    """The training step's samples/s, each data path's (the in-memory device split where it
+    fits; the Zarr stream with 0 and ``workers`` DataLoader workers, first and later epochs)
+    and prediction (one pair's latency, batched pairs/s) on ``path``'s robot and grid."""
+    device = resolve_device(device)
+    ds = open_for_training(path)
+    robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
+    net = build_model(model, dof, tuple(ds.grid_shape)).to(device)
+    cfg = TrainConfig(dataset=path, model=model, batch=batch)
+    base = {"robot": robot, "device": device, "card": card(device)}
+    train = step_rate(net, cfg, dof=dof, voxels=voxels, device=device, steps=steps)
+    rows = [{"figure": f"training step, {model} network, {robot}, batch {batch}", "value": train,
+             "unit": "samples/s", **base}]
+    paths = []
     if DeviceSplit.fits(path, device):
-        split = DeviceSplit(path, "train", device)
-        n = 0
-        _sync(device)
-        t0 = time.perf_counter()
-        for xb, _yb, _ in split.batches(batch, epoch=0):
-            n += len(xb)
-        _sync(device)
-        rows.append(("in-memory device split (shuffled, unpacked on device)",
-                     n / (time.perf_counter() - t0)))
+        paths.append(("in-memory device split (shuffled, unpacked on the device)", _split_rate(path, device, batch)))
     for w in sorted({0, workers}):
         _n, first, later = stream_rates(path, device, batch, w)
-        rows.append((f"Zarr stream, {w} DataLoader workers, first epoch (unpacked on device)", first))
-        rows.append((f"Zarr stream, {w} DataLoader workers, later epochs (workers kept)", later))
+        paths += [(f"Zarr stream, {w} DataLoader workers, first epoch", first),
+                  (f"Zarr stream, {w} DataLoader workers, later epochs", later)]
+    rows += [{"figure": f"{what}, {robot}, batch {batch}", "value": rate, "unit": "samples/s",
+              "x_training": rate / train, **base} for what, rate in paths]
     timing = prediction_timing(net.eval(), dof, voxels, device)
-    return rows, train_rate, timing
+    kind = torch.device(device).type
+    rows += [{"figure": f"prediction, {model} network, {robot}, one pair", "unit": "ms",
+              "value": timing[f"latency_ms_{kind}"], **base},
+             {"figure": f"prediction, {model} network, {robot}, batched (batch {timing[f'batch_{kind}']:,})",
+              "unit": "pairs/s", "value": timing[f"pairs_per_s_{kind}"], **base}]
+    return rows
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("dataset")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--model", default="paper")
-    p.add_argument("--workers", type=int, default=4)
-    a = p.parse_args(argv)
-    rows, train_rate, timing = data_rates(a.dataset, a.device, a.model, workers=a.workers)
-    body = [[name, f"{rate:,.0f}", f"{rate / train_rate:.1f}"] for name, rate in rows]
-    body += [[f"prediction {k}", f"{v:,.4g}", ""] for k, v in timing.items()]
-    print(markdown_table(body, ["path", "samples/s", "x training"], "lrr"))
-
-
-if __name__ == "__main__":
-    main()
+def training_table(rows: list[dict]) -> str:
+    body = [[r["figure"], f"{format_value(r['value'])} {r['unit']}",
+             f"{r['x_training']:.1f}" if "x_training" in r else "", r["card"]] for r in rows]
+    return markdown_table(body, ["measure", "value", "x training", "card"], "lrrl")

@@ -97,9 +97,51 @@ def _cmd_report(a):
 
 
 def register(sub) -> None:
-    """Add ``train``, ``evaluate``, ``study`` and ``report`` to the ``factory`` subcommands."""
-    for add in (_add_train, _add_evaluate, _add_study, _add_report):
+    """Add ``train``, ``evaluate``, ``study`` and ``report`` to the ``factory`` subcommands, and
+    ``--train STORE`` (training and prediction rates) to ``factory bench``."""
+    for add in (_add_train, _add_evaluate, _add_study, _add_report, _extend_bench):
         add(sub)
+
+
+def _extend_bench(sub) -> None:
+    from .models import MODELS
+
+    b = sub.choices.get("bench")
+    if b is None:
+        return
+    g = b.add_argument_group("training and prediction")
+    g.add_argument("--train", metavar="STORE",
+                   help="time a training step, the data paths (device split, Zarr stream) and "
+                        "prediction on this store, on the first --device (kernel rates too only "
+                        "when --robot is given)")
+    g.add_argument("--model", choices=MODELS, default="paper", help="with --train (default: paper)")
+    g.add_argument("--batch", type=int, default=100, help="with --train: batch size (default: 100)")
+    g.add_argument("--loader-workers", type=int, default=4,
+                   help="with --train: DataLoader workers of the streamed path (default: 4)")
+    g.add_argument("--steps", type=int, default=200,
+                   help="with --train: training steps timed, after 10 warm-up steps (default: 200)")
+    kernels = b.get_default("func")
+    b.set_defaults(func=lambda a: _cmd_bench(a, kernels))
+
+
+def _cmd_bench(a, kernels) -> None:
+    if not a.train or a.robot:
+        kernels(a)
+    if not a.train:
+        return
+    import json
+    from pathlib import Path
+
+    from factory.figures import write_figures
+
+    from .bench import training_rows, training_table
+
+    rows = training_rows(a.train, (a.device or ["auto"])[0], model=a.model, batch=a.batch,
+                         workers=a.loader_workers, steps=a.steps)
+    print(training_table(rows))
+    if a.json:  # beside the kernel rows this run wrote, if any
+        earlier = json.loads(Path(a.json).read_text())["rows"] if a.robot else []
+        write_figures(a.json, earlier + rows)
 
 
 def _add_train(sub) -> None:

@@ -192,7 +192,7 @@ class StoreStream(IterableDataset):
         Workers hand over groups of whole batches (about ``group_bytes`` packed; default 4 MB
         on CUDA, and on the CPU, where the unpacking is the cost, one batch): a hand-over costs
         the main process about the same whatever its size, and one per batch of 100 held eight
-        workers near the paper network's step rate (``python -m training.bench`` measures
+        workers near the paper network's step rate (``factory bench --train`` measures
         both). Each worker's batches are those of :meth:`batched`; only the interleaving of
         workers is coarser."""
         from torch.utils.data import DataLoader
@@ -236,7 +236,7 @@ class DeviceSplit:
         self.start = rows.start
         self.seed = seed
         # unpacked float32 targets per gather, rounded down to whole batches: on CUDA a block
-        # of batches pays the launches of one (its rate: python -m training.bench); on the CPU
+        # of batches pays the launches of one (its rate: factory bench --train); on the CPU
         # one batch at a time measured 2x faster (a 64 MB block leaves the cache)
         self.block_bytes = (64 << 20) if self.x.device.type == "cuda" else 0
         r, w = rank_world()
