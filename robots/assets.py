@@ -117,6 +117,20 @@ def asset_root(package: str) -> Path:
     return root
 
 
+def write_cache_file(path: Path, data: bytes | str) -> Path:
+    """Write a file of the asset cache atomically: a per-process temporary beside ``path``,
+    renamed over it, so concurrent builders and readers see the whole file or none."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def _complete(marker: Path, want: dict) -> bool:
     try:
         return json.loads(marker.read_text()) == want

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from .assets import SOURCES, asset_root
+from .assets import SOURCES, asset_root, write_cache_file
 from .model import GridSpec, Robot, RobotSpec, build_robot
 
 __all__ = ["PRESETS", "TABLE_I_DOF", "load_robot", "UserRobot"]
@@ -82,9 +82,7 @@ def _sawyer_urdf() -> Path:
   </joint>
 </robot>"""
         text = src.read_text().replace("</robot>", snippet)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(out)
+        write_cache_file(out, text)
     return out
 
 
@@ -103,9 +101,7 @@ def _mico_urdf() -> Path:
         doc = XacroDoc.from_file(str(d / "urdf/m1n6s200_standalone.xacro"), walk_up=False)
         text = doc.to_urdf_string(use_protocols=False)
         text = text.replace(str(d / "meshes") + "/", "../meshes/")  # keep the cache movable
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(out)
+        write_cache_file(out, text)
     return out
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import io
 import os
 import re
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ import trimesh
 import yourdfpy
 from yourdfpy import urdf as yu
 
-from .assets import file_sha256
+from .assets import file_sha256, write_cache_file
 
 __all__ = ["URDFError", "Tree", "read_tree", "link_geometry", "resolve_mesh_path", "model_digests"]
 
@@ -274,10 +275,9 @@ def _load_mesh_file(path: Path, urdf_path: Path, element: str) -> trimesh.Trimes
     mesh = trimesh.Trimesh(vertices, faces, process=True)
     if not len(mesh.faces):
         raise URDFError(f"{urdf_path}: {element}: mesh {path} holds no triangles of non-zero area")
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cached.with_name(f".{cached.stem}.{os.getpid()}.tmp.npz")  # one per process
-    np.savez(tmp, vertices=mesh.vertices.astype(np.float64), faces=mesh.faces.astype(np.int32))
-    os.replace(tmp, cached)
+    buf = io.BytesIO()
+    np.savez(buf, vertices=mesh.vertices.astype(np.float64), faces=mesh.faces.astype(np.int32))
+    write_cache_file(cached, buf.getvalue())
     return mesh
 
 
