@@ -228,6 +228,47 @@ def test_resume_equals_uninterrupted(tiny_store, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
 
 
+def test_schedule_warms_up_then_follows_the_cosine_to_the_nearer_horizon():
+    from training.trainer import Schedule
+
+    cfg = TrainConfig(dataset="x", lr=1.0, schedule="cosine", warmup=10, optimizer="adamw")
+    s = Schedule(cfg, total_steps=110)
+    assert [s(0), s(4), s(9)] == pytest.approx([0.1, 0.5, 1.0])
+    assert [s(10), s(60), s(110), s(500)] == pytest.approx([1.0, 0.5, 0.0, 0.0])
+    timed = Schedule(cfg, total_steps=10**9, budget_s=100.0)
+    assert [timed(10, 0.0), timed(10, 50.0), timed(10, 100.0)] == pytest.approx([1.0, 0.5, 0.0])
+    assert Schedule(cfg, total_steps=110, budget_s=1e9)(60, 1.0) == pytest.approx(0.5)  # steps nearer
+    flat = Schedule(TrainConfig(dataset="x", lr=0.5, warmup=2), total_steps=5)
+    assert [flat(0), flat(1), flat(2), flat(99)] == [0.25, 0.5, 0.5, 0.5]
+
+
+def test_fc_recipe_trains_and_resumes_bit_identically(tiny_store, tmp_path):
+    """Ours (logits, BCE, AdamW, warm-up and cosine, bfloat16 autocast): the loss falls, the
+    optimizer ran at the schedule's rate, and a resumed run ends where an uninterrupted one does."""
+    import csv
+
+    from training.compare import VARIANTS
+    from training.trainer import Schedule
+
+    recipe = {**VARIANTS["fc"], "batch": 8, "warmup": 4, "lr": 3e-3}
+    kw = {**SMALL, **recipe, "epochs": 6, "decay_epochs": 6}
+    full = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "full"), **kw))
+    rows = list(csv.DictReader(open(tmp_path / "full" / "log.csv")))
+    assert float(rows[-1]["train_loss"]) < 0.7 * float(rows[0]["train_loss"])
+    last = load_checkpoint(tmp_path / "full" / "last.pt")
+    cfg = TrainConfig(dataset=tiny_store, **kw)
+    assert full["steps"] == 6 * 6 and last["config"]["model_key"]["decay_epochs"] == 6
+    assert last["optimizer_state"]["param_groups"][0]["lr"] == pytest.approx(Schedule(cfg, 36)(35))
+    train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), **{**kw, "epochs": 3}))
+    with pytest.raises(Exception, match="made with"):  # the horizon is part of the run
+        train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), resume=True, **{**kw, "decay_epochs": 9}))
+    done = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), resume=True, **kw))
+    assert done["best_eval_loss"] == full["best_eval_loss"]
+    b = load_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
+    for k, v in last["model_state"].items():
+        torch.testing.assert_close(v, b[k], rtol=0, atol=0)
+
+
 def test_train_refusals(tiny_store, tmp_path):
     from training import CheckpointError
 
@@ -239,6 +280,12 @@ def test_train_refusals(tiny_store, tmp_path):
                           **{**SMALL, "batch": 4}))
     with pytest.raises(ValueError, match="--loss mse"):
         TrainConfig(dataset=tiny_store, model="paper", loss="bce")
+    with pytest.raises(ValueError, match="logits"):
+        TrainConfig(dataset=tiny_store, model="fc", loss="mse")
+    with pytest.raises(ValueError, match="--weight-decay needs --optimizer adamw"):
+        TrainConfig(dataset=tiny_store, weight_decay=0.1)
+    with pytest.raises(ValueError, match="--schedule one of"):
+        TrainConfig(dataset=tiny_store, schedule="linear")
 
 
 def test_cli_errors(tiny_store, tmp_path):

@@ -17,10 +17,11 @@ import torch
 from factory.devices import card, resolve_device
 from factory.figures import format_value, markdown_table
 
+from .compare import VARIANTS
 from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
-from .trainer import TrainConfig, _loss, make_optimizer
+from .trainer import TrainConfig, _autocast, _loss, make_optimizer
 
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
@@ -53,7 +54,8 @@ def step_rate(net, cfg: TrainConfig, *, dof: int, voxels: int, device: str, step
         if i == 10:
             _sync(device)
             t0 = time.perf_counter()
-        loss = _loss(cfg, net(x), y)
+        with _autocast(cfg, device):
+            loss = _loss(cfg, net(x), y)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -72,16 +74,20 @@ def _split_rate(path: str, device: str, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def training_rows(path: str, device: str = "auto", *, model: str = "paper", batch: int = 100,
+def training_rows(path: str, device: str = "auto", *, model: str = "paper", batch: int | None = None,
                   workers: int = 4, steps: int = 200) -> list[dict]:
-    """The training step's samples/s, each data path's (the in-memory device split where it
-    fits; the Zarr stream with 0 and ``workers`` DataLoader workers, first and later epochs)
-    and prediction (one pair's latency, batched pairs/s) on ``path``'s robot and grid."""
+    """The training step's samples/s (``model`` trained by its recipe,
+    :data:`training.compare.VARIANTS`; ``batch`` overrides the recipe's), each data path's (the
+    in-memory device split where it fits; the Zarr stream with 0 and ``workers`` DataLoader
+    workers, first and later epochs) and prediction (one pair's latency, batched pairs/s) on
+    ``path``'s robot and grid."""
     device = resolve_device(device)
     ds = open_for_training(path)
     robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
     net = build_model(model, dof, tuple(ds.grid_shape)).to(device)
-    cfg = TrainConfig(dataset=path, model=model, batch=batch)
+    recipe = VARIANTS.get(model, {"model": model})
+    cfg = TrainConfig(dataset=path, **{**recipe, **({} if batch is None else {"batch": batch})})
+    batch = cfg.batch
     base = {"robot": robot, "device": device, "card": card(device)}
     train = step_rate(net, cfg, dof=dof, voxels=voxels, device=device, steps=steps)
     rows = [{"figure": f"training step, {model} network, {robot}, batch {batch}", "value": train,

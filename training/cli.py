@@ -10,14 +10,20 @@ __all__ = ["register"]
 
 
 def _cmd_train(a):
+    from .compare import VARIANTS
     from .trainer import TrainConfig, train
 
-    cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{a.model}",
-                      model=a.model, loss=a.loss, epochs=a.epochs, patience=a.patience,
-                      batch=a.batch, lr=a.lr, seed=a.seed, device=a.device, workers=a.workers,
-                      in_memory=a.in_memory, max_minutes=a.max_minutes, pos_weight=a.pos_weight,
-                      hidden=a.hidden, save_every=a.save_every, resume=a.resume,
-                      overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32)
+    recipe = dict(VARIANTS[a.recipe]) if a.recipe else {}
+    model = a.model or recipe.pop("model", "paper")
+    recipe.pop("model", None)
+    given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
+                                        "warmup", "decay_epochs", "amp") if getattr(a, k) is not None}
+    cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
+                      model=model, epochs=a.epochs, patience=a.patience, seed=a.seed, device=a.device,
+                      workers=a.workers, in_memory=a.in_memory, max_minutes=a.max_minutes,
+                      pos_weight=a.pos_weight, hidden=a.hidden, save_every=a.save_every, resume=a.resume,
+                      overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32,
+                      **{**recipe, **given})
     summary = train(cfg)
     if summary["rank"] == 0:
         print(json.dumps(summary, indent=2))
@@ -114,8 +120,10 @@ def _extend_bench(sub) -> None:
                    help="time a training step, the data paths (device split, Zarr stream) and "
                         "prediction on this store, on the first --device (kernel rates too only "
                         "when --robot is given)")
-    g.add_argument("--model", choices=MODELS, default="paper", help="with --train (default: paper)")
-    g.add_argument("--batch", type=int, default=100, help="with --train: batch size (default: 100)")
+    g.add_argument("--model", choices=MODELS, default="paper",
+                   help="with --train: the model, trained by its recipe (default: paper)")
+    g.add_argument("--batch", type=int, default=None,
+                   help="with --train: batch size (default: the model's recipe's, paper 100, fc 1024)")
     g.add_argument("--loader-workers", type=int, default=4,
                    help="with --train: DataLoader workers of the streamed path (default: 4)")
     g.add_argument("--steps", type=int, default=200,
@@ -145,8 +153,9 @@ def _cmd_bench(a, kernels) -> None:
 
 
 def _add_train(sub) -> None:
+    from .compare import VARIANTS as RECIPES
     from .models import MODELS
-    from .trainer import LOSSES
+    from .trainer import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
 
     t = sub.add_parser(
         "train", help="train a swept-volume predictor on a store (the paper's network by default)",
@@ -155,16 +164,32 @@ def _add_train(sub) -> None:
                     "Defaults are the paper's (Sec. IV-C). Under torchrun it trains with DDP.")
     t.add_argument("dataset", help="a store written by factory build")
     t.add_argument("--out", help="run folder (default runs/<store>-<model>)")
-    t.add_argument("--model", choices=MODELS, default="paper",
-                   help="paper: FC [500,1000,2000,4000] (deconv decoder for 80^3); conv: ours")
+    t.add_argument("--model", choices=MODELS, default=None,
+                   help="default: paper, or the --recipe's. paper: FC [500,1000,2000,4000] (deconv "
+                        "decoder for 80^3); fc: the same widths with logits (ours; train it with "
+                        "--recipe fc); conv: a 3D transposed-convolution decoder")
+    t.add_argument("--recipe", choices=RECIPES, default=None,
+                   help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
+                        "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
+                        "wd 0.01, 100 warm-up steps, cosine to zero at the budget, bf16)")
     t.add_argument("--loss", choices=LOSSES, default=None,
-                   help="default mse for paper, bce_dice for conv; conservative = BCE with "
+                   help="default mse for paper, bce for fc, bce_dice for conv; conservative = BCE with "
                         "--pos-weight on occupied voxels (few false negatives)")
     t.add_argument("--epochs", type=int, default=100_000, help="upper bound on epochs")
     t.add_argument("--patience", type=int, default=100, help="early stop after this many epochs "
                                                              "without a lower eval loss (paper: 100)")
-    t.add_argument("--batch", type=int, default=100)
-    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--batch", type=int, default=None, help="default: 100, the paper's")
+    t.add_argument("--lr", type=float, default=None, help="default: 1e-4, the paper's")
+    t.add_argument("--optimizer", choices=OPTIMIZERS, default=None, help="default: adam, the paper's")
+    t.add_argument("--weight-decay", type=float, default=None, help="adamw's (default: 0)")
+    t.add_argument("--schedule", choices=SCHEDULES, default=None,
+                   help="learning rate: constant (default) or cosine to zero at --decay-epochs "
+                        "or --max-minutes, whichever is sooner")
+    t.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default: 0)")
+    t.add_argument("--decay-epochs", type=int, default=None,
+                   help="cosine: the epochs it decays over (default: --epochs; --max-minutes if sooner)")
+    t.add_argument("--amp", choices=AMPS, default=None,
+                   help="bf16: forward and loss under bfloat16 autocast (default: off)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
     t.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming")
@@ -234,8 +259,8 @@ def _add_study(sub) -> None:
                         "one GPU several paper networks train faster together (default: 1)")
     s.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="data: training-set sizes (default 10000 100000 1000000)")
-    s.add_argument("--models", nargs="+", choices=("paper", "conv"), default=None,
-                   help="data: the models compared (default paper conv)")
+    s.add_argument("--models", nargs="+", choices=("paper", "fc", "conv"), default=None,
+                   help="data: the models compared, each with its recipe (default: paper fc)")
     s.add_argument("--eval-samples", type=int, default=None,
                    help="data: the fixed eval set every run is scored on (default 10000)")
     s.add_argument("--no-progress", action="store_true")

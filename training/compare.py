@@ -20,8 +20,13 @@ from .trainer import TrainConfig, train
 
 __all__ = ["VARIANTS", "compare"]
 
-# The paper's network keeps the paper's optimiser (Adam, lr 1e-4); ours use lr 1e-3.
-VARIANTS = {"paper": dict(model="paper"), "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
+# The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
+# widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
+# at the budget, bfloat16 autocast); the conv decoders use lr 1e-3.
+VARIANTS = {"paper": dict(model="paper"),
+            "fc": dict(model="fc", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
+                       schedule="cosine", warmup=100, amp="bf16"),
+            "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 
 

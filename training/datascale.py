@@ -22,7 +22,7 @@ from factory.devices import resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
-from .compare import VARIANTS  # the paper's optimiser for its network, ours at 1e-3
+from .compare import VARIANTS  # each model's recipe: the paper's for its network, ours for fc and conv
 
 __all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
 
@@ -31,7 +31,7 @@ __all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
 class DataScaleConfig:
     robot: str
     sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
-    models: tuple[str, ...] = ("paper", "conv")
+    models: tuple[str, ...] = ("paper", "fc")
     max_minutes: float = 10.0          # training budget of every run (the equal GPU-time budget)
     eval_samples: int = 10_000
     patience: int = 100

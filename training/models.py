@@ -7,6 +7,9 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   the output (so its output is read directly as occupancy, thresholded at tau). For grids of
   80^3 and more (``kuka80``) the paper's decoder: FC [125, 250, 500, 1000], the 1000 reshaped to
   10^3, then three 3x3x3 stride-2 transposed convolutions (16, 16, 1 filters) to 80^3.
+- ``fc``: ours, the paper's FC widths ending in logits (no output ReLU), for BCE; its recipe
+  (``training.compare.VARIANTS["fc"]``: batch 1024, AdamW 1e-3 with a cosine to zero, bfloat16
+  autocast) trains it at many times the paper recipe's samples/s.
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -22,9 +25,9 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["PaperFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
+__all__ = ["PaperFC", "LogitFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
 
-MODELS = ("paper", "conv")
+MODELS = ("paper", "fc", "conv")
 
 
 def _mlp(sizes, final_relu=True):
@@ -42,6 +45,19 @@ class PaperFC(nn.Module):
     def __init__(self, in_dim: int, voxels: int, hidden=(500, 1000, 2000, 4000)):
         super().__init__()
         self.net = _mlp([in_dim, *hidden, voxels], final_relu=True)
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class LogitFC(nn.Module):
+    """Fully connected, ReLU between layers, logits out."""
+
+    logits = True
+
+    def __init__(self, in_dim: int, voxels: int, hidden=(500, 1000, 2000, 4000)):
+        super().__init__()
+        self.net = _mlp([in_dim, *hidden, voxels], final_relu=False)
 
     def forward(self, x):
         return self.net(x)
@@ -101,6 +117,8 @@ def build_model(name: str, dof: int, grid_shape, hidden=None) -> nn.Module:
         if min(grid_shape) >= 80:
             return PaperDeconv(2 * dof, grid_shape, **kw)
         return PaperFC(2 * dof, voxels, **kw)
+    if name == "fc":
+        return LogitFC(2 * dof, voxels, **kw)
     if name == "conv":
         return ConvDecoder(2 * dof, grid_shape, **kw)
     raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")

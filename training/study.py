@@ -111,6 +111,7 @@ def _check_settings(cfg: StudyConfig) -> None:
 
 def run_robot(cfg: StudyConfig, name: str) -> str:
     """Build, train and evaluate one robot of the study (each step skipped when finished)."""
+    from .compare import VARIANTS
     from .evaluate import evaluate
     from .trainer import TrainConfig, train
 
@@ -123,10 +124,10 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
     if not (finished and (report / "summary.json").exists()):
         ensure_store(store, spec, device=cfg.device, workers=cfg.workers, progress=cfg.progress)
     if not finished:
-        train(TrainConfig(dataset=str(store), out=str(run), model=cfg.model, device=cfg.device,
+        train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device,
                           patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
                           hidden=cfg.hidden, resume=(run / "last.pt").exists(), save_every=10,
-                          progress=cfg.progress))
+                          progress=cfg.progress, **VARIANTS[cfg.model]))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")

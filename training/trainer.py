@@ -42,6 +42,13 @@ from .models import build_model
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
 
 LOSSES = ("mse", "bce", "bce_dice", "conservative")
+OPTIMIZERS = ("adam", "adamw")
+SCHEDULES = ("constant", "cosine")
+AMPS = ("off", "bf16")
+# Fields added after the first checkpoints: in a run's model key only when not at their default,
+# so runs made before them still resume.
+_LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
+               "warmup": 0, "decay_epochs": None, "amp": "off"}
 
 
 class CheckpointError(ValueError):
@@ -53,7 +60,7 @@ class TrainConfig:
     dataset: str
     out: str = "runs/run"
     model: str = "paper"            # paper | conv
-    loss: str | None = None         # default: mse for paper, bce_dice for conv
+    loss: str | None = None         # default: mse for paper, bce for fc, bce_dice for conv
     epochs: int = 100_000           # upper bound; early stopping ends runs first
     patience: int = 100             # epochs without a lower eval loss before stopping
     batch: int = 100
@@ -69,6 +76,12 @@ class TrainConfig:
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
+    optimizer: str = "adam"         # adam (the paper's) | adamw (decoupled weight decay)
+    weight_decay: float = 0.0
+    schedule: str = "constant"      # constant | cosine: to zero at decay_epochs or max_minutes, the sooner
+    warmup: int = 0                 # steps of linear warm-up before the schedule
+    decay_epochs: int | None = None  # cosine's horizon in epochs (None: `epochs`)
+    amp: str = "off"                # off | bf16: forward and loss under bfloat16 autocast
     tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
     resume: bool = False
     overwrite: bool = False         # replace a finished or partial run in ``out``
@@ -77,7 +90,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.loss is None:
-            object.__setattr__(self, "loss", "mse" if self.model == "paper" else "bce_dice")
+            object.__setattr__(self, "loss", {"paper": "mse", "fc": "bce"}.get(self.model, "bce_dice"))
         if self.loss not in LOSSES:
             raise ValueError(f"Expected --loss one of {', '.join(LOSSES)}. Got {self.loss!r}")
         if self.model == "paper" and self.loss != "mse":
@@ -86,6 +99,16 @@ class TrainConfig:
         if self.model != "paper" and self.loss == "mse":
             raise ValueError(f"--model {self.model} outputs logits; use --loss bce, bce_dice "
                              "or conservative")
+        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("amp", AMPS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"Expected --{name} one of {', '.join(allowed)}. Got {getattr(self, name)!r}")
+        if self.decay_epochs is not None and self.decay_epochs < 1:
+            raise ValueError(f"Expected --decay-epochs >= 1. Got {self.decay_epochs}")
+        if self.weight_decay < 0 or self.warmup < 0 or self.lr <= 0:
+            raise ValueError(f"Expected --lr > 0, --weight-decay >= 0 and --warmup >= 0. Got {self.lr}, "
+                             f"{self.weight_decay}, {self.warmup}")
+        if self.optimizer == "adam" and self.weight_decay:
+            raise ValueError("--weight-decay needs --optimizer adamw (Adam's L2 penalty is not offered)")
         for name in ("epochs", "patience", "batch"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"Expected --{name} > 0. Got {getattr(self, name)}")
@@ -98,8 +121,7 @@ class TrainConfig:
         """What must match for a resume to continue the same run."""
         key = {k: getattr(self, k) for k in ("model", "loss", "batch", "lr", "betas", "eps",
                                               "seed", "pos_weight", "hidden")}
-        if self.train_samples is not None:
-            key["train_samples"] = self.train_samples
+        key.update({k: getattr(self, k) for k, default in _LATER_KEYS.items() if getattr(self, k) != default})
         return key
 
 
@@ -111,12 +133,47 @@ def set_tf32(enabled: bool) -> tuple[bool, bool]:
 
 
 def make_optimizer(cfg: TrainConfig, model: torch.nn.Module, device) -> torch.optim.Optimizer:
-    """The paper's Adam; on CUDA the fused implementation (one kernel for all parameters) and,
-    unless ``cfg.tf32`` is off, TF32 matmuls and convolutions."""
+    """The paper's Adam (or AdamW); on CUDA the fused implementation (one kernel for all
+    parameters) and, unless ``cfg.tf32`` is off, TF32 matmuls and convolutions."""
     cuda = torch.device(device).type == "cuda"
     if cuda:
         set_tf32(cfg.tf32)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
+                                 weight_decay=cfg.weight_decay, fused=cuda)
     return torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, fused=cuda)
+
+
+@dataclass
+class Schedule:
+    """The learning rate at a step: linear warm-up over ``cfg.warmup`` steps, then constant or a
+    cosine to zero at the horizon, ``total_steps`` steps or ``budget_s`` seconds of training,
+    whichever is nearer. A function of (step, elapsed seconds) only, so a resumed run continues
+    it from the checkpoint's step and time."""
+
+    cfg: TrainConfig
+    total_steps: int
+    budget_s: float | None = None
+
+    def __call__(self, step: int, elapsed: float = 0.0) -> float:
+        cfg = self.cfg
+        if step < cfg.warmup:
+            return cfg.lr * (step + 1) / cfg.warmup
+        if cfg.schedule == "constant":
+            return cfg.lr
+        done = (step - cfg.warmup) / max(1, self.total_steps - cfg.warmup)
+        if self.budget_s:
+            done = max(done, elapsed / self.budget_s)
+        return 0.5 * cfg.lr * (1 + math.cos(math.pi * min(1.0, done)))
+
+    @classmethod
+    def for_run(cls, cfg: TrainConfig, n_train: int) -> Schedule:
+        steps = (cfg.decay_epochs or cfg.epochs) * math.ceil(n_train / cfg.batch)
+        return cls(cfg, steps, None if cfg.max_minutes is None else 60 * cfg.max_minutes)
+
+
+def _autocast(cfg: TrainConfig, device):
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16")
 
 
 def _loss(cfg: TrainConfig, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -294,14 +351,19 @@ def make_batches(cfg: TrainConfig, device) -> Batches:
                    len(stream), False)
 
 
-def train_epoch(cfg: TrainConfig, net, opt, batches, world: int) -> tuple[float, int]:
-    """One pass over the training batches: ``(mean loss over ranks, steps taken)``."""
+def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0) -> tuple[float, int]:
+    """One pass over the training batches: ``(mean loss over ranks, steps taken)``. ``lr``: a
+    function of the global step (from ``step``) that sets the learning rate before each step."""
     net.train()
     device = next(net.parameters()).device
     tot, cnt, steps = torch.zeros((), device=device), torch.zeros((), device=device), 0
     with _join(net, world):  # ranks may hold a few samples more or fewer
         for x, y, _ in batches:
-            loss = _loss(cfg, net(x), y)
+            if lr is not None:
+                for group in opt.param_groups:
+                    group["lr"] = lr(step + steps)
+            with _autocast(cfg, device):
+                loss = _loss(cfg, net(x), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -318,7 +380,8 @@ def eval_loss(cfg: TrainConfig, model, batches, world: int) -> float:
     device = next(model.parameters()).device
     tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
     for x, y, _ in batches:
-        tot += _loss(cfg, model(x), y) * len(x)  # no DDP collectives: ranks may differ in count
+        with _autocast(cfg, device):
+            tot += _loss(cfg, model(x), y).float() * len(x)  # no DDP collectives: ranks may differ in count
         cnt += len(x)
     return _all_mean(tot, cnt, world)
 
@@ -378,16 +441,12 @@ def _stop_reason(cfg: TrainConfig, st: _State, elapsed: float) -> str | None:
     return None
 
 
-def train(cfg: TrainConfig) -> dict:
-    """Train to early stop (or ``epochs``/``max_minutes``). Returns a summary dict."""
-    from tqdm import tqdm
-
-    rank, world, device = _setup_distributed(resolve_device(cfg.device))
+def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
+    """The model, optimizer and run folder of a fresh run, or of the one ``last.pt`` resumes."""
     ds = open_for_training(cfg.dataset)
-    robot = ds.robot
     run = RunFolder(cfg, is_main=rank == 0)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, robot.dof, robot.shape, cfg.hidden).to(device)
+    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden).to(device)
     opt = make_optimizer(cfg, model, device)
     st = _State()
     ck = run.resume_state(ds.spec, device)
@@ -395,19 +454,31 @@ def train(cfg: TrainConfig) -> dict:
         model.load_state_dict(ck["model_state"])
         opt.load_state_dict(ck["optimizer_state"])
         st = _State(ck["history"], ck["epoch"], ck["step"], ck["best_loss"], ck["best_epoch"])
+    run.open_log(st.history)
+    return _Parts(cfg, model, opt, ds, run), st
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train to early stop (or ``epochs``/``max_minutes``). Returns a summary dict."""
+    from tqdm import tqdm
+
+    rank, world, device = _setup_distributed(resolve_device(cfg.device))
+    parts, st = _start(cfg, rank, device)
+    model, opt, run = parts.model, parts.opt, parts.run
     net = model if world <= 1 else torch.nn.parallel.DistributedDataParallel(
         model, device_ids=[torch.device(device).index] if device.startswith("cuda") else None)
     batches = make_batches(cfg, device)
-    parts = _Parts(cfg, model, opt, ds, run)
-    run.open_log(st.history)
     elapsed0, t_start = (st.history[-1]["elapsed_seconds"] if st.history else 0.0), time.perf_counter()
     first = st.epoch + 1
+    sched = Schedule.for_run(cfg, batches.n_train)
+    lr = (lambda s: sched(s, elapsed0 + time.perf_counter() - t_start)) \
+        if cfg.schedule != "constant" or cfg.warmup else None
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
     stopped = "epochs"
     for st.epoch in range(first, cfg.epochs):
         t0 = time.perf_counter()
-        train_loss, steps = train_epoch(cfg, net, opt, batches.train(st.epoch), world)
+        train_loss, steps = train_epoch(cfg, net, opt, batches.train(st.epoch), world, lr=lr, step=st.step)
         loss = eval_loss(cfg, model, batches.eval(), world)
         st.step += steps
         secs = time.perf_counter() - t0
