@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
+import threading
 import time
 
 import numpy as np
@@ -126,11 +128,42 @@ def naive_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
-def end_to_end_rate(name: str, device: str, samples: int) -> float:
+def _rss_mb() -> float | None:
+    """This process's resident memory (Linux; None elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return None
+
+
+class _PeakRSS:
+    """The highest resident memory of this process while the block runs, sampled every 0.1 s."""
+
+    def __enter__(self):
+        self.peak, self._stop = _rss_mb(), threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def _sample(self):
+        while not self._stop.wait(0.1):
+            now = _rss_mb()
+            if now is not None and self.peak is not None:
+                self.peak = max(self.peak, now)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        return False
+
+
+def end_to_end_rate(name: str, device: str, samples: int) -> tuple[float, float | None]:
     """Samples/s of ``factory build`` of ``samples`` into a temporary store, from the spec to
     the last shard written: what a user's build pays (its robot setup and BVHs, sampling, FK,
     kernels, packing, writes) but the kernels' compilation and the robot model's first load,
-    done once before the clock starts."""
+    done once before the clock starts; and the process's peak host memory (MB) meanwhile,
+    which should not grow with ``samples``."""
     import tempfile
 
     from .build import build
@@ -138,9 +171,11 @@ def end_to_end_rate(name: str, device: str, samples: int) -> float:
     Generator(BuildSpec(robot=name, samples=1), device).compute(0, 1)  # loads and compiles
     with tempfile.TemporaryDirectory() as tmp:
         spec = BuildSpec(robot=name, samples=samples)
-        t0 = time.perf_counter()
-        build(spec, f"{tmp}/bench.zarr", device=device, progress=False)
-        return samples / (time.perf_counter() - t0)
+        with _PeakRSS() as mem:
+            t0 = time.perf_counter()
+            build(spec, f"{tmp}/bench.zarr", device=device, progress=False)
+            seconds = time.perf_counter() - t0
+        return samples / seconds, mem.peak
 
 
 def _row(name: str, device: str, n: int, rate: float, what: str = "kernel rate", **extra) -> dict:
@@ -182,11 +217,11 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 rows.append(_row(name, f"cpu x {workers} processes", workers * n,
                                  processes_rate(name, n, workers)))
             if end_to_end:
-                e2e = end_to_end_rate(name, gen.device, end_to_end)
+                e2e, peak = end_to_end_rate(name, gen.device, end_to_end)
                 rows.append(_row(name, gen.device, end_to_end, e2e, "end to end (factory build)",
-                                 of_kernel=e2e / rate))
-                log.info("%-8s %-7s end to end %12.1f samples/s = %.0f %% of the kernel rate",
-                         name, gen.device, e2e, 100 * e2e / rate)
+                                 of_kernel=e2e / rate, peak_host_mb=peak))
+                log.info("%-8s %-7s end to end %12.1f samples/s = %.0f %% of the kernel rate, peak host "
+                         "memory %s MB", name, gen.device, e2e, 100 * e2e / rate, f"{peak:,.0f}" if peak else "-")
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
             rows.append(_row(name, "cpu", naive, naive_rate(gen, naive), "naive reference (trimesh)"))
@@ -202,7 +237,9 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
 
 def _table(rows: list[dict]) -> str:
     body = [[r["robot"], r["figure"].split(",")[0]
-             + (f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""),
+             + (f" ({100 * r['of_kernel']:.0f} % of the kernel rate" if "of_kernel" in r else "")
+             + (f", peak host memory {r['peak_host_mb']:,.0f} MB)" if r.get("peak_host_mb") else
+                ")" if "of_kernel" in r else ""),
              r["device"], r["samples"], format_value(r["value"]), r.get("sha256", "-"),
              r.get("agrees", "-"), r["card"]] for r in rows]
     return markdown_table(body, ["robot", "measure", "device", "samples", "samples/s", "sha256 (packed)",

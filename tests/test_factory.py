@@ -374,6 +374,7 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
+    assert 50 < e2e["peak_host_mb"] < 24_000  # this process, Warp and torch loaded
     page = render_docs(tmp_path / "docs").read_text()
     figures = [r[0] for r in table_rows(page)]
     for row in rec["rows"]:
