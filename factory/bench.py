@@ -220,6 +220,9 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 e2e, peak = end_to_end_rate(name, gen.device, end_to_end)
                 rows.append(_row(name, gen.device, end_to_end, e2e, "end to end (factory build)",
                                  of_kernel=e2e / rate, peak_host_mb=peak))
+                if peak is not None:  # its own figure: it should not grow with the store's size
+                    rows.append({**_row(name, gen.device, end_to_end, peak, "peak host memory of factory build"),
+                                 "unit": "MB"})
                 log.info("%-8s %-7s end to end %12.1f samples/s = %.0f %% of the kernel rate, peak host "
                          "memory %s MB", name, gen.device, e2e, 100 * e2e / rate, f"{peak:,.0f}" if peak else "-")
         if naive:
@@ -237,12 +240,10 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
 
 def _table(rows: list[dict]) -> str:
     body = [[r["robot"], r["figure"].split(",")[0]
-             + (f" ({100 * r['of_kernel']:.0f} % of the kernel rate" if "of_kernel" in r else "")
-             + (f", peak host memory {r['peak_host_mb']:,.0f} MB)" if r.get("peak_host_mb") else
-                ")" if "of_kernel" in r else ""),
-             r["device"], r["samples"], format_value(r["value"]), r.get("sha256", "-"),
+             + (f" ({100 * r['of_kernel']:.0f} % of the kernel rate)" if "of_kernel" in r else ""),
+             r["device"], r["samples"], f"{format_value(r['value'])} {r['unit']}", r.get("sha256", "-"),
              r.get("agrees", "-"), r["card"]] for r in rows]
-    return markdown_table(body, ["robot", "measure", "device", "samples", "samples/s", "sha256 (packed)",
+    return markdown_table(body, ["robot", "measure", "device", "samples", "value", "sha256 (packed)",
                                  "first 8 agree", "card"], "lllrrlll")
 
 

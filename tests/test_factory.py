@@ -368,13 +368,13 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(fig.read_text())
     assert rec["command"].startswith("factory bench --robot kuka10") and rec["commit"]
-    kernel, e2e = rec["rows"]
+    kernel, e2e, mem = rec["rows"]
     ds = build(BuildSpec(robot="kuka10", samples=4, shard_size=4), str(tmp_path / "k.zarr"),
                device="cpu", progress=False)
     assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
-    assert 50 < e2e["peak_host_mb"] < 24_000  # this process, Warp and torch loaded
+    assert 50 < e2e["peak_host_mb"] == mem["value"] < 24_000 and mem["unit"] == "MB"  # Warp and torch loaded
     page = render_docs(tmp_path / "docs").read_text()
     figures = [r[0] for r in table_rows(page)]
     for row in rec["rows"]:
