@@ -175,9 +175,10 @@ def _add_train(sub) -> None:
     t.add_argument("--loss", choices=LOSSES, default=None,
                    help="default mse for paper, bce for fc, bce_dice for conv; conservative = BCE with "
                         "--pos-weight on occupied voxels (few false negatives)")
-    t.add_argument("--epochs", type=int, default=100_000, help="upper bound on epochs")
-    t.add_argument("--patience", type=int, default=100, help="early stop after this many epochs "
-                                                             "without a lower eval loss (paper: 100)")
+    t.add_argument("--epochs", type=int, default=100_000,
+                   help="upper bound on epochs (default: 100000; early stop or --max-minutes end runs first)")
+    t.add_argument("--patience", type=int, default=100,
+                   help="early stop after this many epochs without a lower eval loss (default: 100, the paper's)")
     t.add_argument("--batch", type=int, default=None, help="default: 100, the paper's")
     t.add_argument("--lr", type=float, default=None, help="default: 1e-4, the paper's")
     t.add_argument("--optimizer", choices=OPTIMIZERS, default=None, help="default: adam, the paper's")
@@ -190,20 +191,22 @@ def _add_train(sub) -> None:
                    help="cosine: the epochs it decays over (default: --epochs; --max-minutes if sooner)")
     t.add_argument("--amp", choices=AMPS, default=None,
                    help="bf16: forward and loss under bfloat16 autocast (default: off)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", default="auto", help="auto, cpu or cuda[:N]")
-    t.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming")
+    t.add_argument("--seed", type=int, default=0, help="initial weights and batch order (default: 0)")
+    t.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto, a GPU if present)")
+    t.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming (default: 0)")
     t.add_argument("--in-memory", choices=("auto", "yes", "no"), default="auto",
                    help="load the packed split onto the device once (auto: when it fits)")
-    t.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget")
-    t.add_argument("--pos-weight", type=float, default=20.0)
+    t.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget; stops after the epoch that passes it (default: none)")
+    t.add_argument("--pos-weight", type=float, default=20.0,
+                   help="--loss conservative: weight of occupied voxels (default: 20)")
     t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
-    t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs")
+    t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
     t.add_argument("--no-tf32", action="store_true",
                    help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
 
 
@@ -216,18 +219,19 @@ def _add_evaluate(sub) -> None:
     e.add_argument("checkpoint", help="a run folder (its best.pt) or a .pt file")
     e.add_argument("dataset", nargs="?", help="a store (default: the training store)")
     e.add_argument("--out", help="report folder (default <run>/eval)")
-    e.add_argument("--device", default="auto")
-    e.add_argument("--batch", type=int, default=256)
+    e.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto)")
+    e.add_argument("--batch", type=int, default=256, help="prediction batch (default: 256)")
     e.add_argument("--distance-samples", type=int, default=None,
                    help="error distances from the first N eval samples (default all)")
     e.add_argument("--fn-max", type=float, default=0.001,
-                   help="conservative operating point: FN at most this fraction of the volume")
+                   help="conservative operating point: FN at most this fraction of the volume "
+                        "(default: 0.001)")
     e.add_argument("--obstacles", type=int, default=64,
                    help="seeded obstacle sets (half boxes, half point clusters) each eval pair is "
-                        "queried against: missed collisions and false alarms (0: skip)")
-    e.add_argument("--obstacle-seed", type=int, default=0)
-    e.add_argument("--no-timing", action="store_true")
-    e.add_argument("--no-progress", action="store_true")
+                        "queried against: missed collisions and false alarms (default: 64; 0: skip)")
+    e.add_argument("--obstacle-seed", type=int, default=0, help="which obstacle sets (default: 0)")
+    e.add_argument("--no-timing", action="store_true", help="skip the prediction timing")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_evaluate)
 
 
@@ -246,13 +250,15 @@ def _add_study(sub) -> None:
     s.add_argument("--samples", type=int, default=100_000, help="samples per robot (paper: 100000)")
     s.add_argument("--out", help="report folder (default reports/<study>)")
     s.add_argument("--robot", action="append", help="only these robots (repeat)")
-    s.add_argument("--device", default="auto")
-    s.add_argument("--model", choices=MODELS, default="paper")
+    s.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto)")
+    s.add_argument("--model", choices=MODELS, default="paper",
+                   help="robot sets: the model, trained by its recipe (default: paper)")
     s.add_argument("--steps", type=int, default=None, help="interpolation steps (default: Table II dt)")
-    s.add_argument("--max-minutes", type=float, default=None, help="training budget per robot")
-    s.add_argument("--patience", type=int, default=100)
-    s.add_argument("--epochs", type=int, default=100_000)
-    s.add_argument("--hidden", type=int, nargs="+", default=None)
+    s.add_argument("--max-minutes", type=float, default=None,
+                   help="training budget per robot (default: none; data: 10)")
+    s.add_argument("--patience", type=int, default=100, help="early stop (default: 100, the paper's)")
+    s.add_argument("--epochs", type=int, default=100_000, help="upper bound on epochs (default: 100000)")
+    s.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
     s.add_argument("--workers", type=int, default=1, help="CPU build processes per robot (default: 1)")
     s.add_argument("--jobs", type=int, default=1,
                    help="robots built, trained and evaluated at once, each in its own process; on "
@@ -263,7 +269,7 @@ def _add_study(sub) -> None:
                    help="data: the models compared, each with its recipe (default: paper fc)")
     s.add_argument("--eval-samples", type=int, default=None,
                    help="data: the fixed eval set every run is scored on (default 10000)")
-    s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=_cmd_study)
 
 
