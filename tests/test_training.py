@@ -269,6 +269,20 @@ def test_fc_recipe_trains_and_resumes_bit_identically(tiny_store, tmp_path):
         torch.testing.assert_close(v, b[k], rtol=0, atol=0)
 
 
+def test_cli_recipe_with_flags_winning(tiny_store, tmp_path):
+    """factory train --recipe fc: the recipe's model and settings, a flag given beside it wins."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "factory", "train", tiny_store, "--recipe", "fc", "--batch", "4",
+                        "--epochs", "1", "--hidden", "8", "--device", "cpu", "--no-progress",
+                        "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = load_checkpoint(tmp_path / "r" / "last.pt")["config"]
+    assert (got["model"], got["batch"], got["loss"], got["optimizer"], got["schedule"], got["amp"]) == \
+        ("fc", 4, "bce", "adamw", "cosine", "bf16")
+
+
 def test_train_refusals(tiny_store, tmp_path):
     from training import CheckpointError
 

@@ -18,6 +18,8 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from factory.devices import resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
@@ -92,8 +94,28 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     atomic_write_text(root / "study.json", json.dumps(
         {"study": "data", "robot": cfg.robot, "sizes": list(cfg.sizes), "models": list(cfg.models),
          "max_minutes": cfg.max_minutes, "eval_samples": cfg.eval_samples, "patience": cfg.patience,
-         "steps": cfg.steps, "hidden": None if cfg.hidden is None else list(cfg.hidden)}, indent=1) + "\n")
+         "steps": cfg.steps, "hidden": None if cfg.hidden is None else list(cfg.hidden),
+         "recipes": {m: _recipe(m) for m in cfg.models}}, indent=1) + "\n")
     return data_scale_report(root)
+
+
+def _recipe(model: str) -> dict:
+    """What ``model`` trains with (its :data:`~training.compare.VARIANTS` entry, defaults filled)."""
+    from .trainer import TrainConfig
+
+    cfg = TrainConfig(dataset="-", **VARIANTS[model])
+    return {k: getattr(cfg, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
+                                         "warmup", "amp")}
+
+
+def _training_rate(log: Path) -> float | None:
+    """The median epoch's training samples/s from a run's log.csv."""
+    import csv
+
+    if not log.exists():
+        return None
+    rates = [float(r["train_samples_per_s"]) for r in csv.DictReader(open(log))]
+    return float(np.median(rates)) if rates else None
 
 
 def data_scale_report(root) -> Path:
@@ -107,19 +129,22 @@ def data_scale_report(root) -> Path:
             if e.exists() and t.exists():
                 run = root / f"{model}-{n}" / "run.json"
                 rows.append({"model": model, "size": n, **json.loads(t.read_text()),
-                             **json.loads(e.read_text()), **(json.loads(run.read_text()) if run.exists() else {})})
+                             **json.loads(e.read_text()), **(json.loads(run.read_text()) if run.exists() else {}),
+                             "rate": _training_rate(root / "runs" / f"{model}-{n}" / "log.csv")})
     lines = [f"# Accuracy against training-set size: {s['robot']}", "",
              f"Every run trained for at most {s['max_minutes']} minutes (early stop after {s['patience']} "
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
-    body = [[r["model"], f"{r['size']:,}", r["epochs"], r["stopped"], f"{r['seconds']:.0f}",
+    lines += [f"- {m}: " + ", ".join(f"{k} {v}" for k, v in recipe.items() if k != "model")
+              for m, recipe in s.get("recipes", {}).items()] + [""]
+    body = [[r["model"], f"{r['size']:,}", r["epochs"], r["stopped"], f"{r['seconds']:.0f}", _num(r["rate"], ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
              f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
     lines.append(markdown_table(body, ["model", "training samples", "epochs", "stopped", "training s",
-                                       "best F1 % (tau)", "tau_c", "FP/FN within 1 voxel %",
-                                       "missed collisions % (best F1)"], "lrrlrlrlr"))
+                                       "training samples/s (median epoch)", "best F1 % (tau)", "tau_c",
+                                       "FP/FN within 1 voxel %", "missed collisions % (best F1)"], "lrrlrrlrlr"))
     if rows:
         _plot(rows, root / "f1_vs_size.png", s["robot"])
         lines += ["", "![F1 against training-set size](f1_vs_size.png)"]
