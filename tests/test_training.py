@@ -331,8 +331,10 @@ def test_paper_models_shapes():
     assert c(torch.zeros(3, 18)).shape == (3, 41 * 50 * 3)
 
 
-def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
-    """The same command under torchrun: two gloo ranks train one model, rank 0 writes it."""
+@pytest.mark.parametrize("recipe", [[], ["--recipe", "fc", "--warmup", "2", "--max-minutes", "5"]])
+def test_torchrun_ddp_on_cpu(tiny_store, tmp_path, recipe):
+    """The same command under torchrun: two gloo ranks train one model, rank 0 writes it (also
+    with ours, whose cosine follows the time budget: the ranks agree on the elapsed time)."""
     import json
     import subprocess
     import sys
@@ -341,7 +343,7 @@ def test_torchrun_ddp_on_cpu(tiny_store, tmp_path):
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
                         "-m", "factory", "train", tiny_store, "--out", str(out), "--device", "cpu",
                         "--hidden", "32", "64", "--epochs", "4", "--batch", "8", "--lr", "3e-3",
-                        "--no-progress"], capture_output=True, text=True, timeout=300)
+                        "--no-progress", *recipe], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["epochs"] == 4

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -59,7 +60,7 @@ class CheckpointError(ValueError):
 class TrainConfig:
     dataset: str
     out: str = "runs/run"
-    model: str = "paper"            # paper | conv
+    model: str = "paper"            # paper | fc | conv
     loss: str | None = None         # default: mse for paper, bce for fc, bce_dice for conv
     epochs: int = 100_000           # upper bound; early stopping ends runs first
     patience: int = 100             # epochs without a lower eval loss before stopping
@@ -149,7 +150,8 @@ class Schedule:
     """The learning rate at a step: linear warm-up over ``cfg.warmup`` steps, then constant or a
     cosine to zero at the horizon, ``total_steps`` steps or ``budget_s`` seconds of training,
     whichever is nearer. A function of (step, elapsed seconds) only, so a resumed run continues
-    it from the checkpoint's step and time."""
+    it from the checkpoint's step and time. The trainer passes the elapsed time at the start of
+    each epoch, agreed by all ranks, so DDP ranks step with the same rate."""
 
     cfg: TrainConfig
     total_steps: int
@@ -226,6 +228,18 @@ def _join(net, world: int):
     from torch.distributed.algorithms.join import Join
 
     return Join([net])
+
+
+def _agreed(seconds: float, world: int) -> float:
+    """The largest of the ranks' ``seconds`` (this one's alone without DDP)."""
+    if world <= 1:
+        return seconds
+    import torch.distributed as dist
+
+    t = torch.tensor([seconds], dtype=torch.float64,
+                     device="cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return float(t[0])
 
 
 def _all_mean(total: torch.Tensor, count: torch.Tensor, world: int) -> float:
@@ -470,14 +484,14 @@ def train(cfg: TrainConfig) -> dict:
     batches = make_batches(cfg, device)
     elapsed0, t_start = (st.history[-1]["elapsed_seconds"] if st.history else 0.0), time.perf_counter()
     first = st.epoch + 1
-    sched = Schedule.for_run(cfg, batches.n_train)
-    lr = (lambda s: sched(s, elapsed0 + time.perf_counter() - t_start)) \
-        if cfg.schedule != "constant" or cfg.warmup else None
+    sched = Schedule.for_run(cfg, batches.n_train) if cfg.schedule != "constant" or cfg.warmup else None
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
     stopped = "epochs"
     for st.epoch in range(first, cfg.epochs):
         t0 = time.perf_counter()
+        lr = None if sched is None else functools.partial(sched, elapsed=_agreed(
+            elapsed0 + time.perf_counter() - t_start, world))
         train_loss, steps = train_epoch(cfg, net, opt, batches.train(st.epoch), world, lr=lr, step=st.step)
         loss = eval_loss(cfg, model, batches.eval(), world)
         st.step += steps
