@@ -442,8 +442,9 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
     assert r.returncode != 0 and len(lines) == 1 and "not a study folder" in lines[0], r.stderr
     # no folders named: every study under reports/, the figures page and the index again
     work = tmp_path / "project"
-    for d in dirs:
+    for d in [*dirs, out]:
         shutil.copytree(d, work / "reports" / d.name)
+    (work / "reports" / "combined" / "report.md").unlink()
     (work / "docs" / "figures").mkdir(parents=True)
     (work / "docs" / "figures" / "a.json").write_text(json.dumps(
         {"command": "factory bench", "commit": "abc1234 + uncommitted changes", "date": "2026-12-16",

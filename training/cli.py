@@ -83,7 +83,7 @@ def _cmd_report(a):
     from factory.figures import render_docs
 
     from .datascale import data_scale_report
-    from .study import combined_report, index_reports, study_folders, study_report
+    from .study import combined_folders, combined_report, index_reports, study_folders, study_report
 
     dirs = a.dirs or study_folders("reports")
     data = [] if a.dirs else study_folders("reports", "data")
@@ -92,8 +92,9 @@ def _cmd_report(a):
                          "docs/figures/; name the study folders")
     for d in dirs:
         print(study_report(d))
-    if dirs:
-        print(combined_report(dirs, a.out))
+    # named folders: one combined report over them; none named: every combined report again
+    for over, out in [(a.dirs, a.out)] if a.dirs else combined_folders("reports"):
+        print(combined_report(over, out))
     if not a.dirs:  # every committed report: also the data-scale studies, figures and the index
         for d in data:
             print(data_scale_report(d))
@@ -282,7 +283,8 @@ def _add_report(sub) -> None:
                     "usage (base set), error distances, with figures. A robot in several folders "
                     "is taken from the first.")
     r.add_argument("dirs", nargs="*", help="study folders (default: every folder under reports/ "
-                                           "with a study.json, the robots study first, and also "
+                                           "with a study.json, every combined report there "
+                                           "(its combined.json names its folders), "
                                            "docs/figures.md and reports/README.md)")
     r.add_argument("--out", default="reports/combined", help="report folder (default reports/combined)")
     r.set_defaults(func=_cmd_report)

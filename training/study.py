@@ -270,8 +270,20 @@ def combined_report(dirs: list[str], out: str) -> Path:
     lines += [t for t in (_f1_against_size(res), _f1_against_usage(base), _within3(rows)) if t]
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     path = root / "report.md"
-    path.write_text("\n".join(lines))
+    atomic_write_text(path, "\n".join(lines))
+    atomic_write_text(root / "combined.json", json.dumps(
+        {"dirs": [os.path.relpath(d, root) for d in map(Path, dirs)]}, indent=1) + "\n")
     return path
+
+
+def combined_folders(root) -> list[tuple[list[str], str]]:
+    """``(study folders, out)`` of every combined report under ``root``, from its
+    ``combined.json``, as paths relative to here (what ``factory report`` was given)."""
+    found = []
+    for f in sorted(Path(root).glob("*/combined.json")):
+        dirs = [os.path.relpath(os.path.normpath(f.parent / d)) for d in _read(f)["dirs"]]
+        found.append((dirs, os.path.relpath(f.parent)))
+    return found
 
 
 def study_folders(root, study: str | None = None) -> list[str]:
