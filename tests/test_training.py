@@ -283,6 +283,40 @@ def test_cli_recipe_with_flags_winning(tiny_store, tmp_path):
         ("fc", 4, "bce", "adamw", "cosine", "bf16")
 
 
+def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
+    """factory compare: each variant trained by its recipe for the budget and evaluated; the
+    table from the folder alone (factory report writes it again, identically); a rerun with one
+    more variant trains only that one."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "reports" / "cmp"
+
+    def run(*variants):
+        cmd = [sys.executable, "-m", "factory", "compare", tiny_store, "--minutes", "0.01", "--hidden", "16",
+               "--device", "cpu", "--no-progress", "--out", str(out)]
+        for v in variants:
+            cmd += ["--variant", v]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+
+    run("paper")
+    stamp = (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns
+    run("fc")
+    assert (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns == stamp
+    text = (out / "comparison.md").read_text()
+    rows = {r[0]: r for r in table_rows(text)}
+    for v in ("paper", "fc"):
+        ev = json.loads((out / v / "summary.json").read_text())
+        assert rows[f"[{v}]({v}/report.md)"][4] == f"{ev['best_f1_pct']:.2f} ({ev['tau_best_f1']:.2f})"
+        assert json.loads((out / v / "run.json").read_text())["command"].startswith("factory compare")
+    assert load_checkpoint(out / "runs" / "fc" / "last.pt")["config"]["optimizer"] == "adamw"
+    (out / "comparison.md").unlink()
+    r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and (out / "comparison.md").read_text() == text, r.stderr[-2000:]
+
+
 def test_train_refusals(tiny_store, tmp_path):
     from training import CheckpointError
 

@@ -82,14 +82,16 @@ def _cmd_report(a):
 
     from factory.figures import render_docs
 
+    from .compare import compare_report
     from .datascale import data_scale_report
     from .study import combined_folders, combined_report, index_reports, study_folders, study_report
 
     dirs = a.dirs or study_folders("reports")
     data = [] if a.dirs else study_folders("reports", "data")
-    if not dirs and not data and not Path("docs/figures").is_dir():
-        raise ValueError("no study folders under reports/ (folders with a study.json) and no "
-                         "docs/figures/; name the study folders")
+    compared = [] if a.dirs else sorted(f.parent for f in Path("reports").glob("*/compare.json"))
+    if not dirs and not data and not compared and not Path("docs/figures").is_dir():
+        raise ValueError("no report folders under reports/ (with a study.json or compare.json) and "
+                         "no docs/figures/; name the study folders")
     for d in dirs:
         print(study_report(d))
     # named folders: one combined report over them; none named: every combined report again
@@ -98,15 +100,17 @@ def _cmd_report(a):
     if not a.dirs:  # every committed report: also the data-scale studies, figures and the index
         for d in data:
             print(data_scale_report(d))
+        for d in compared:
+            print(compare_report(d))
         if Path("docs/figures").is_dir():
             print(render_docs("docs"))
         print(index_reports("reports"))
 
 
 def register(sub) -> None:
-    """Add ``train``, ``evaluate``, ``study`` and ``report`` to the ``factory`` subcommands, and
+    """Add ``train``, ``evaluate``, ``compare``, ``study`` and ``report`` to the ``factory`` subcommands, and
     ``--train STORE`` (training and prediction rates) to ``factory bench``."""
-    for add in (_add_train, _add_evaluate, _add_study, _add_report, _extend_bench):
+    for add in (_add_train, _add_evaluate, _add_compare, _add_study, _add_report, _extend_bench):
         add(sub)
 
 
@@ -234,6 +238,33 @@ def _add_evaluate(sub) -> None:
     e.add_argument("--no-timing", action="store_true", help="skip the prediction timing")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_evaluate)
+
+
+def _add_compare(sub) -> None:
+    from .compare import VARIANTS
+
+    c = sub.add_parser(
+        "compare", help="the paper's network and ours on one store, the same training budget each",
+        description="Train each --variant (a model and its recipe) for --minutes on STORE, evaluate "
+                    "each on its eval split and write comparison.md (one row per model) into --out. "
+                    "Finished variants are kept, so rerunning adds the missing ones.")
+    c.add_argument("store", help="a store written by factory build")
+    c.add_argument("--minutes", type=float, default=5.0, help="training budget per model (default: 5)")
+    c.add_argument("--out", default="reports/compare", help="report folder (default: reports/compare)")
+    c.add_argument("--variant", action="append", choices=list(VARIANTS),
+                   help="repeat; default: all of them")
+    c.add_argument("--patience", type=int, default=100, help="early stop (default: 100, the paper's)")
+    c.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto)")
+    c.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the models')")
+    c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    c.set_defaults(func=_cmd_compare)
+
+
+def _cmd_compare(a):
+    from .compare import VARIANTS, compare
+
+    print(compare(a.store, a.minutes, a.out, a.device, patience=a.patience,
+                  variants=tuple(a.variant or VARIANTS), hidden=a.hidden, progress=not a.no_progress))
 
 
 def _add_study(sub) -> None:
