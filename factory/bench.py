@@ -17,6 +17,7 @@ import logging
 import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,7 +33,7 @@ from .spec import BuildSpec
 log = logging.getLogger(__name__)
 
 __all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
-           "space_usage", "space_usage_table"]
+           "space_usage", "space_usage_table", "revision_diff", "revision_table"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -330,3 +331,56 @@ def space_usage_table(names, device: str = "auto", samples: int = 256) -> str:
         rows.append([name, r["samples"], f"{r['usage_pct']:.1f}", r["paper_pct"], curve, f"{r['seconds']:.0f}"])
     return markdown_table(rows, ["robot", "samples", "space usage %", "paper %",
                                  "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "lrrrlr")
+
+
+_CHILD = """
+import sys, numpy as np, torch, warp as wp
+torch.set_num_threads(1)
+wp.config.quiet = True
+from factory.pipeline import Generator
+from factory.spec import BuildSpec
+robot, n, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+np.save(out, Generator(BuildSpec(robot=robot, samples=n), "cpu").compute(0, n)[2])
+"""
+
+
+def _checkout_compute(root: Path, robot: str, n: int, out: str) -> np.ndarray:
+    """Samples ``0..n-1`` of ``robot`` (seed 0, its Table II dt) packed, computed on the CPU by
+    the checkout at ``root`` in its own process."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    subprocess.run([sys.executable, "-c", _CHILD, robot, str(n), out], cwd=root, env=env, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return np.load(out)
+
+
+def revision_diff(old, names, samples: int = 256, jobs: int | None = None) -> list[dict]:
+    """Voxels per sample that differ between this checkout's generator and the one of the
+    checkout at ``old``, per preset at its Table I grid (kuka80: a quarter of ``samples``)."""
+    import tempfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    here, old = Path(__file__).resolve().parents[1], Path(old).resolve()
+    n = {r: samples if r != "kuka80" else max(1, samples // 4) for r in names}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(jobs or os.cpu_count()) as pool:
+        futs = {(r, k): pool.submit(_checkout_compute, root, r, n[r], f"{tmp}/{r}-{k}.npy")
+                for r in names for k, root in (("new", here), ("old", old))}
+        for r in names:
+            new, before = (np.unpackbits(futs[r, k].result(), axis=1) for k in ("new", "old"))
+            diff = new != before
+            rows.append({**_row(r, "cpu", n[r], float(diff.sum() / n[r]), "voxels changed per sample "
+                                "against the older checkout"), "unit": "voxels",
+                         "voxels_on": int(new.sum()), "voxels_changed": int(diff.sum()),
+                         "samples_changed": int(diff.any(1).sum())})
+    return rows
+
+
+def revision_table(rows: list[dict]) -> str:
+    body = [[r["robot"], r["samples"], f"{r['voxels_on']:,}", f"{r['voxels_changed']:,}", f"{r['value']:.3f}",
+             r["samples_changed"]] for r in rows]
+    return markdown_table(body, ["robot", "samples", "voxels on (new)", "voxels changed", "per sample",
+                                 "samples changed"], "lrrrrr")
+

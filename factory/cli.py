@@ -167,8 +167,18 @@ def _cmd_verify(a):
 
 
 def _cmd_bench(a):
-    from .bench import bench, dt_table, space_usage_table
+    from .bench import bench, dt_table, revision_diff, revision_table, space_usage_table
 
+    if a.revision_diff:
+        from robots import PRESETS
+
+        rows = revision_diff(a.revision_diff, a.robot or list(PRESETS), a.samples or 256)
+        print(revision_table(rows))
+        if a.json:
+            from .figures import write_figures
+
+            write_figures(a.json, rows)
+        return
     if a.dt_study or a.space_usage:
         from robots import PRESETS
 
@@ -232,6 +242,9 @@ def _build_parser():
                         "robot (default every preset; --samples default 256)")
     b.add_argument("--space-usage", action="store_true",
                    help="instead: Table I's space usage per robot from --samples samples")
+    b.add_argument("--revision-diff", metavar="CHECKOUT",
+                   help="instead: voxels per sample that differ from the generator of the older "
+                        "checkout at CHECKOUT, per robot (default every preset; --samples default 256; CPU)")
     b.add_argument("--out", help="append the table (Markdown) to this file")
     b.add_argument("--json", help="write the rows, card, commit and command to this JSON file "
                                   "(docs/figures/*.json: 'factory report' renders docs/figures.md)")

@@ -445,3 +445,15 @@ def test_store_robot_round_trips_the_written_attribute(reference):
     assert r.voxels * 1 == int(np.prod(r.shape)) and (r.voxels + 7) // 8 == reference.occupancy.shape[1]
     with pytest.raises(ValueError, match="joint limits"):
         StoreRobot.from_attrs({**written, "lower": written["lower"][:-1]})
+
+
+def test_revision_diff_of_a_checkout_against_itself():
+    """factory bench --revision-diff: another checkout's samples come from its own process; this
+    checkout against itself changes no voxel, and its voxels on are those computed here."""
+    from factory.bench import revision_diff
+
+    root = Path(__file__).resolve().parents[1]
+    (row,) = revision_diff(root, ["planar"], samples=2, jobs=2)
+    here = Generator(BuildSpec(robot="planar", samples=2), "cpu").compute(0, 2)[2]
+    assert row["voxels_changed"] == 0 == row["samples_changed"] and row["value"] == 0
+    assert row["voxels_on"] == int(np.unpackbits(here, axis=1).sum()) > 0
