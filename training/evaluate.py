@@ -22,6 +22,7 @@ import torch
 
 from evaluation import CollisionCounts, ErrorDistances, ThresholdCounts, write_report
 from factory.devices import card, resolve_device
+from factory.files import atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
@@ -180,7 +181,7 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
                        collisions=hits)
     row.update({"checkpoint": str(checkpoint), "dataset": str(path), "report": str(out),
                 "eval_samples": len(ds.split()[1])})
-    (out / "summary.json").write_text(json.dumps(row, indent=2, default=str))
+    atomic_write_text(out / "summary.json", json.dumps(row, indent=2, default=str))  # last: marks it done
     return row
 
 

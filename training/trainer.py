@@ -26,7 +26,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ import torch.nn.functional as F
 
 from factory.devices import resolve_device
 from factory.distributed import join
+from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model
@@ -328,9 +328,8 @@ class RunFolder:
             self.tb.add_scalar("loss/eval", row["eval_loss"], row["epoch"])
 
     def save(self, name: str, state: dict) -> None:
-        tmp = self.path / f".{name}.tmp"
-        torch.save(state, tmp)
-        os.replace(tmp, self.path / name)
+        with atomic_file(self.path / name) as f:
+            torch.save(state, f)
 
     def close(self) -> None:
         if self.tb is not None:
@@ -533,5 +532,5 @@ def _finish(p: _Parts, st: _State, summary: dict) -> dict:
     if run.is_main and st.history:
         _plot_curve(st.history, run.path / "curve.png",
                     f"{ds.spec.robot}: {cfg.model} ({cfg.loss}), {len(ds.split()[0])} training samples")
-        (run.path / "summary.json").write_text(json.dumps(summary, indent=2))
+        atomic_write_text(run.path / "summary.json", json.dumps(summary, indent=2))  # marks the run finished
     return summary
