@@ -224,8 +224,8 @@ def _build_parser():
     v.add_argument("--device", default="auto")
     v.add_argument("--seed", type=int, default=0, help="which samples --recompute picks")
     v.set_defaults(func=_cmd_verify)
-    b = sub.add_parser("bench", help="kernel samples/s per robot and device, with a naive "
-                                     "reference in the same run")
+    b = sub.add_parser("bench", help="kernel and build samples/s per robot and device (a naive "
+                                     "reference beside them); --train: training and prediction")
     b.add_argument("--robot", action="append", help="preset(s); default sawyer")
     b.add_argument("--device", action="append", help="device(s); default: cpu and cuda if present")
     b.add_argument("--samples", type=int, default=None, help="samples per measurement")

@@ -307,7 +307,8 @@ def _add_study(sub) -> None:
 
 def _add_report(sub) -> None:
     r = sub.add_parser(
-        "report", help="write the study reports again from their folders, and one over them all",
+        "report", help="write every report again from its folder (studies, comparisons, the "
+                       "combined one, docs/figures.md)",
         description="Regenerates each 'factory study' folder's report.md and figures from what the "
                     "folder holds (study.json, per-robot summaries), then joins them: Table I-III "
                     "rows of every robot, F1 against grid size (resolution set) and against space "
