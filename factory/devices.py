@@ -10,7 +10,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-__all__ = ["resolve_device", "card", "git_commit"]
+__all__ = ["resolve_device", "card", "git_commit", "command_line"]
 
 
 def resolve_device(device: str) -> str:
@@ -46,6 +46,14 @@ def card(device: str) -> str:
     import platform
 
     return f"CPU {platform.processor() or platform.machine()}"
+
+
+def command_line() -> str:
+    """The ``factory`` command this process runs, as a user would type it again."""
+    import shlex
+    import sys
+
+    return "factory " + shlex.join(sys.argv[1:])
 
 
 def git_commit() -> str:

@@ -9,14 +9,12 @@ figure names its card, commit and command and none is typed by hand.
 from __future__ import annotations
 
 import json
-import shlex
-import sys
 import time
 from pathlib import Path
 
 from tabulate import tabulate
 
-from .devices import git_commit
+from .devices import command_line, git_commit
 from .files import atomic_write_text
 
 __all__ = ["write_figures", "render_figures", "render_docs", "format_value", "markdown_table"]
@@ -29,7 +27,7 @@ def write_figures(path, rows: list[dict], command: str | None = None) -> Path:
         missing = {"figure", "value", "card"} - set(r)
         if missing:
             raise ValueError(f"Expected a figure row with {sorted(missing)}. Got {sorted(r)}")
-    record = {"command": command or "factory " + shlex.join(sys.argv[1:]), "commit": git_commit(),
+    record = {"command": command or command_line(), "commit": git_commit(),
               "date": time.strftime("%Y-%m-%d"), "rows": rows}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

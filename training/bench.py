@@ -85,8 +85,7 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     ds = open_for_training(path)
     robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
     net = build_model(model, dof, tuple(ds.grid_shape)).to(device)
-    recipe = VARIANTS.get(model, {"model": model})
-    cfg = TrainConfig(dataset=path, **{**recipe, **({} if batch is None else {"batch": batch})})
+    cfg = TrainConfig(dataset=path, **{**VARIANTS[model], **({} if batch is None else {"batch": batch})})
     batch = cfg.batch
     base = {"robot": robot, "device": device, "card": card(device)}
     train = step_rate(net, cfg, dof=dof, voxels=voxels, device=device, steps=steps)

@@ -13,17 +13,16 @@ def _cmd_train(a):
     from .compare import VARIANTS
     from .trainer import TrainConfig, train
 
-    recipe = dict(VARIANTS[a.recipe]) if a.recipe else {}
-    model = a.model or recipe.pop("model", "paper")
-    recipe.pop("model", None)
+    recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
                                         "warmup", "decay_epochs", "amp") if getattr(a, k) is not None}
+    model = a.model or recipe.get("model", "paper")
     cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
-                      model=model, epochs=a.epochs, patience=a.patience, seed=a.seed, device=a.device,
+                      epochs=a.epochs, patience=a.patience, seed=a.seed, device=a.device,
                       workers=a.workers, in_memory=a.in_memory, max_minutes=a.max_minutes,
                       pos_weight=a.pos_weight, hidden=a.hidden, save_every=a.save_every, resume=a.resume,
                       overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32,
-                      **{**recipe, **given})
+                      **{**recipe, **given, "model": model})
     summary = train(cfg)
     if summary["rank"] == 0:
         print(json.dumps(summary, indent=2))
@@ -48,12 +47,11 @@ def _cmd_evaluate(a):
 
 
 def _cmd_study(a):
-    import shlex
-    import sys
+    from factory.devices import command_line
 
     from .study import StudyConfig, run_study
 
-    command = "factory " + shlex.join(sys.argv[1:])
+    command = command_line()
     if a.study == "data":
         return _cmd_data_scale(a, command)
     if a.sizes or a.models or a.eval_samples:

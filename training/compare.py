@@ -35,8 +35,7 @@ VARIANTS = {"paper": dict(model="paper"),
 def compare(store: str, minutes: float, out: str, device: str = "auto", *, patience: int = 100,
             variants=tuple(VARIANTS), hidden=None, progress: bool = True, command: str | None = None) -> Path:
     """Train and evaluate ``variants`` (finished ones are kept), then :func:`compare_report`."""
-    import shlex
-    import sys
+    from factory.devices import command_line
 
     from .study import write_run_record
 
@@ -49,7 +48,7 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
                               hidden=hidden, progress=progress, **VARIANTS[name]))
         if not (root / name / "summary.json").exists():
             evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
-            write_run_record(root / name, device, command or "factory " + shlex.join(sys.argv[1:]))
+            write_run_record(root / name, device, command or command_line())
     done = [v for v in VARIANTS if (root / v / "summary.json").exists()]
     atomic_write_text(root / "compare.json", json.dumps(
         {"store": store, "minutes": minutes, "patience": patience, "variants": done}, indent=1) + "\n")

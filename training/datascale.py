@@ -136,7 +136,7 @@ def data_scale_report(root) -> Path:
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
-    lines += [f"- {m}: " + ", ".join(f"{k} {v}" for k, v in recipe.items() if k != "model")
+    lines += [f"- {m}: " + ", ".join(f"{k} {v}" for k, v in recipe.items())
               for m, recipe in s.get("recipes", {}).items()] + [""]
     body = [[r["model"], f"{r['size']:,}", r["epochs"], r["stopped"], f"{r['seconds']:.0f}", _num(r["rate"], ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),

@@ -40,27 +40,22 @@ def _mlp(sizes, final_relu=True):
 
 
 class PaperFC(nn.Module):
+    """Fully connected, ReLU after every layer (the output too, unless the class gives logits)."""
+
     logits = False
 
     def __init__(self, in_dim: int, voxels: int, hidden=(500, 1000, 2000, 4000)):
         super().__init__()
-        self.net = _mlp([in_dim, *hidden, voxels], final_relu=True)
+        self.net = _mlp([in_dim, *hidden, voxels], final_relu=not self.logits)
 
     def forward(self, x):
         return self.net(x)
 
 
-class LogitFC(nn.Module):
-    """Fully connected, ReLU between layers, logits out."""
+class LogitFC(PaperFC):
+    """The paper's FC network ending in logits (no output ReLU)."""
 
     logits = True
-
-    def __init__(self, in_dim: int, voxels: int, hidden=(500, 1000, 2000, 4000)):
-        super().__init__()
-        self.net = _mlp([in_dim, *hidden, voxels], final_relu=False)
-
-    def forward(self, x):
-        return self.net(x)
 
 
 class PaperDeconv(nn.Module):
