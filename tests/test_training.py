@@ -181,7 +181,7 @@ def test_device_split_same_batches_on_each_device(tiny_store, device):
         np.testing.assert_array_equal(yb.cpu().numpy().astype(bool), want)
 
 
-@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no")])
+@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no"), ("kin", "no")])
 def test_loss_falls(tiny_store, tmp_path, model, in_memory, device):
     """The trainer learns the tiny store on each device (fused Adam and TF32 on CUDA)."""
     s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,
@@ -292,18 +292,25 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
 
     out = tmp_path / "reports" / "cmp"
 
-    def run(*variants):
-        cmd = [sys.executable, "-m", "factory", "compare", tiny_store, "--minutes", "0.01", "--hidden", "16",
+    def run(*variants, minutes="0.01"):
+        cmd = [sys.executable, "-m", "factory", "compare", tiny_store, "--minutes", minutes, "--hidden", "16",
                "--device", "cpu", "--no-progress", "--out", str(out)]
         for v in variants:
             cmd += ["--variant", v]
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+
+    def ok(r):
         assert r.returncode == 0, r.stderr[-2000:]
 
-    run("paper")
+    ok(run("paper"))
     stamp = (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns
-    run("fc")
+    ok(run("fc"))
     assert (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns == stamp
+    settings = (out / "compare.json").read_text()
+    r = run("conv", minutes="0.02")  # another budget over the folder: refused, nothing touched
+    assert r.returncode != 0 and "minutes: 0.01 there vs 0.02 asked" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert (out / "compare.json").read_text() == settings and not (out / "runs" / "conv").exists()
     text = (out / "comparison.md").read_text()
     rows = {r[0]: r for r in table_rows(text)}
     for v in ("paper", "fc"):
@@ -591,3 +598,56 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0 and (out / "report.md").read_text() == text, r.stderr[-2000:]
     assert "[data-scale](data-scale/report.md)" in (tmp_path / "reports" / "README.md").read_text()
+
+
+def test_kin_keypoints_are_the_link_box_corners_placed_by_yourdfpy():
+    """The kin model's inputs: every link's box corners at 5 poses of the joint-space line,
+    against an independent FK (yourdfpy on the preset's URDF), in grid coordinates."""
+    import itertools
+
+    import yourdfpy
+
+    from factory import BuildSpec
+    from factory.kinematics import Keypoints
+    from robots import load_robot, sample_pairs
+
+    robot = load_robot("ur3")
+    kp = Keypoints(BuildSpec(robot="ur3", samples=10), poses=5)
+    c0, c1 = sample_pairs(robot, seed=5, start=0, count=3)
+    x = np.concatenate([(c - robot.lower) / (robot.upper - robot.lower) * 2 - 1 for c in (c0, c1)], axis=1)
+    got = kp(torch.from_numpy(x).float()).double().numpy().reshape(3, 5, len(robot.link_names), 8, 3)
+    g = robot.grid
+    half = np.asarray(g.shape) * g.voxel / 2
+    urdf = yourdfpy.URDF.load(str(robot.tree.path), build_scene_graph=True, load_meshes=False)
+    for b, k in itertools.product(range(3), range(5)):
+        q = c0[b] + k / 4 * (c1[b] - c0[b])
+        urdf.update_cfg({**{n: 0.0 for n in urdf.actuated_joint_names}, **dict(zip(robot.joint_names, q))})
+        for i, (link, mesh) in enumerate(zip(robot.link_names, robot.meshes)):
+            T = urdf.get_transform(link, robot.spec.base)
+            corners = np.array(list(itertools.product(*np.asarray(mesh.bounds).T)))
+            want = (corners @ T[:3, :3].T + T[:3, 3] - (np.asarray(g.origin) + half)) / half
+            np.testing.assert_allclose(np.sort(got[b, k, i], axis=0), np.sort(want, axis=0), atol=2e-5)
+    with pytest.raises(ValueError, match="inputs of shape"):
+        kp(torch.zeros(2, 5))
+
+
+def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
+    """kin under its recipe: trained, reloaded from best.pt (its FK rebuilt from the
+    checkpoint's spec: the same outputs as the network it saved), scored."""
+    from training.compare import VARIANTS
+    from training.evaluate import evaluate, load_model
+    from training.models import build_model
+
+    run = tmp_path / "kin"
+    train(TrainConfig(dataset=tiny_store, out=str(run), epochs=3, hidden=(16, 16), device="cpu",
+                      progress=False, **{**VARIANTS["kin"], "batch": 8, "warmup": 2}))
+    model, ck = load_model(run)
+    ds = open_dataset(tiny_store)
+    again = build_model("kin", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec)
+    again.load_state_dict(ck["model_state"])
+    x = torch.rand(4, 2 * ds.robot.dof) * 2 - 1
+    torch.testing.assert_close(model(x), again.eval()(x), rtol=0, atol=0)
+    row = evaluate(str(run), tiny_store, out=str(tmp_path / "e"), device="cpu", progress=False, timing=False)
+    assert 0 <= row["best_f1_pct"] <= 100
+    with pytest.raises(ValueError, match="needs the store's build spec"):
+        build_model("kin", ds.robot.dof, ds.robot.shape)

@@ -84,7 +84,7 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     device = resolve_device(device)
     ds = open_for_training(path)
     robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
-    net = build_model(model, dof, tuple(ds.grid_shape)).to(device)
+    net = build_model(model, dof, tuple(ds.grid_shape), spec=ds.spec).to(device)
     cfg = TrainConfig(dataset=path, **{**VARIANTS[model], **({} if batch is None else {"batch": batch})})
     batch = cfg.batch
     base = {"robot": robot, "device": device, "card": card(device)}

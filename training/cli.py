@@ -170,13 +170,14 @@ def _add_train(sub) -> None:
     t.add_argument("--model", choices=MODELS, default=None,
                    help="default: paper, or the --recipe's. paper: FC [500,1000,2000,4000] (deconv "
                         "decoder for 80^3); fc: the same widths with logits (ours; train it with "
-                        "--recipe fc); conv: a 3D transposed-convolution decoder")
+                        "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
+                        "(--recipe kin); conv: a 3D transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
                    help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
                         "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
                         "wd 0.01, 100 warm-up steps, cosine to zero at the budget, bf16)")
     t.add_argument("--loss", choices=LOSSES, default=None,
-                   help="default mse for paper, bce for fc, bce_dice for conv; conservative = BCE with "
+                   help="default mse for paper, bce for fc and kin, bce_dice for conv; conservative = BCE with "
                         "--pos-weight on occupied voxels (few false negatives)")
     t.add_argument("--epochs", type=int, default=100_000,
                    help="upper bound on epochs (default: 100000; early stop or --max-minutes end runs first)")
@@ -295,7 +296,7 @@ def _add_study(sub) -> None:
                         "one GPU several paper networks train faster together (default: 1)")
     s.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="data: training-set sizes (default 10000 100000 1000000)")
-    s.add_argument("--models", nargs="+", choices=("paper", "fc", "conv"), default=None,
+    s.add_argument("--models", nargs="+", choices=MODELS, default=None,
                    help="data: the models compared, each with its recipe (default: paper fc)")
     s.add_argument("--eval-samples", type=int, default=None,
                    help="data: the fixed eval set every run is scored on (default 10000)")

@@ -24,10 +24,13 @@ __all__ = ["VARIANTS", "compare", "compare_report"]
 
 # The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
 # widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
-# at the budget, bfloat16 autocast); the conv decoders use lr 1e-3.
+# at the budget, bfloat16 autocast); kin is fc with the motion's FK keypoints as inputs, under fc's
+# recipe; the conv decoders use lr 1e-3.
 VARIANTS = {"paper": dict(model="paper"),
             "fc": dict(model="fc", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
                        schedule="cosine", warmup=100, amp="bf16"),
+            "kin": dict(model="kin", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
+                        schedule="cosine", warmup=100, amp="bf16"),
             "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 
@@ -40,6 +43,9 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
     from .study import write_run_record
 
     root = Path(out)
+    settings = {"store": store, "minutes": minutes, "patience": patience,
+                "hidden": None if hidden is None else list(hidden)}
+    _check_settings(root, settings)
     for name in variants:
         run = root / "runs" / name
         if not (run / "summary.json").exists():
@@ -50,9 +56,21 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
             evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
             write_run_record(root / name, device, command or command_line())
     done = [v for v in VARIANTS if (root / v / "summary.json").exists()]
-    atomic_write_text(root / "compare.json", json.dumps(
-        {"store": store, "minutes": minutes, "patience": patience, "variants": done}, indent=1) + "\n")
+    atomic_write_text(root / "compare.json", json.dumps({**settings, "variants": done}, indent=1) + "\n")
     return compare_report(root)
+
+
+def _check_settings(root: Path, want: dict) -> None:
+    """Refuse a folder whose ``compare.json`` was written with other settings (its variants
+    were trained on another store or budget; nothing there is touched)."""
+    path = root / "compare.json"
+    if not path.exists():
+        return
+    have = json.loads(path.read_text())
+    diff = [f"{k}: {have.get(k)!r} there vs {v!r} asked" for k, v in want.items() if have.get(k) != v]
+    if diff:
+        raise ValueError(f"{root}: a comparison made with other settings ({'; '.join(diff)}); rerun "
+                         "with its settings or choose another --out")
 
 
 def compare_report(root) -> Path:

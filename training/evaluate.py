@@ -35,7 +35,8 @@ def load_model(checkpoint, device="cpu"):
     """(model in eval mode, checkpoint dict) from a run folder (its best.pt) or a .pt file."""
     ck = load_checkpoint(checkpoint, map_location=device)
     c = ck["config"]
-    model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"))
+    model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"),
+                        ck["dataset"]["spec"])
     model.load_state_dict(ck["model_state"])
     return model.to(device).eval(), ck
 

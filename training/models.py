@@ -10,6 +10,11 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
 - ``fc``: ours, the paper's FC widths ending in logits (no output ReLU), for BCE; its recipe
   (``training.compare.VARIANTS["fc"]``: batch 1024, AdamW 1e-3 with a cosine to zero, bfloat16
   autocast) trains it at many times the paper recipe's samples/s.
+- ``kin``: ours, ``fc`` fed also the motion's keypoints by the robot's own FK (the link box
+  corners of 5 poses along c0 -> c1, :class:`factory.kinematics.Keypoints`, in grid
+  coordinates): the network starts from where the links are instead of learning the
+  kinematics; the FK runs inside ``forward`` (float32, no gradient). Built with ``spec``, the
+  store's build spec (a checkpoint's ``dataset.spec``).
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -25,9 +30,10 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["PaperFC", "LogitFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
+__all__ = ["PaperFC", "LogitFC", "KinFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
 
-MODELS = ("paper", "fc", "conv")
+MODELS = ("paper", "fc", "kin", "conv")
+KIN_POSES = 5  # poses per motion whose keypoints ``kin`` takes
 
 
 def _mlp(sizes, final_relu=True):
@@ -56,6 +62,20 @@ class LogitFC(PaperFC):
     """The paper's FC network ending in logits (no output ReLU)."""
 
     logits = True
+
+
+class KinFC(nn.Module):
+    """``fc`` over (x, keypoints(x)): ``keypoints`` maps (B, in_dim) to (B, keypoints.features)."""
+
+    logits = True
+
+    def __init__(self, in_dim: int, voxels: int, keypoints, hidden=(500, 1000, 2000, 4000)):
+        super().__init__()
+        self.keypoints = keypoints
+        self.net = _mlp([in_dim + keypoints.features, *hidden, voxels], final_relu=False)
+
+    def forward(self, x):
+        return self.net(torch.cat([x, self.keypoints(x).to(x.dtype)], dim=1))
 
 
 class PaperDeconv(nn.Module):
@@ -103,8 +123,9 @@ class ConvDecoder(nn.Module):
         return v[:, :X, :Y, :Z].reshape(x.shape[0], -1)
 
 
-def build_model(name: str, dof: int, grid_shape, hidden=None) -> nn.Module:
-    """``hidden`` overrides the fully connected widths (tests use small ones)."""
+def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None) -> nn.Module:
+    """``hidden`` overrides the fully connected widths (tests use small ones); ``spec`` (the
+    store's build spec, a ``BuildSpec`` or its dict) is what ``kin`` computes keypoints of."""
     grid_shape = tuple(int(s) for s in grid_shape)
     voxels = math.prod(grid_shape)
     kw = {} if hidden is None else {"hidden": tuple(hidden)}
@@ -114,6 +135,12 @@ def build_model(name: str, dof: int, grid_shape, hidden=None) -> nn.Module:
         return PaperFC(2 * dof, voxels, **kw)
     if name == "fc":
         return LogitFC(2 * dof, voxels, **kw)
+    if name == "kin":
+        if spec is None:
+            raise ValueError("The kin model needs the store's build spec (its robot's FK)")
+        from factory.kinematics import Keypoints
+
+        return KinFC(2 * dof, voxels, Keypoints(spec, KIN_POSES), **kw)
     if name == "conv":
         return ConvDecoder(2 * dof, grid_shape, **kw)
     raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")

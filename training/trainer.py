@@ -91,7 +91,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.loss is None:
-            object.__setattr__(self, "loss", {"paper": "mse", "fc": "bce"}.get(self.model, "bce_dice"))
+            object.__setattr__(self, "loss", {"paper": "mse", "fc": "bce", "kin": "bce"}.get(self.model, "bce_dice"))
         if self.loss not in LOSSES:
             raise ValueError(f"Expected --loss one of {', '.join(LOSSES)}. Got {self.loss!r}")
         if self.model == "paper" and self.loss != "mse":
@@ -459,7 +459,7 @@ def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
     ds = open_for_training(cfg.dataset)
     run = RunFolder(cfg, is_main=rank == 0)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden).to(device)
+    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden, ds.spec).to(device)
     opt = make_optimizer(cfg, model, device)
     st = _State()
     ck = run.resume_state(ds.spec, device)

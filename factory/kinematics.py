@@ -1,0 +1,74 @@
+"""Keypoints of a motion by the robot's own forward kinematics, as network inputs.
+
+    kp = Keypoints(spec, poses=5)                  # spec: the store's BuildSpec
+    feats = kp(x)                                  # x: (B, 2*dof) normalized (c0, c1)
+
+For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
+store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
+8 corners of every link's bounding box (in its own frame) are placed in the world by FK and
+expressed in grid coordinates scaled to [-1, 1] over the grid's extent. ``feats`` is
+``(B, poses * links * 8 * 3)`` float32. The inputs ``x`` are the training inputs: each joint
+mapped linearly from its limits to [-1, 1] (``training.data``).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import torch
+
+from robots import link_poses
+
+from .pipeline import robot_for
+from .spec import BuildSpec
+
+__all__ = ["Keypoints"]
+
+
+class Keypoints:
+    """Box-corner keypoints of ``poses`` poses per motion (FK in float32 on ``x``'s device)."""
+
+    def __init__(self, spec: BuildSpec | dict, poses: int = 5):
+        spec = BuildSpec.from_dict(spec) if isinstance(spec, dict) else spec
+        if poses < 2:
+            raise ValueError(f"Expected at least 2 poses per motion (its two ends). Got {poses}")
+        self.poses = int(poses)
+        self._cpu = robot_for(spec, "cpu")
+        self._robots = {}
+        r = self._cpu
+        corners = []
+        for m in r.meshes:
+            lo, hi = np.asarray(m.bounds, np.float64)
+            corners.append([[hi[i] if b else lo[i] for i, b in enumerate(bits)] + [1.0]
+                            for bits in itertools.product((0, 1), repeat=3)])
+        self._corners = torch.tensor(corners, dtype=torch.float32)  # (L, 8, 4), homogeneous
+        g = r.grid
+        extent = np.asarray(g.shape, np.float64) * g.voxel
+        self._centre = torch.tensor(np.asarray(g.origin) + extent / 2, dtype=torch.float32)
+        self._half = torch.tensor(extent / 2, dtype=torch.float32)
+        self._lo = torch.tensor(r.lower, dtype=torch.float32)
+        self._span = torch.tensor(r.upper - r.lower, dtype=torch.float32)
+        self.dof = r.dof
+        self.features = self.poses * len(r.meshes) * 8 * 3
+
+    def _on(self, device: torch.device):
+        if device not in self._robots:
+            import copy
+
+            robot = copy.copy(self._cpu).to(device, torch.float32)
+            consts = [t.to(device) for t in (self._corners, self._centre, self._half, self._lo, self._span)]
+            self._robots[device] = (robot, *consts)
+        return self._robots[device]
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[1] != 2 * self.dof:
+            raise ValueError(f"Expected inputs of shape (B, {2 * self.dof}). Got {tuple(x.shape)}")
+        robot, corners, centre, half, lo, span = self._on(x.device)
+        with torch.autocast(x.device.type, enabled=False):
+            q = lo + (x.float().view(-1, 2, self.dof) + 1) * 0.5 * span  # (B, 2, dof): joint values
+            path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
+            P = link_poses(robot, path)  # (B, K, L, 4, 4)
+            pts = torch.einsum("bklij,lcj->bklci", P[..., :3, :], corners)  # (B, K, L, 8, 3)
+            return ((pts - centre) / half).reshape(x.shape[0], -1)
