@@ -25,7 +25,7 @@ import warp as wp
 
 from kernels import pack_bits, swept_occupancy
 
-from .devices import card
+from .devices import card, resolve_device
 from .figures import format_value, markdown_table, write_figures
 from .pipeline import Generator
 from .spec import BuildSpec
@@ -33,7 +33,7 @@ from .spec import BuildSpec
 log = logging.getLogger(__name__)
 
 __all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
-           "space_usage", "space_usage_table", "revision_diff", "revision_table"]
+           "space_usage", "space_usage_rows", "space_usage_table", "revision_diff", "revision_table"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -270,9 +270,9 @@ def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> di
 
 
 def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample: int = 16,
-                chunk: int = 2000, progress: bool = False) -> dict:
+                chunk: int = 2000, progress: bool = False, semantics: str = "overlap") -> dict:
     """Table I's space usage: the fraction of the grid that the union of ``samples`` swept
-    volumes covers. The union over samples is the union over all their poses, so the poses of
+    volumes covers (voxels on by ``semantics``). The union over samples is the union over all their poses, so the poses of
     a chunk of samples go to the kernel as one long sweep; ``steps_per_sample`` evenly spaced
     steps of each sample (endpoints included) stand for its whole path. The ``0`` entry of
     ``curve`` shows convergence: usage after 1/16, 1/8, ... 1 of the samples."""
@@ -280,7 +280,7 @@ def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample
 
     from robots import link_poses, sample_pairs
 
-    gen = Generator(BuildSpec(robot=name, samples=1), device)
+    gen = Generator(BuildSpec(robot=name, samples=1, semantics=semantics), device)
     robot, S = gen.robot, min(steps_per_sample, gen.steps)
     idx = torch.as_tensor(np.linspace(0, gen.steps - 1, S).round().astype(np.int64))
     union = None
@@ -297,14 +297,14 @@ def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample
         P = link_poses(robot, q).float().reshape(1, n * S, len(gen.meshes), 4, 4).contiguous()
         if P.is_cuda:
             torch.cuda.synchronize(P.device)
-        occ = swept_occupancy(gen.meshes, P, gen.grid).numpy()[0].astype(bool)
+        occ = swept_occupancy(gen.meshes, P, gen.grid, semantics).numpy()[0].astype(bool)
         union = occ if union is None else union | occ
         bar.update(n)
         for m in sorted(marks):
             if b < m <= b + n:
                 curve[m] = 100.0 * float(union.mean())
     bar.close()
-    return {"robot": name, "samples": samples, "steps_per_sample": S,
+    return {"robot": name, "samples": samples, "steps_per_sample": S, "semantics": semantics,
             "usage_pct": 100.0 * float(union.mean()), "paper_pct": robot.spec.space_usage_paper,
             "curve": curve, "seconds": time.perf_counter() - t0}
 
@@ -322,15 +322,30 @@ def dt_table(names, device: str = "auto", samples: int = 256) -> str:
                           "lrrrrrlr")
 
 
-def space_usage_table(names, device: str = "auto", samples: int = 256) -> str:
-    """:func:`space_usage` for each preset in ``names`` (Table I), as a Markdown table."""
+def space_usage_rows(names, device: str = "auto", samples: int = 256, semantics: str = "overlap",
+                     steps_per_sample: int = 16) -> list[dict]:
+    """:func:`space_usage` for each preset in ``names``, as figure rows (``--json``)."""
+    from .devices import card
+
+    device = resolve_device(device)
     rows = []
     for name in names:
-        r = space_usage(name, device, samples)
+        r = space_usage(name, device, samples, steps_per_sample, semantics=semantics)
+        rows.append({"figure": f"space usage (Table I), {name}, union of {samples:,} samples, {semantics} "
+                               f"semantics (Table I: {r['paper_pct']} %)", "value": round(r["usage_pct"], 1),
+                     "unit": "%", "card": card(device), "robot": name, "semantics": semantics,
+                     "paper": r["paper_pct"], "curve": r["curve"], "seconds": r["seconds"]})
+    return rows
+
+
+def space_usage_table(rows: list[dict]) -> str:
+    """:func:`space_usage_rows` as a Markdown table."""
+    body = []
+    for r in rows:
         curve = ", ".join(f"{v:.1f}" for _, v in sorted(r["curve"].items())[:-1])
-        rows.append([name, r["samples"], f"{r['usage_pct']:.1f}", r["paper_pct"], curve, f"{r['seconds']:.0f}"])
-    return markdown_table(rows, ["robot", "samples", "space usage %", "paper %",
-                                 "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "lrrrlr")
+        body.append([r["robot"], r["semantics"], f"{r['value']:.1f}", r["paper"], curve, f"{r['seconds']:.0f}"])
+    return markdown_table(body, ["robot", "semantics", "space usage %", "paper %",
+                                 "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "llrrlr")
 
 
 _CHILD = """

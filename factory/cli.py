@@ -167,7 +167,8 @@ def _cmd_verify(a):
 
 
 def _cmd_bench(a):
-    from .bench import bench, dt_table, revision_diff, revision_table, space_usage_table
+    from .bench import bench, dt_table, revision_diff, revision_table, space_usage_rows, space_usage_table
+    from .figures import write_figures
 
     if a.revision_diff:
         from robots import PRESETS
@@ -175,8 +176,6 @@ def _cmd_bench(a):
         rows = revision_diff(a.revision_diff, a.robot or list(PRESETS), a.samples or 256)
         print(revision_table(rows))
         if a.json:
-            from .figures import write_figures
-
             write_figures(a.json, rows)
         return
     if a.dt_study or a.space_usage:
@@ -185,7 +184,10 @@ def _cmd_bench(a):
         names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
         n = a.samples or 256
         if a.space_usage:
-            print(space_usage_table(names, device, n))
+            rows = space_usage_rows(names, device, n, a.semantics)
+            print(space_usage_table(rows))
+            if a.json:
+                write_figures(a.json, rows)
         if a.dt_study:
             print(dt_table(names, device, n))
         return
@@ -242,6 +244,9 @@ def _build_parser():
                         "robot (default every preset; --samples default 256)")
     b.add_argument("--space-usage", action="store_true",
                    help="instead: Table I's space usage per robot from --samples samples")
+    b.add_argument("--semantics", choices=("overlap", "center"), default="overlap",
+                   help="--space-usage: when a voxel is on (default overlap, the stores'; center: its "
+                        "centre inside the robot)")
     b.add_argument("--revision-diff", metavar="CHECKOUT",
                    help="instead: voxels per sample that differ from the generator of the older "
                         "checkout at CHECKOUT, per robot (default every preset; --samples default 256; CPU)")

@@ -230,6 +230,21 @@ def test_space_usage_estimate_equals_store_union(reference):
     assert 0 < fewer["usage_pct"] <= r["usage_pct"]
 
 
+def test_space_usage_by_center_semantics_equals_a_center_store(tmp_path):
+    """--semantics center: the union of a store built with center semantics, below overlap's;
+    as figure rows and a table (factory bench --space-usage --json)."""
+    from conftest import table_rows
+
+    from factory.bench import space_usage_rows, space_usage_table
+
+    center = build(_spec(semantics="center"), str(tmp_path / "c.zarr"), device="cpu", progress=False)
+    rows = space_usage_rows([ROBOT], "cpu", samples=12, semantics="center", steps_per_sample=9)
+    want = open_dataset(center.path).space_usage()
+    assert abs(rows[0]["value"] - round(want, 1)) < 1e-9 and rows[0]["unit"] == "%"
+    assert rows[0]["value"] < space_usage_rows([ROBOT], "cpu", samples=12, steps_per_sample=9)[0]["value"]
+    assert table_rows(space_usage_table(rows))[1][:3] == [ROBOT, "center", f"{want:.1f}"]
+
+
 def test_swept_mesh_separates_on_and_off_voxels():
     """Marching cubes at 0.5 puts every on-voxel centre inside and every off centre outside."""
     from factory.show import swept_mesh
