@@ -651,3 +651,22 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     assert 0 <= row["best_f1_pct"] <= 100
     with pytest.raises(ValueError, match="needs the store's build spec"):
         build_model("kin", ds.robot.dof, ds.robot.shape)
+
+
+def test_differences_from_the_paper_name_their_size_and_known_cause():
+    """A figure 5 points or more from the paper's is listed with its signed size; mico's space
+    usage with its measured cause, a figure without one as not measured; close ones are not."""
+    from training.study import difference_lines
+
+    rows = {"mico": {"space_usage_pct": 48.7, "best_f1_pct": 58.0},
+            "pr": {"space_usage_pct": 69.0, "best_f1_pct": 79.6},
+            "ur3": {"space_usage_pct": 39.3, "best_f1_pct": 70.0}}
+    lines = difference_lines(rows)
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("- mico: space usage 48.7 % against the paper's 35.1 % (+13.6 points). Most likely")
+    assert "34.6 %" in lines[0] and "{" not in lines[0]
+    assert lines[1] == "- pr: best F1 79.6 % against the paper's 97.3 % (-17.7 points). Cause not measured."
+    assert difference_lines({"ur3": rows["ur3"]})[0].startswith("- None")
+    few = difference_lines({"ur3": {"space_usage_pct": 30.0}}, {"ur3": 3000})
+    assert few == ["- ur3: space usage 30.0 % against the paper's 42.3 % (-12.3 points). Measured on 3,000 "
+                   "samples: a union of fewer than Table I's 100,000 covers less."]

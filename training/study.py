@@ -218,6 +218,52 @@ def _within3(rows: dict) -> str:
             "except kuka80 and planar): " + ", ".join(f"{n} {w:.0f} %" for n, w in zip(rows, within3)) + ".")
 
 
+DIFF_POINTS = 5.0  # a figure of ours this many points or more from the paper's is discussed
+
+# The measured cause of a known difference, by (robot, figure); the report states the size of
+# every difference from the rows, and this where it is known.
+CAUSES = {
+    ("mico", "space usage"): (
+        "Most likely the paper's Mico is smaller than ours (Kinova m1n6s200 with its hand link): the "
+        "same 100,000 samples under the voxel-centre rule, which moves the covered region's surface in "
+        "by about half a voxel, cover {mico_center} % (docs/figures/31-space-usage-center-cpu.json), near "
+        "the paper's figure; yet the paper's rule is not the centre rule, since ur3 and kuka10 under it "
+        "cover {ur3_center} % and {kuka10_center} %, far below their Table I figures, which our overlap "
+        "union matches within 4 points (docs/figures/30-space-usage-cpu.json)."),
+}
+CAUSE_FIGURES = {"mico_center": 34.6, "ur3_center": 25.4, "kuka10_center": 39.1}
+
+
+def _paper_figures(name: str) -> dict:
+    """The paper's space usage and best F1 (where its text gives one) of ``name``."""
+    out = {"space usage": paper.TABLE_I[name][3]} if name in paper.TABLE_I else {}
+    if name in paper.TEXT["f1"]:
+        out["best F1"] = paper.TEXT["f1"][name][0]
+    return out
+
+
+def difference_lines(rows: dict, samples: dict | None = None) -> list[str]:
+    """One line per figure of ``rows`` (robot -> evaluation summary) at least
+    :data:`DIFF_POINTS` from the paper's: by how much, and its measured cause where known
+    (``samples``: robot -> samples of its store; a union of fewer than the paper's 100,000
+    covers less of the workspace)."""
+    keys = {"space usage": "space_usage_pct", "best F1": "best_f1_pct"}
+    samples = samples or {}
+    lines = []
+    for name, r in rows.items():
+        for what, theirs in _paper_figures(name).items():
+            ours = r.get(keys[what])
+            if ours is None or abs(ours - theirs) < DIFF_POINTS:
+                continue
+            n = samples.get(name) or 100_000
+            few = what == "space usage" and n < 100_000 and (name, what) not in CAUSES
+            cause = (f"Measured on {n:,} samples: a union of fewer than Table I's 100,000 covers less." if few
+                     else CAUSES.get((name, what), "Cause not measured.").format(**CAUSE_FIGURES))
+            lines.append(f"- {name}: {what} {ours:.1f} % against the paper's {theirs} % "
+                         f"({ours - theirs:+.1f} points). {cause}")
+    return lines or [f"- None: every figure the paper gives is within {DIFF_POINTS:g} points of ours."]
+
+
 def _trend_lines(study: str, rows: dict) -> list[str]:
     lines = [_f1_against_size(rows) if study == "resolution" else None, _f1_against_usage(rows),
              _within3(rows)]
@@ -229,7 +275,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
     hold in Table I's order, the paper's three trends checked on the set each is about (F1
     against grid size on the resolution set, F1 against space usage on the base set, error
     distances on all), and two figures. A robot in several folders is taken from the first."""
-    rows, source = {}, {}
+    rows, source, samples = {}, {}, {}
     headers = []
     for d in map(Path, dirs):
         settings = _study_settings(d)
@@ -237,7 +283,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
         for f in sorted(d.glob("*/summary.json")):
             name = f.parent.name
             if name in paper.TABLE_I and name not in rows:
-                rows[name], source[name] = json.loads(f.read_text()), d.name
+                rows[name], source[name], samples[name] = json.loads(f.read_text()), d.name, settings.get("samples")
     if not rows:
         raise ValueError(f"no robot summaries under {', '.join(dirs)}")
     rows = {n: rows[n] for n in paper.TABLE_I if n in rows}
@@ -268,6 +314,8 @@ def combined_report(dirs: list[str], out: str) -> Path:
               + (f" Missing: {', '.join(missing)}." if missing else ""), "",
               "## The paper's trends on our numbers", ""]
     lines += [t for t in (_f1_against_size(res), _f1_against_usage(base), _within3(rows)) if t]
+    lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
+    lines += difference_lines(rows, samples)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     path = root / "report.md"
     atomic_write_text(path, "\n".join(lines))
@@ -342,6 +390,8 @@ def study_report(root) -> Path:
     lines.append(markdown_table(body, ["robot", "model", "epochs", "best epoch", "stopped", "training s (paper)",
                                        "batched pairs/s", "card", "commit"], "llrrlrrll"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
+    lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
+    lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")))
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs]
     lines += ["", "Per-robot reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in rows), ""]
     path = root / "report.md"
