@@ -664,7 +664,7 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
     lines = difference_lines(rows)
     assert len(lines) == 2, lines
     assert lines[0].startswith("- mico: space usage 48.7 % against the paper's 35.1 % (+13.6 points). Most likely")
-    assert "34.6 %" in lines[0] and "{" not in lines[0]
+    assert "35.4 %" in lines[0] and "{" not in lines[0]
     assert lines[1] == "- pr: best F1 79.6 % against the paper's 97.3 % (-17.7 points). Cause not measured."
     assert difference_lines({"ur3": rows["ur3"]})[0].startswith("- None")
     few = difference_lines({"ur3": {"space_usage_pct": 30.0}}, {"ur3": 3000})

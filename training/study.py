@@ -231,7 +231,7 @@ CAUSES = {
         "cover {ur3_center} % and {kuka10_center} %, far below their Table I figures, which our overlap "
         "union matches within 4 points (docs/figures/30-space-usage-cpu.json)."),
 }
-CAUSE_FIGURES = {"mico_center": 34.6, "ur3_center": 25.4, "kuka10_center": 39.1}
+CAUSE_FIGURES = {"mico_center": 35.4, "ur3_center": 27.0, "kuka10_center": 41.1}
 
 
 def _paper_figures(name: str) -> dict:
