@@ -272,10 +272,10 @@ def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> di
 def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample: int = 16,
                 chunk: int = 2000, progress: bool = False, semantics: str = "overlap") -> dict:
     """Table I's space usage: the fraction of the grid that the union of ``samples`` swept
-    volumes covers (voxels on by ``semantics``). The union over samples is the union over all their poses, so the poses of
-    a chunk of samples go to the kernel as one long sweep; ``steps_per_sample`` evenly spaced
-    steps of each sample (endpoints included) stand for its whole path. The ``0`` entry of
-    ``curve`` shows convergence: usage after 1/16, 1/8, ... 1 of the samples."""
+    volumes covers (voxels on by ``semantics``). The union over samples is the union over all
+    their poses, so the poses of a chunk of samples go to the kernel as one long sweep;
+    ``steps_per_sample`` evenly spaced steps of each sample (endpoints included) stand for its
+    whole path. ``curve`` shows convergence: usage after 1/16, 1/8, ... 1 of the samples."""
     from tqdm import tqdm
 
     from robots import link_poses, sample_pairs

@@ -312,6 +312,7 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert (out / "compare.json").read_text() == settings and not (out / "runs" / "conv").exists()
     text = (out / "comparison.md").read_text()
+    assert "48 training and 12 eval samples; fully connected widths [16] for every model." in text
     rows = {r[0]: r for r in table_rows(text)}
     for v in ("paper", "fc"):
         ev = json.loads((out / v / "summary.json").read_text())

@@ -17,6 +17,7 @@ from pathlib import Path
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
+from .data import open_for_training
 from .evaluate import evaluate
 from .trainer import TrainConfig, train
 
@@ -56,7 +57,10 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
             evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
             write_run_record(root / name, device, command or command_line())
     done = [v for v in VARIANTS if (root / v / "summary.json").exists()]
-    atomic_write_text(root / "compare.json", json.dumps({**settings, "variants": done}, indent=1) + "\n")
+    train_rows, eval_rows = open_for_training(store).split()
+    atomic_write_text(root / "compare.json", json.dumps(
+        {**settings, "train_samples": len(train_rows), "eval_samples": len(eval_rows), "variants": done},
+        indent=1) + "\n")
     return compare_report(root)
 
 
@@ -79,6 +83,9 @@ def compare_report(root) -> Path:
     s = json.loads((root / "compare.json").read_text())
     budget = f", {s['minutes']} min of training each" if s.get("minutes") else ""
     lines = [f"# Same data{', same budget' if budget else ''}: `{s['store']}`{budget}", ""]
+    if s.get("train_samples") is not None:
+        widths = f"; fully connected widths {s['hidden']} for every model" if s.get("hidden") else ""
+        lines += [f"{s['train_samples']:,} training and {s['eval_samples']:,} eval samples{widths}.", ""]
     body, runs = [], {}
     for name in s["variants"]:
         m = json.loads((root / name / "summary.json").read_text())
