@@ -270,7 +270,7 @@ def dt_study(name: str, device: str, samples: int = 256, factor: int = 16) -> di
 
 
 def space_usage(name: str, device: str, samples: int = 100_000, steps_per_sample: int = 16,
-                chunk: int = 2000, progress: bool = False, semantics: str = "overlap") -> dict:
+                chunk: int = 2000, *, progress: bool = False, semantics: str = "overlap") -> dict:
     """Table I's space usage: the fraction of the grid that the union of ``samples`` swept
     volumes covers (voxels on by ``semantics``). The union over samples is the union over all
     their poses, so the poses of a chunk of samples go to the kernel as one long sweep;

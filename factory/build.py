@@ -167,8 +167,7 @@ def _open_or_create(spec: BuildSpec, out: str, overwrite: bool, robot=None) -> D
         _remove(out)
     r = store_robot(spec, robot)
     attrs = {"robot": r.to_attrs(), "software": software_versions(),
-             "split": {"train": [0, spec.samples - spec.num_eval],
-                       "eval": [spec.samples - spec.num_eval, spec.samples]}}
+             "split": {k: [r.start, r.stop] for k, r in zip(("train", "eval"), spec.split_ranges())}}
     return create_store(out, spec, attrs, (r.voxels + 7) // 8, r.dof)
 
 

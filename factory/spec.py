@@ -55,7 +55,10 @@ class BuildSpec:
     ``dt``/``steps``: the time discretisation (``None``: the robot's Table II dt);
     ``certified``: dilate each step by half the motion bound so the continuous sweep is
     contained; ``urdf``: a user robot ``{path, base, tip, shape, voxel, origin}``;
-    ``generator``: the revision of the sample computation (:data:`GENERATOR`)."""
+    ``generator``: the revision of the sample computation (:data:`GENERATOR`); ``eval_first``:
+    the evaluation split is the first ``eval_fraction`` of samples instead of the last, so
+    stores of any size with the same eval count share their eval rows and the first rows of
+    their train split (what ``factory study data`` builds)."""
 
     robot: str
     samples: int
@@ -68,6 +71,7 @@ class BuildSpec:
     semantics: str = "overlap"
     geometry: str = "visual"
     eval_fraction: float = 0.1     # the paper's 90k/10k split
+    eval_first: bool = False       # the eval split is the first samples, not the last
     urdf: dict | None = field(default=None)
     generator: int = GENERATOR
 
@@ -91,6 +95,8 @@ class BuildSpec:
             object.__setattr__(self, "steps", _parse_int("--steps", self.steps, 2))
         if not 0.0 <= float(self.eval_fraction) < 1.0:
             raise ValueError(f"Expected --eval-fraction in [0, 1). Got {self.eval_fraction}")
+        if not isinstance(self.eval_first, bool):
+            raise ValueError(f"Expected eval_first True or False. Got {self.eval_first!r}")
 
     @property
     def num_shards(self) -> int:
@@ -106,6 +112,12 @@ class BuildSpec:
     @property
     def num_eval(self) -> int:
         return int(round(self.samples * self.eval_fraction))
+
+    def split_ranges(self) -> tuple[range, range]:
+        """(train, eval) sample ranges: the eval split is the last ``num_eval`` samples, or the
+        first with ``eval_first``."""
+        n, e = self.samples, self.num_eval
+        return (range(e, n), range(0, e)) if self.eval_first else (range(0, n - e), range(n - e, n))
 
     def resolve_steps(self, robot_dt: float) -> int:
         if self.steps is not None:

@@ -146,9 +146,8 @@ class Dataset:
         return unpack_bits(packed, self.grid_shape)
 
     def split(self) -> tuple[range, range]:
-        """(train, eval) sample ranges: the last ``eval_fraction`` of samples is evaluation."""
-        n, e = self.spec.samples, self.spec.num_eval
-        return range(0, n - e), range(n - e, n)
+        """(train, eval) sample ranges (:meth:`BuildSpec.split_ranges`)."""
+        return self.spec.split_ranges()
 
     def write_shard(self, k: int, c0: np.ndarray, c1: np.ndarray, packed: np.ndarray,
                     record: dict) -> dict:

@@ -581,7 +581,8 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     ds = open_dataset(str(out / "data" / "kuka10.zarr"))
-    assert len(ds) == 24 and ds.split()[1] == range(16, 24)
+    assert len(ds) == 24 and ds.split() == (range(8, 24), range(0, 8))  # the eval rows first
+    ds_rows = ds.occupancy[:]
     for n in (8, 16):
         ck = load_checkpoint(out / "runs" / f"paper-{n}" / "last.pt")
         assert ck["config"]["train_samples"] == n
@@ -599,6 +600,26 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0 and (out / "report.md").read_text() == text, r.stderr[-2000:]
     assert "[data-scale](data-scale/report.md)" in (tmp_path / "reports" / "README.md").read_text()
+
+    # another budget over the folder: refused in one line, nothing touched
+    other = [*cmd[:cmd.index("--max-minutes") + 1], "0.02", *cmd[cmd.index("--max-minutes") + 2:]]
+    r = subprocess.run(other, capture_output=True, text=True, timeout=900)
+    assert r.returncode != 0 and "max_minutes: 0.01 there vs 0.02 asked" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # a larger size later, on a fresh machine (no store): its store has the same eval rows first,
+    # so only the new size trains and the report keeps the earlier ones beside it
+    import shutil
+
+    shutil.rmtree(out / "data")
+    bigger = [*cmd[:cmd.index("--sizes") + 1], "32", *cmd[cmd.index("--sizes") + 3:]]
+    r = subprocess.run(bigger, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert stamp == {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json") if "32" not in p.parent.name}
+    big = open_dataset(str(out / "data" / "kuka10.zarr"))
+    assert len(big) == 40 and big.split()[1] == range(0, 8)
+    np.testing.assert_array_equal(big.occupancy[:24], ds_rows)
+    assert json.loads((out / "study.json").read_text())["sizes"] == [8, 16, 32]
+    assert [r[1] for r in table_rows((out / "report.md").read_text()) if r[0] == "paper"] == ["8", "16", "32"]
 
 
 def test_kin_keypoints_are_the_link_box_corners_placed_by_yourdfpy():

@@ -275,8 +275,10 @@ def _add_study(sub) -> None:
                       "against training-set size (data)",
         description="resolution: kuka10, kuka15, kuka20, kuka25, kuka30, kuka80 (Figs 7/8, Table "
                     "III rows); robots: the base set (Tables I-III, Figs 4-6); data: one --robot, "
-                    "F1 against --sizes for --models on one fixed eval set, each run given "
-                    "--max-minutes (default 10). Finished steps are skipped, so rerunning resumes.")
+                    "F1 against --sizes for --models on one fixed eval set (the store's first "
+                    "--eval-samples rows, the same for any size, so sizes and models can be added by "
+                    "later runs), each run given --max-minutes (default 10). Finished steps are "
+                    "skipped, so rerunning resumes; a rerun with other settings is refused.")
     s.add_argument("study", choices=[*STUDIES, "data"])
     s.add_argument("--samples", type=int, default=100_000, help="samples per robot (paper: 100000)")
     s.add_argument("--out", help="report folder (default reports/<study>)")

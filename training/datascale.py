@@ -4,11 +4,15 @@ unseen eval set, each training given the same wall-clock budget.
     factory study data --robot sawyer --sizes 10000 100000 1000000 --max-minutes 10 \\
         --models paper conv --out reports/data-scale
 
-One store holds ``max(sizes)`` training samples followed by ``eval_samples`` evaluation
-samples (the same rows for every size and model); a training of size N reads the first N
-rows of the train split. Per (model, size): ``runs/<model>-<N>`` and its evaluation
-``<model>-<N>/``; then ``report.md`` (best F1, tau_c, FP/FN within one voxel, epochs and
-seconds per run) and ``f1_vs_size.png``. Finished runs and evaluations are not redone.
+One store holds ``eval_samples`` evaluation samples followed by ``max(sizes)`` training
+samples; a training of size N reads the first N rows of the train split. The eval rows come
+first (``BuildSpec.eval_first``), so they and every size's training rows are the same whatever
+the largest size: the study can grow a size at a time, on fresh machines, building only the
+store the sizes asked for need (``<out>/data/``, a cache: delete it when a larger size is
+asked). Per (model, size): ``runs/<model>-<N>`` and its evaluation ``<model>-<N>/``; then
+``report.md`` (every finished run: best F1, tau_c, FP/FN within one voxel, epochs and seconds)
+and ``f1_vs_size.png``. Finished runs and evaluations are not redone; ``study.json`` records
+the settings every run shares (a rerun with others is refused) and the sizes and models run.
 """
 
 from __future__ import annotations
@@ -65,7 +69,16 @@ class DataScaleConfig:
         total = self.sizes[-1] + self.eval_samples
         shard = max(1, min(1000, total // 8 or 1))
         return BuildSpec(robot=self.robot, samples=total, shard_size=shard, steps=self.steps,
-                         chunk_size=default_chunk_size(shard), eval_fraction=self.eval_samples / total)
+                         chunk_size=default_chunk_size(shard), eval_fraction=self.eval_samples / total,
+                         eval_first=True)
+
+    def settings(self) -> dict:
+        """What every run of the folder shares (``study.json``; a rerun must match them)."""
+        from factory.spec import GENERATOR
+
+        return {"study": "data", "robot": self.robot, "max_minutes": self.max_minutes,
+                "eval_samples": self.eval_samples, "patience": self.patience, "steps": self.steps,
+                "hidden": None if self.hidden is None else list(self.hidden), "generator": GENERATOR}
 
 
 def run_data_scale(cfg: DataScaleConfig) -> Path:
@@ -78,8 +91,10 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     root, spec = cfg.root, cfg.spec()
     if spec.num_eval != cfg.eval_samples:
         raise ValueError(f"{cfg.eval_samples} eval samples do not divide into {spec.samples} samples exactly")
+    ran = _check_settings(root, cfg.settings())
     store = root / "data" / f"{cfg.robot}.zarr"
-    ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
+    if not _holds(store, spec):
+        ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
     for model in cfg.models:
         for n in cfg.sizes:
             run, report = root / "runs" / f"{model}-{n}", root / f"{model}-{n}"
@@ -91,12 +106,45 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
             if not (report / "summary.json").exists():
                 evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
                 write_run_record(report, cfg.device, cfg.command)
-    atomic_write_text(root / "study.json", json.dumps(
-        {"study": "data", "robot": cfg.robot, "sizes": list(cfg.sizes), "models": list(cfg.models),
-         "max_minutes": cfg.max_minutes, "eval_samples": cfg.eval_samples, "patience": cfg.patience,
-         "steps": cfg.steps, "hidden": None if cfg.hidden is None else list(cfg.hidden),
-         "recipes": {m: _recipe(m) for m in cfg.models}}, indent=1) + "\n")
+        _record(root, cfg, ran, model)
     return data_scale_report(root)
+
+
+def _holds(store: Path, spec) -> bool:
+    """Whether ``store`` is complete and holds ``spec``'s samples: the same eval rows first and
+    at least as many training rows after them (a store built for a larger size serves)."""
+    from factory.store import open_dataset
+
+    if not store.exists():
+        return False
+    have = open_dataset(str(store))
+    same = {k: v for k, v in have.spec.content_key().items() if k not in ("samples", "eval_fraction")}
+    want = {k: v for k, v in spec.content_key().items() if k not in ("samples", "eval_fraction")}
+    return (have.is_complete and same == want and have.spec.num_eval == spec.num_eval
+            and have.spec.samples >= spec.samples)
+
+
+def _check_settings(root: Path, want: dict) -> dict:
+    """The folder's ``study.json`` (``{}`` for a new folder); one whose shared settings differ
+    from ``want`` is refused in one line, nothing in it touched."""
+    path = root / "study.json"
+    if not path.exists():
+        return {}
+    have = json.loads(path.read_text())
+    diff = [f"{k}: {have.get(k)!r} there vs {v!r} asked" for k, v in want.items() if have.get(k) != v]
+    if diff:
+        raise ValueError(f"{root}: a data-scale study made with other settings ({'; '.join(diff)}); rerun "
+                         "with its settings or choose another --out")
+    return have
+
+
+def _record(root: Path, cfg: DataScaleConfig, ran: dict, model: str) -> None:
+    """Add ``model``'s sizes (and its recipe) to ``study.json``, after the ones already there."""
+    ran.update(cfg.settings())
+    ran["models"] = list(dict.fromkeys([*ran.get("models", []), model]))
+    ran["sizes"] = sorted({*ran.get("sizes", []), *cfg.sizes})
+    ran["recipes"] = {**ran.get("recipes", {}), model: _recipe(model)}
+    atomic_write_text(root / "study.json", json.dumps(ran, indent=1) + "\n")
 
 
 def _recipe(model: str) -> dict:
