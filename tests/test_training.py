@@ -529,6 +529,38 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     assert stamp == {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
 
 
+def test_study_trains_ours_beside_for_as_long(tmp_path):
+    """``--ours kin``: on each robot's store, kin under its recipe for the seconds the paper's
+    network trained there, evaluated, reported beside it; a rerun trains nothing again and one
+    asking for another model beside is refused."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "robots"
+    cmd = [sys.executable, "-m", "factory", "study", "robots", "--robot", "ur3", "--ours", "kin",
+           "--out", str(out), *STUDY_ARGS]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    paper_run = json.loads((out / "runs" / "ur3" / "summary.json").read_text())
+    ck = load_checkpoint(out / "runs" / "ur3-kin" / "last.pt")
+    assert ck["config"]["model"] == "kin" and ck["config"]["optimizer"] == "adamw"
+    assert ck["config"]["max_minutes"] == paper_run["seconds"] / 60
+    ours = json.loads((out / "ur3-kin" / "summary.json").read_text())
+    paper_eval = json.loads((out / "ur3" / "summary.json").read_text())
+    text = (out / "report.md").read_text()
+    row = next(r for r in table_rows(text) if r[0] == "[ur3](ur3-kin/report.md)")
+    assert row[1:4] == [f"{paper_eval['best_f1_pct']:.1f} ({paper_eval['tau_best_f1']:.2f})",
+                        f"{ours['best_f1_pct']:.1f} ({ours['tau_best_f1']:.2f})",
+                        f"{ours['best_f1_pct'] - paper_eval['best_f1_pct']:+.1f}"]
+    assert "kin beside it on the same store for as long." in text
+    stamp = {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=900).returncode == 0
+    assert stamp == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
+    r = subprocess.run([*cmd[:cmd.index("kin")], "fc", *cmd[cmd.index("kin") + 1:]], capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode != 0 and "ours: 'kin' there vs 'fc' asked" in r.stderr
+
+
 def test_evaluate_refuses_another_robot_and_an_empty_eval_split(tiny_store, tmp_path):
     """A model scored on another robot's store of the same grid shape and joint count, or on
     an empty eval split (which once reported F1 100 %), is refused in one line."""

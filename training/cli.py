@@ -58,7 +58,7 @@ def _cmd_study(a):
         raise ValueError("--sizes, --models and --eval-samples belong to 'factory study data'")
     run_study(StudyConfig(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
                           steps=a.steps, max_minutes=a.max_minutes, patience=a.patience,
-                          epochs=a.epochs, hidden=a.hidden, model=a.model, workers=a.workers,
+                          epochs=a.epochs, hidden=a.hidden, model=a.model, ours=a.ours, workers=a.workers,
                           jobs=a.jobs, command=command, progress=not a.no_progress))
     print(f"{a.out or 'reports/' + a.study}/report.md")
 
@@ -286,6 +286,9 @@ def _add_study(sub) -> None:
     s.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto)")
     s.add_argument("--model", choices=MODELS, default="paper",
                    help="robot sets: the model, trained by its recipe (default: paper)")
+    s.add_argument("--ours", choices=MODELS, default=None,
+                   help="robot sets: also train this model (by its recipe) on each robot's store for "
+                        "as long as --model trained there, and report it beside (default: none)")
     s.add_argument("--steps", type=int, default=None, help="interpolation steps (default: Table II dt)")
     s.add_argument("--max-minutes", type=float, default=None,
                    help="training budget per robot (default: none; data: 10)")

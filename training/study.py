@@ -51,6 +51,7 @@ class StudyConfig:
     epochs: int = 100_000
     hidden: tuple[int, ...] | None = None
     model: str = "paper"
+    ours: str | None = None        # a model trained beside ``model`` for the time ``model`` took
     shard_size: int | None = None
     device: str = "auto"
     workers: int = 1               # CPU build processes per robot
@@ -64,6 +65,11 @@ class StudyConfig:
         for name in ("samples", "patience", "epochs", "workers", "jobs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"Expected --{name} >= 1. Got {getattr(self, name)}")
+        from .compare import VARIANTS
+
+        for what in ("model", "ours"):
+            if getattr(self, what) is not None and getattr(self, what) not in VARIANTS:
+                raise ValueError(f"Expected --{what} among {', '.join(VARIANTS)}. Got {getattr(self, what)!r}")
         unknown = [r for r in self.robots or () if r not in STUDIES[self.study]]
         if unknown:
             raise ValueError(f"Expected robots of the {self.study} study ({', '.join(STUDIES[self.study])}). "
@@ -81,7 +87,7 @@ class StudyConfig:
         """What a resume must match (``study.json``)."""
         from factory.spec import GENERATOR
 
-        keys = ("study", "samples", "steps", "max_minutes", "patience", "epochs", "model", "shard_size")
+        keys = ("study", "samples", "steps", "max_minutes", "patience", "epochs", "model", "ours", "shard_size")
         return {**{k: getattr(self, k) for k in keys},
                 "hidden": None if self.hidden is None else list(self.hidden), "generator": GENERATOR}
 
@@ -121,7 +127,8 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
     finished = (run / "summary.json").exists()
     # a robot trained and evaluated (by an earlier run, maybe on another machine whose
     # folders were copied here without data/) needs no store
-    if not (finished and (report / "summary.json").exists()):
+    ours_done = cfg.ours is None or (root / f"{name}-{cfg.ours}" / "summary.json").exists()
+    if not (finished and (report / "summary.json").exists() and ours_done):
         ensure_store(store, spec, device=cfg.device, workers=cfg.workers, progress=cfg.progress)
     if not finished:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device,
@@ -131,7 +138,29 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
+    if cfg.ours is not None:
+        _run_ours(cfg, name, store)
     return name
+
+
+def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
+    """``cfg.ours`` on the robot's store for as long as ``cfg.model`` trained there
+    (``runs/<robot>-<ours>``, evaluated into ``<robot>-<ours>/``)."""
+    from .compare import VARIANTS
+    from .evaluate import evaluate
+    from .trainer import TrainConfig, train
+
+    root = cfg.root
+    run, report = root / "runs" / f"{name}-{cfg.ours}", root / f"{name}-{cfg.ours}"
+    if not (run / "summary.json").exists():
+        seconds = _read(root / "runs" / name / "summary.json")["seconds"]
+        train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, patience=cfg.patience,
+                          epochs=cfg.epochs, max_minutes=seconds / 60, hidden=cfg.hidden,
+                          resume=(run / "last.pt").exists(), save_every=10, progress=cfg.progress,
+                          **VARIANTS[cfg.ours]))
+    if not (report / "summary.json").exists():
+        evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
+        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
 
 
 def ensure_store(store: Path, spec, *, device: str, workers: int = 1, progress: bool = True) -> None:
@@ -377,8 +406,9 @@ def study_report(root) -> Path:
     lines = [f"# Study: {study}", "", _settings_line(settings), ""]
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
-    lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), "",
-              "## Training", ""]
+    lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), ""]
+    lines += _ours_lines(root, settings, rows)
+    lines += ["## Training", ""]
     body = []
     for n, r in rows.items():
         t, p2 = _read(root / "runs" / n / "summary.json"), paper.TABLE_II.get(n, (None,))[0]
@@ -399,13 +429,39 @@ def study_report(root) -> Path:
     return path
 
 
+def _ours_lines(root: Path, settings: dict, rows: dict) -> list[str]:
+    """The ``--ours`` model beside the study's on each robot's store, trained as long: a section
+    with one row per robot where both are finished (none without ``--ours``)."""
+    ours, model = settings.get("ours"), settings.get("model")
+    if not ours:
+        return []
+    body = []
+    for n, r in rows.items():
+        o, t = _read(root / f"{n}-{ours}" / "summary.json"), _read(root / "runs" / f"{n}-{ours}" / "summary.json")
+        if not (o and t):
+            continue
+        fp, fn = o.get("fp_within1_pct"), o.get("fn_within1_pct")
+        body.append([f"[{n}]({n}-{ours}/report.md)", f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})",
+                     f"{o['best_f1_pct']:.1f} ({o['tau_best_f1']:.2f})", f"{o['best_f1_pct'] - r['best_f1_pct']:+.1f}",
+                     t["epochs"], t["stopped"], f"{t['seconds']:.0f}",
+                     f"{'-' if fp is None else f'{fp:.0f}'}/{'-' if fn is None else f'{fn:.0f}'}"])
+    if not body:
+        return []
+    head = [f"## {ours} beside {model}: the same store, trained as long as {model} trained", "",
+            markdown_table(body, ["robot", f"{model} best F1 % (tau)", f"{ours} best F1 % (tau)", "difference",
+                                  f"{ours} epochs", "stopped", f"{ours} training s", "FP/FN within 1 voxel %"],
+                           "lllrrlrl"), ""]
+    return head
+
+
 def _settings_line(s: dict) -> str:
     steps = "Table II dt" if s.get("steps") is None else f"{s['steps']} steps"
     stop = (f"early stop after {s.get('patience')} epochs without a lower eval loss"
             + (f" or {s['max_minutes']} minutes" if s.get("max_minutes") else "")
             + f" (at most {s.get('epochs')} epochs)")
     return (f"{s.get('samples')} samples per robot ({steps}, generator revision {s.get('generator')}), "
-            f"model {s.get('model')}" + (f" {s['hidden']}" if s.get("hidden") else "") + f", {stop}.")
+            f"model {s.get('model')}" + (f" {s['hidden']}" if s.get("hidden") else "") + f", {stop}"
+            + (f"; {s['ours']} beside it on the same store for as long." if s.get("ours") else "."))
 
 
 def _study_figures(study: str, root: Path, metrics: dict) -> list[str]:
