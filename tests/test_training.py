@@ -553,6 +553,11 @@ def test_study_trains_ours_beside_for_as_long(tmp_path):
                         f"{ours['best_f1_pct']:.1f} ({ours['tau_best_f1']:.2f})",
                         f"{ours['best_f1_pct'] - paper_eval['best_f1_pct']:+.1f}"]
     assert "kin beside it on the same store for as long." in text
+    r = subprocess.run([sys.executable, "-m", "factory", "report", str(out), "--out", str(tmp_path / "both")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    combined = table_rows((tmp_path / "both" / "report.md").read_text())
+    assert ["[ur3](../robots/ur3-kin/report.md)", *row[1:]] in combined
     stamp = {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}
     assert subprocess.run(cmd, capture_output=True, text=True, timeout=900).returncode == 0
     assert stamp == {p: p.stat().st_mtime_ns for p in out.rglob("summary.json")}

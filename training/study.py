@@ -340,8 +340,11 @@ def combined_report(dirs: list[str], out: str) -> Path:
     lines += ["", "## Every robot of Table I, ours beside the paper's", "",
               comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
-              + (f" Missing: {', '.join(missing)}." if missing else ""), "",
-              "## The paper's trends on our numbers", ""]
+              + (f" Missing: {', '.join(missing)}." if missing else ""), ""]
+    for d in map(Path, dirs):
+        mine = {n: r for n, r in rows.items() if source[n] == d.name}
+        lines += _ours_lines(d, _study_settings(d), mine, os.path.relpath(d, root) + "/")
+    lines += ["## The paper's trends on our numbers", ""]
     lines += [t for t in (_f1_against_size(res), _f1_against_usage(base), _within3(rows)) if t]
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
     lines += difference_lines(rows, samples)
@@ -429,9 +432,10 @@ def study_report(root) -> Path:
     return path
 
 
-def _ours_lines(root: Path, settings: dict, rows: dict) -> list[str]:
+def _ours_lines(root: Path, settings: dict, rows: dict, link: str = "") -> list[str]:
     """The ``--ours`` model beside the study's on each robot's store, trained as long: a section
-    with one row per robot where both are finished (none without ``--ours``)."""
+    with one row per robot where both are finished (none without ``--ours``); ``link``: the
+    study folder's path from the page."""
     ours, model = settings.get("ours"), settings.get("model")
     if not ours:
         return []
@@ -441,7 +445,7 @@ def _ours_lines(root: Path, settings: dict, rows: dict) -> list[str]:
         if not (o and t):
             continue
         fp, fn = o.get("fp_within1_pct"), o.get("fn_within1_pct")
-        body.append([f"[{n}]({n}-{ours}/report.md)", f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})",
+        body.append([f"[{n}]({link}{n}-{ours}/report.md)", f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})",
                      f"{o['best_f1_pct']:.1f} ({o['tau_best_f1']:.2f})", f"{o['best_f1_pct'] - r['best_f1_pct']:+.1f}",
                      t["epochs"], t["stopped"], f"{t['seconds']:.0f}",
                      f"{'-' if fp is None else f'{fp:.0f}'}/{'-' if fn is None else f'{fn:.0f}'}"])
