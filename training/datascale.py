@@ -92,6 +92,10 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     if spec.num_eval != cfg.eval_samples:
         raise ValueError(f"{cfg.eval_samples} eval samples do not divide into {spec.samples} samples exactly")
     ran = _check_settings(root, cfg.settings())
+    if not ran:  # a new folder: its settings first, so an interrupted first run is held to them too
+        ran = {**cfg.settings(), "models": [], "sizes": [], "recipes": {}}
+        root.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(root / "study.json", json.dumps(ran, indent=1) + "\n")
     store = root / "data" / f"{cfg.robot}.zarr"
     if not _holds(store, spec):
         ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
