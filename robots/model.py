@@ -171,8 +171,10 @@ def link_poses(robot: Robot, q: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"Expected q of shape (B, T, {robot.dof}). Got {tuple(q.shape)}")
     B, T, _ = q.shape
     theta = q.reshape(B * T, robot.dof) @ robot.mimic + robot.mimic_offset  # (B*T, n_pk)
-    frames = robot.chain.forward_kinematics(theta, frame_indices=robot.frame_indices)
-    mats = torch.stack([frames[n].get_matrix() for n in robot.link_names], dim=1)
+    # every frame at once as one tensor, then the links' (no per-frame objects, and no host
+    # synchronisation per frame on a GPU, which the dict of Transform3d costs)
+    frames = robot.chain.forward_kinematics_tensor(theta)  # (frames, B*T, 4, 4)
+    mats = frames[robot.frame_indices].transpose(0, 1)  # (B*T, L, 4, 4), in link_names order
     return mats.reshape(B, T, len(robot.link_names), 4, 4)
 
 
