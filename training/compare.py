@@ -41,12 +41,13 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
     """Train and evaluate ``variants`` (finished ones are kept), then :func:`compare_report`."""
     from factory.devices import command_line
 
-    from .study import write_run_record
+    from .study import held_settings, write_run_record
 
     root = Path(out)
     settings = {"store": store, "minutes": minutes, "patience": patience,
                 "hidden": None if hidden is None else list(hidden)}
-    _check_settings(root, settings)
+    held_settings(root / "compare.json", settings, "a comparison",
+                  accumulated=("variants", "train_samples", "eval_samples"))
     for name in variants:
         run = root / "runs" / name
         if not (run / "summary.json").exists():
@@ -62,19 +63,6 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
         {**settings, "train_samples": len(train_rows), "eval_samples": len(eval_rows), "variants": done},
         indent=1) + "\n")
     return compare_report(root)
-
-
-def _check_settings(root: Path, want: dict) -> None:
-    """Refuse a folder whose ``compare.json`` was written with other settings (its variants
-    were trained on another store or budget; nothing there is touched)."""
-    path = root / "compare.json"
-    if not path.exists():
-        return
-    have = json.loads(path.read_text())
-    diff = [f"{k}: {have.get(k)!r} there vs {v!r} asked" for k, v in want.items() if have.get(k) != v]
-    if diff:
-        raise ValueError(f"{root}: a comparison made with other settings ({'; '.join(diff)}); rerun "
-                         "with its settings or choose another --out")
 
 
 def compare_report(root) -> Path:

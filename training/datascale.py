@@ -84,14 +84,15 @@ class DataScaleConfig:
 def run_data_scale(cfg: DataScaleConfig) -> Path:
     """Build the store, train and evaluate every (model, size), write the report."""
     from .evaluate import evaluate
-    from .study import ensure_store, write_run_record
+    from .study import ensure_store, held_settings, write_run_record
     from .trainer import TrainConfig, train
 
     cfg = replace(cfg, device=resolve_device(cfg.device))
     root, spec = cfg.root, cfg.spec()
     if spec.num_eval != cfg.eval_samples:
         raise ValueError(f"{cfg.eval_samples} eval samples do not divide into {spec.samples} samples exactly")
-    ran = _check_settings(root, cfg.settings())
+    ran = held_settings(root / "study.json", cfg.settings(), "a data-scale study",
+                        accumulated=("models", "sizes", "recipes"))
     if not ran:  # a new folder: its settings first, so an interrupted first run is held to them too
         ran = {**cfg.settings(), "models": [], "sizes": [], "recipes": {}}
         root.mkdir(parents=True, exist_ok=True)
@@ -126,20 +127,6 @@ def _holds(store: Path, spec) -> bool:
     want = {k: v for k, v in spec.content_key().items() if k not in ("samples", "eval_fraction")}
     return (have.is_complete and same == want and have.spec.num_eval == spec.num_eval
             and have.spec.samples >= spec.samples)
-
-
-def _check_settings(root: Path, want: dict) -> dict:
-    """The folder's ``study.json`` (``{}`` for a new folder); one whose shared settings differ
-    from ``want`` is refused in one line, nothing in it touched."""
-    path = root / "study.json"
-    if not path.exists():
-        return {}
-    have = json.loads(path.read_text())
-    diff = [f"{k}: {have.get(k)!r} there vs {v!r} asked" for k, v in want.items() if have.get(k) != v]
-    if diff:
-        raise ValueError(f"{root}: a data-scale study made with other settings ({'; '.join(diff)}); rerun "
-                         "with its settings or choose another --out")
-    return have
 
 
 def _record(root: Path, cfg: DataScaleConfig, ran: dict, model: str) -> None:

@@ -99,17 +99,26 @@ class StudyConfig:
                          chunk_size=default_chunk_size(shard), steps=self.steps)
 
 
+def held_settings(path: Path, want: dict, what: str, accumulated=()) -> dict:
+    """The settings a report folder recorded in ``path`` (``{}`` if it has none). A folder whose
+    recorded value of any key, those it ``accumulated`` run by run aside, differs from ``want``'s
+    is refused in one line naming each difference (``what``: the kind of folder); nothing in it
+    is touched."""
+    if not path.exists():
+        return {}
+    have = json.loads(path.read_text())
+    keys = sorted((set(have) - set(accumulated)) | set(want))
+    diff = [f"{k}: {have.get(k)!r} there vs {want.get(k)!r} asked" for k in keys if have.get(k) != want.get(k)]
+    if diff:
+        raise ValueError(f"{path.parent}: {what} made with other settings ({'; '.join(diff)}); rerun with its "
+                         "settings or choose another --out")
+    return have
+
+
 def _check_settings(cfg: StudyConfig) -> None:
     """Refuse a folder made with other settings; record them in a new one."""
-    path = cfg.root / "study.json"
-    want = cfg.settings()
-    if path.exists():
-        have = json.loads(path.read_text())
-        diff = [f"{k}: {have.get(k)!r} there vs {want.get(k)!r} asked"
-                for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
-        if diff:
-            raise ValueError(f"{cfg.root}: a study made with other settings ({'; '.join(diff)}); "
-                             "rerun with its settings or choose another --out")
+    path, want = cfg.root / "study.json", cfg.settings()
+    if held_settings(path, want, "a study"):
         return
     cfg.root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(want, indent=1) + "\n")
