@@ -6,7 +6,9 @@
 For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
 store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
 8 corners of every link's bounding box (in its own frame) are placed in the world by FK and
-expressed in grid coordinates scaled to [-1, 1] over the grid's extent. ``feats`` is
+expressed in grid coordinates scaled to [-1, 1] over the grid's extent. FK is
+``robots.fk.FoldedFK`` (the movable joints alone, the corners folded into constants): a few
+dozen tensor operations per call, so a forward stays cheap on a GPU. ``feats`` is
 ``(B, poses * links * 8 * 3)`` float32. The inputs ``x`` are the training inputs: each joint
 mapped linearly from its limits to [-1, 1] (``training.data``).
 """
@@ -18,7 +20,7 @@ import itertools
 import numpy as np
 import torch
 
-from robots import link_poses
+from robots.fk import FoldedFK
 
 from .pipeline import robot_for
 from .spec import BuildSpec
@@ -40,9 +42,9 @@ class Keypoints:
         corners = []
         for m in r.meshes:
             lo, hi = np.asarray(m.bounds, np.float64)
-            corners.append([[hi[i] if b else lo[i] for i, b in enumerate(bits)] + [1.0]
+            corners.append([[hi[i] if b else lo[i] for i, b in enumerate(bits)]
                             for bits in itertools.product((0, 1), repeat=3)])
-        self._corners = torch.tensor(corners, dtype=torch.float32)  # (L, 8, 4), homogeneous
+        self._fk = FoldedFK(r, points=np.asarray(corners)).to("cpu", torch.float32)  # (L, 8, 3)
         g = r.grid
         extent = np.asarray(g.shape, np.float64) * g.voxel
         self._centre = torch.tensor(np.asarray(g.origin) + extent / 2, dtype=torch.float32)
@@ -57,18 +59,18 @@ class Keypoints:
             import copy
 
             robot = copy.copy(self._cpu).to(device, torch.float32)
-            consts = [t.to(device) for t in (self._corners, self._centre, self._half, self._lo, self._span)]
-            self._robots[device] = (robot, *consts)
+            fk = copy.copy(self._fk).to(device, torch.float32)
+            consts = [t.to(device) for t in (self._centre, self._half, self._lo, self._span)]
+            self._robots[device] = (robot, fk, *consts)
         return self._robots[device]
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2 or x.shape[1] != 2 * self.dof:
             raise ValueError(f"Expected inputs of shape (B, {2 * self.dof}). Got {tuple(x.shape)}")
-        robot, corners, centre, half, lo, span = self._on(x.device)
+        robot, fk, centre, half, lo, span = self._on(x.device)
         with torch.autocast(x.device.type, enabled=False):
             q = lo + (x.float().view(-1, 2, self.dof) + 1) * 0.5 * span  # (B, 2, dof): joint values
             path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
-            P = link_poses(robot, path)  # (B, K, L, 4, 4)
-            pts = torch.einsum("bklij,lcj->bklci", P[..., :3, :], corners)  # (B, K, L, 8, 3)
+            pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)

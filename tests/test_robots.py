@@ -52,6 +52,39 @@ def test_fk_matches_yourdfpy(name, rng):
         np.testing.assert_allclose(ours[k, 0, :, :3, :3].numpy(), ref[:, :3, :3], atol=1e-5)
 
 
+@pytest.mark.parametrize("name", [*SERIAL, "cl"])
+def test_folded_fk_matches_yourdfpy(name):
+    """robots.fk.FoldedFK (the movable joints alone, fixed ones folded into constants) places
+    every link as the independent FK does, and its points are those transforms applied."""
+    from robots.fk import FoldedFK
+
+    robot = load_robot(name).to("cpu", torch.float64)
+    c0, c1 = sample_pairs(robot, seed=11, start=0, count=3)
+    q = np.concatenate([c0, c1]).astype(float)
+    pts = np.random.default_rng(0).uniform(-0.1, 0.1, (len(robot.link_names), 2, 3))
+    fk = FoldedFK(robot, points=pts)
+    poses, world = fk(torch.from_numpy(q)).numpy(), fk.points(torch.from_numpy(q)).numpy()
+    for k in range(len(q)):
+        ref = _yourdfpy_poses(robot, q[k])
+        np.testing.assert_allclose(poses[k], ref, atol=1e-6)
+        want = np.einsum("lij,lpj->lpi", ref[:, :3, :3], pts) + ref[:, None, :3, 3]
+        np.testing.assert_allclose(world[k], want, atol=1e-6)
+
+
+def test_folded_fk_follows_mimic_and_prismatic_joints(tmp_path):
+    from robots.fk import FoldedFK
+
+    path = _mini(tmp_path, kind="prismatic", mimic='<mimic joint="j1" multiplier="-2" offset="0.1"/>')
+    robot = load_robot(UserRobot(str(path), "base", "b", (8, 8, 8), 0.05)).to("cpu", torch.float64)
+    model = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False)
+    for v in (-0.7, 0.0, 0.4):
+        model.update_cfg({"j1": v})
+        got = FoldedFK(robot)(torch.tensor([[v]], dtype=torch.float64))[0].numpy()
+        np.testing.assert_allclose(got, [model.get_transform(n, "base") for n in robot.link_names], atol=1e-9)
+    with pytest.raises(ValueError, match="q of shape"):
+        FoldedFK(robot)(torch.zeros(2, 3))
+
+
 def test_batched_equals_loop():
     robot = load_robot("ur5")
     c0, c1 = sample_pairs(robot, seed=3, start=0, count=5)
