@@ -2,6 +2,7 @@
 sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the data split."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -313,6 +314,10 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
     assert (out / "compare.json").read_text() == settings and not (out / "runs" / "conv").exists()
     text = (out / "comparison.md").read_text()
     assert "48 training and 12 eval samples; fully connected widths [16] for every model." in text
+    from factory.spec import GENERATOR
+
+    store_line = next(ln for ln in text.splitlines() if ln.startswith("The store: "))
+    assert ", 60 samples, seed " in store_line and store_line.endswith(f"generator revision {GENERATOR}.")
     rows = {r[0]: r for r in table_rows(text)}
     for v in ("paper", "fc"):
         ev = json.loads((out / v / "summary.json").read_text())
@@ -715,7 +720,7 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
 def test_differences_from_the_paper_name_their_size_and_known_cause():
     """A figure 5 points or more from the paper's is listed with its signed size; mico's space
     usage with its measured cause, a figure without one as not measured; close ones are not."""
-    from training.study import difference_lines
+    from training.study import CAUSE_FIGURES, difference_lines
 
     rows = {"mico": {"space_usage_pct": 48.7, "best_f1_pct": 58.0},
             "pr": {"space_usage_pct": 69.0, "best_f1_pct": 79.6},
@@ -726,6 +731,10 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
     assert "35.4 %" in lines[0] and "{" not in lines[0]
     assert lines[1] == "- pr: best F1 79.6 % against the paper's 97.3 % (-17.7 points). Cause not measured."
     assert difference_lines({"ur3": rows["ur3"]})[0].startswith("- None")
+    # the figures the cause quotes are those of the committed measurement it cites
+    doc = json.loads((Path(__file__).parents[1] / "docs/figures/31-space-usage-center-cpu.json").read_text())
+    measured = {f"{r['robot']}_center": r["value"] for r in doc["rows"]}
+    assert CAUSE_FIGURES == {k: measured[k] for k in CAUSE_FIGURES}
     few = difference_lines({"ur3": {"space_usage_pct": 30.0}}, {"ur3": 3000})
     assert few == ["- ur3: space usage 30.0 % against the paper's 42.3 % (-12.3 points). Measured on 3,000 "
                    "samples: a union of fewer than Table I's 100,000 covers less."]

@@ -44,7 +44,8 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
     from .study import held_settings, write_run_record
 
     root = Path(out)
-    settings = {"store": store, "minutes": minutes, "patience": patience,
+    ds = open_for_training(store)
+    settings = {"store": store, "store_spec": ds.spec.content_key(), "minutes": minutes, "patience": patience,
                 "hidden": None if hidden is None else list(hidden)}
     held_settings(root / "compare.json", settings, "a comparison",
                   accumulated=("variants", "train_samples", "eval_samples"))
@@ -58,7 +59,7 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
             evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
             write_run_record(root / name, device, command or command_line())
     done = [v for v in VARIANTS if (root / v / "summary.json").exists()]
-    train_rows, eval_rows = open_for_training(store).split()
+    train_rows, eval_rows = ds.split()
     atomic_write_text(root / "compare.json", json.dumps(
         {**settings, "train_samples": len(train_rows), "eval_samples": len(eval_rows), "variants": done},
         indent=1) + "\n")
@@ -74,6 +75,8 @@ def compare_report(root) -> Path:
     if s.get("train_samples") is not None:
         widths = f"; fully connected widths {s['hidden']} for every model" if s.get("hidden") else ""
         lines += [f"{s['train_samples']:,} training and {s['eval_samples']:,} eval samples{widths}.", ""]
+    if s.get("store_spec"):
+        lines += [f"The store: {_spec_line(s['store_spec'])}.", ""]
     body, runs = [], {}
     for name in s["variants"]:
         m = json.loads((root / name / "summary.json").read_text())
@@ -97,6 +100,15 @@ def compare_report(root) -> Path:
     path = root / "comparison.md"
     atomic_write_text(path, "\n".join(lines))
     return path
+
+
+def _spec_line(spec: dict) -> str:
+    """What made the store, from its spec: ``robot sawyer, 100,000 samples, seed 0, ...``."""
+    steps = f"{spec['steps']} steps" if spec.get("steps") else (f"dt {spec['dt']}" if spec.get("dt") else "Table II dt")
+    return (f"robot {spec['robot']}{' (user URDF)' if spec.get('urdf') else ''}, {spec['samples']:,} samples, "
+            f"seed {spec['seed']}, {steps}, {spec['semantics']} semantics, {spec['geometry']} geometry"
+            f"{', certified' if spec.get('certified') else ''}, eval fraction {spec['eval_fraction']}"
+            f"{' (first rows)' if spec.get('eval_first') else ''}, generator revision {spec['generator']}")
 
 
 def _fn_at(path: Path, tau: float) -> float:
