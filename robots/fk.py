@@ -100,6 +100,9 @@ class FoldedFK:
         dtype = dtype or self.dtype
         self.c = {k: torch.as_tensor(v, dtype=dtype, device=device) for k, v in self._consts64.items()}
         self.link_anchor = torch.as_tensor(self._link_anchor, device=device)
+        # index tensors of the levels of more than one joint, made here so that a call copies
+        # nothing from the host (a CUDA graph can capture it)
+        self._level_index = [torch.as_tensor(lv, device=device) if len(lv) > 1 else None for lv in self._levels]
         self.device, self.dtype = device, dtype
         return self
 
@@ -112,13 +115,13 @@ class FoldedFK:
         coef = torch.stack([torch.ones_like(theta), torch.sin(theta), 1 - torch.cos(theta), theta], -1)
         local = (coef.unsqueeze(-2) @ c["basis"]).view(N, -1, 4, 4)  # joint frame in its parent's
         F = [torch.eye(4, dtype=self.dtype, device=q.device).expand(N, 4, 4)] + [None] * local.shape[1]
-        for level in self._levels:  # one product per level; none for joints on the base
+        for level, index in zip(self._levels, self._level_index):  # one product per level
             parents = [self._parent[k] for k in level]
-            if len(level) == 1:
+            if len(level) == 1:  # none for a joint on the base
                 k, p = level[0], parents[0]
                 F[k + 1] = local[:, k] if p == 0 else F[p] @ local[:, k]
             else:
-                out = torch.stack([F[p] for p in parents], 1) @ local[:, level]
+                out = torch.stack([F[p] for p in parents], 1) @ local.index_select(1, index)
                 for i, k in enumerate(level):
                     F[k + 1] = out[:, i]
         return torch.stack(F, 1)
