@@ -191,7 +191,9 @@ def comparison_table(rows: list[dict]) -> str:
             f"({'/'.join(map(str, p3[2:4])) if p3 else '-'})",
             f"{_fmt(r.get('fp_max_dist'), '.1f')}/{_fmt(r.get('fn_max_dist'), '.1f')} "
             f"({'/'.join(map(str, p3[4:])) if p3 else '-'})",
-            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')} ({_fmt(p2[1] if p2 else None)})"])
+            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')}"
+            + (f", graphed {r['latency_ms_cuda_graph']:.3f}" if r.get("latency_ms_cuda_graph") else "")
+            + f" ({_fmt(p2[1] if p2 else None)})"])
     return _table(body, ["robot", "space usage % (paper)", "best F1 % at tau", "tau_c (paper)",
                          "FP/FN within 1 voxel % (paper)", "FP/FN within 3 % (paper)",
                          "FP/FN max dist (paper)", "predict 1 pair ms (paper)"])

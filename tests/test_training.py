@@ -738,3 +738,24 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
     few = difference_lines({"ur3": {"space_usage_pct": 30.0}}, {"ur3": 3000})
     assert few == ["- ur3: space usage 30.0 % against the paper's 42.3 % (-12.3 points). Measured on 3,000 "
                    "samples: a union of fewer than Table I's 100,000 covers less."]
+
+
+@pytest.mark.parametrize("name", ["fc", "kin"])
+def test_graphed_prediction_equals_eager(tiny_store, name):
+    """One pair replayed from a CUDA graph (the latency figure's path) gives the eager outputs,
+    pair after pair (the graph reads its input buffer anew each replay)."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    from training.evaluate import GraphedPredictor, prediction_timing
+    from training.models import build_model, probabilities
+
+    ds = open_dataset(tiny_store)
+    torch.manual_seed(0)
+    model = build_model(name, ds.robot.dof, ds.robot.shape, (16, 16), ds.spec).cuda().eval()
+    predict = GraphedPredictor(model, 1, 2 * ds.robot.dof, "cuda")
+    for _ in range(3):
+        x = torch.rand(1, 2 * ds.robot.dof, device="cuda") * 2 - 1
+        with torch.no_grad():
+            torch.testing.assert_close(predict(x), probabilities(model, model(x)))
+    t = prediction_timing(model, ds.robot.dof, ds.robot.voxels, "cuda", batch=64, repeats=5)
+    assert t["latency_ms_cuda_graph"] > 0 and "graph_error" not in t

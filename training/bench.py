@@ -106,6 +106,9 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
               "value": timing[f"latency_ms_{kind}"], **base},
              {"figure": f"prediction, {model} network, {robot}, batched (batch {timing[f'batch_{kind}']:,})",
               "unit": "pairs/s", "value": timing[f"pairs_per_s_{kind}"], **base}]
+    if "latency_ms_cuda_graph" in timing:
+        rows.append({"figure": f"prediction, {model} network, {robot}, one pair from a CUDA graph", "unit": "ms",
+                     "value": timing["latency_ms_cuda_graph"], **base})
     return rows
 
 

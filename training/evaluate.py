@@ -28,7 +28,8 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, set_tf32
 
-__all__ = ["load_model", "evaluate", "EvalConfig", "device_name", "prediction_timing", "training_times", "tf32_matmuls"]
+__all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
+           "training_times", "tf32_matmuls"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -78,11 +79,53 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
+class GraphedPredictor:
+    """``model``'s probabilities for batches of exactly ``batch`` inputs, replayed from one CUDA
+    graph: a call is one input copy and one graph launch, whatever the number of kernels inside
+    (kin's keypoint FK is dozens). ``predict(x)`` returns a tensor that the next call overwrites."""
+
+    @torch.no_grad()
+    def __init__(self, model, batch: int, in_dim: int, device):
+        self.x = torch.zeros(batch, in_dim, device=device)
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):  # warm-up off the default stream, as capture requires
+            for _ in range(3):
+                probabilities(model, model(self.x))
+        torch.cuda.current_stream(device).wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.y = probabilities(model, model(self.x))
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape != self.x.shape:
+            raise ValueError(f"Expected inputs of shape {tuple(self.x.shape)}. Got {tuple(x.shape)}")
+        self.x.copy_(x)
+        self.graph.replay()
+        return self.y
+
+
+def _graph_latency(model, x1, device, repeats: int) -> dict:
+    """One pair's latency through a :class:`GraphedPredictor` (CUDA only)."""
+    try:
+        predict = GraphedPredictor(model, 1, x1.shape[1], device)
+    except RuntimeError as e:  # a model that cannot be captured keeps its eager figure alone
+        return {"graph_error": str(e).splitlines()[0][:200]}
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        predict(x1)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return {"latency_ms_cuda_graph": 1e3 * float(np.median(times))}
+
+
 @torch.no_grad()
 def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
                       repeats: int = 50) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
-    batch is capped by :func:`safe_batch` for the model's ``voxels``."""
+    batch is capped by :func:`safe_batch` for the model's ``voxels``. On CUDA also one pair's
+    latency replayed from a CUDA graph (``latency_ms_cuda_graph``)."""
     dev_type = torch.device(device).type
     batch = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
@@ -103,8 +146,11 @@ def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
         probabilities(model, model(xb))
     _sync(device)
     rate = reps * batch / (time.perf_counter() - t0)
-    return {f"latency_ms_{dev_type}": 1e3 * float(np.median(times)),
-            f"pairs_per_s_{dev_type}": rate, f"batch_{dev_type}": batch}
+    out = {f"latency_ms_{dev_type}": 1e3 * float(np.median(times)),
+           f"pairs_per_s_{dev_type}": rate, f"batch_{dev_type}": batch}
+    if dev_type == "cuda":
+        out.update(_graph_latency(model, x1, device, repeats))
+    return out
 
 
 def _batches(path, device, batch):
