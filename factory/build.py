@@ -266,12 +266,13 @@ def _record(gen, n: int, seconds: float) -> dict:
 # ------------------------------------------------------------------ driver
 
 
-def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
+def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, writers: int | None = None,
           overwrite: bool = False, progress: bool = True, resume_hint: str = "") -> Dataset:
     """Build (or resume) the store at ``out``. Returns the open :class:`Dataset`.
 
     ``workers``: CPU processes, each computing whole shards (the bar's first line says when
-    more would use idle cores)."""
+    more would use idle cores). ``writers``: processes that write a one-device build's shards
+    (``None``: :func:`default_writers`; 0: threads of this process)."""
     from .devices import resolve_device
     from .pipeline import check_sizes, robot_for
 
@@ -280,6 +281,9 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
     spec = with_model_digests(spec)
     if workers < 1:
         raise ValueError(f"Expected --workers >= 1. Got {workers}")
+    writers = default_writers(device) if writers is None else writers
+    if writers < 0:
+        raise ValueError(f"Expected --writers >= 0. Got {writers}")
     with contextlib.ExitStack() as held:
         error, todo = None, None
         if rank == 0:
@@ -299,8 +303,8 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
             raise error
         if rank > 0:
             ds = open_dataset(out, mode="r+")
-        done = _run_rank(spec, ds, out, device=device, workers=workers, todo=todo[rank::world],
-                         progress=progress, rank=rank, world=world)
+        done = _run_rank(spec, ds, out, device=device, workers=workers, writers=writers,
+                         todo=todo[rank::world], progress=progress, rank=rank, world=world)
         if world > 1:
             import torch.distributed as dist
 
@@ -314,7 +318,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1,
     return ds
 
 
-def _run_rank(spec, ds, out, *, device, workers, todo, progress, rank, world) -> int:
+def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, world) -> int:
     """Compute and write ``todo`` shards; returns how many completed."""
     from tqdm import tqdm
 
@@ -323,6 +327,7 @@ def _run_rank(spec, ds, out, *, device, workers, todo, progress, rank, world) ->
                                       if k not in todo)
     total = sum(_size(spec, k) for k in todo) if world > 1 else spec.samples
     desc = (f"{spec.robot} {device}" + (f" x {workers} processes" if device == "cpu" and workers > 1 else "")
+            + (f", {writers} writer processes" if writers and not (device == "cpu" and workers > 1) else "")
             + (f" rank {rank}/{world}" if world > 1 else ""))
     bar = tqdm(total=total, initial=initial, unit="sample", disable=not progress or rank > 0,
                file=sys.stderr, smoothing=0.1, desc=desc)
@@ -344,7 +349,7 @@ def _run_rank(spec, ds, out, *, device, workers, todo, progress, rank, world) ->
         if device == "cpu" and workers > 1:
             done += _run_workers(spec, ds, out, device=device, workers=workers, todo=todo, bar=bar, stop=stop)
         else:
-            done += _run_local(spec, ds, device, todo, bar, stop)
+            done += _run_local(spec, ds, device, todo, bar, stop, writers=writers)
     finally:
         signal.signal(signal.SIGINT, old)
         bar.close()
@@ -371,7 +376,34 @@ def _shard_groups(spec: BuildSpec, todo: list[int], batch: int) -> list[list[int
     return groups
 
 
-def _run_local(spec, ds, device, todo, bar, stop) -> int:
+def default_writers(device: str) -> int:
+    """Writer processes of a device build: on a GPU the Zarr writes (compression, the read-back
+    check, checksums; about 0.1-0.2 s of one core per 1,000 sawyer samples, most of it Python
+    that holds the GIL) bound the rate, so they get processes of their own, up to 8 and leaving
+    two cores; on the CPU (where computing dominates) none: threads of the builder write."""
+    return 0 if device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
+
+
+def _writer_init(out: str) -> None:
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    _WORKER.update(ds=open_dataset(out, mode="r+"))
+
+
+def _write_in_worker(k: int, c0, c1, packed, record: dict) -> dict:
+    return _WORKER["ds"].write_shard(k, c0, c1, packed, record)
+
+
+def _writer_pool(out: str, writers: int):
+    """Where shards are written: ``writers`` spawned processes (each writes whole shards, so
+    no shard has two writers), or 4 threads of this process for ``writers=0``."""
+    if writers == 0:
+        return ThreadPoolExecutor(max_workers=4), 4
+    ctx = mp.get_context("spawn")  # not fork: this process holds CUDA and Zarr's I/O thread
+    return ProcessPoolExecutor(writers, mp_context=ctx, initializer=_writer_init, initargs=(out,)), writers
+
+
+def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
     from .pipeline import Generator
 
     gen = Generator(spec, device)
@@ -383,8 +415,10 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
         if stop["now"]:
             raise _Abandon
 
-    # compute on the device in this thread; compress and write in threads, one shard each
-    with ThreadPoolExecutor(max_workers=4) as pool:
+    pool, width = _writer_pool(ds.path, writers)
+    write = ds.write_shard if writers == 0 else _write_in_worker
+    # compute on the device in this thread; compress and write in the pool, one shard each
+    with pool:
         pending = set()
         for group in _shard_groups(spec, todo, gen.batch):
             if stop["now"]:
@@ -400,11 +434,11 @@ def _run_local(spec, ds, device, todo, bar, stop) -> int:
                 time.sleep(slow)
                 a, b = spec.shard_range(k)
                 rec = _record(gen, b - a, seconds * (b - a) / (end - start))
-                while len(pending) >= 4:
+                while len(pending) >= 2 * width:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     done += _collect(finished)
                 part = slice(a - start, b - start)
-                pending.add(pool.submit(ds.write_shard, k, c0[part], c1[part], packed[part], rec))
+                pending.add(pool.submit(write, k, c0[part], c1[part], packed[part], rec))
         finished, _ = wait(pending)
         done += _collect(finished)
     return done

@@ -70,6 +70,9 @@ def _add_build(sub):
                    help="which URDF elements make the robot's solid")
     p.add_argument("--workers", type=int, default=1,
                    help="CPU processes, each computing whole shards (one per core is the fastest)")
+    p.add_argument("--writers", type=int, default=None,
+                   help="processes writing a GPU build's shards (default: up to 8, leaving two cores; "
+                        "0: threads of the builder, the CPU build's default)")
     p.add_argument("--eval-fraction", type=float, default=0.1, help="last fraction for evaluation")
     p.add_argument("--overwrite", action="store_true", help="replace a store with another spec")
     p.add_argument("--no-progress", action="store_true")
@@ -111,7 +114,7 @@ def _cmd_build(a):
     out = a.out or os.path.join("datasets", f"{spec.robot}.zarr")
     argv = [x for x in sys.argv[1:] if x != "--overwrite"]
     hint = "factory " + " ".join(shlex.quote(x) for x in argv)
-    ds = build(spec, out, device=a.device, workers=a.workers, overwrite=a.overwrite,
+    ds = build(spec, out, device=a.device, workers=a.workers, writers=a.writers, overwrite=a.overwrite,
                progress=not a.no_progress, resume_hint=hint)
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 reports
         _print_info(ds)

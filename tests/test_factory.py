@@ -86,6 +86,25 @@ def test_same_command_twice_same_bytes(reference, tmp_path):
     assert files(again.path) == files(reference.path)
 
 
+def test_writer_processes_write_the_same_bytes(reference, tmp_path):
+    """Shards written by writer processes (a GPU build's default) are the same files, and the
+    same completion checksums, as those written by the builder's threads."""
+    from factory.build import default_writers
+
+    assert default_writers("cpu") == 0 and default_writers("cuda:0") == max(0, min(8, (os.cpu_count() or 1) - 2))
+    other = build(_spec(), str(tmp_path / "w.zarr"), device="cpu", writers=2, progress=False)
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")
+                if p.is_file() and "records" not in p.parts and p.name != ".lock"}
+
+    assert files(other.path) == files(reference.path)
+    sums = [{k: r["sha256"] for k, r in ds.records().items()} for ds in (other, reference)]
+    assert sums[0] == sums[1] and len(sums[0]) == 3
+    with pytest.raises(ValueError, match="--writers >= 0"):
+        build(_spec(), str(tmp_path / "x.zarr"), device="cpu", writers=-1, progress=False)
+
+
 def test_kill_and_resume_equals_uninterrupted(reference, tmp_path):
     out = str(tmp_path / "killed.zarr")
     args = ["build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4",
