@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .model import Robot
+from .urdf import MOVABLE
 
 __all__ = ["FoldedFK"]
 
@@ -37,7 +38,7 @@ class FoldedFK:
         tree = robot.tree
         by_child = {j.child: j for j in tree.joints}
         pk_names = robot.chain.get_joint_parameter_names()
-        movable = [j for j in tree.joints if j.type in ("revolute", "continuous", "prismatic")]
+        movable = [j for j in tree.joints if j.type in MOVABLE]  # parent before child
         slot = {j.name: k + 1 for k, j in enumerate(movable)}  # frame 0: the base (identity)
 
         def anchor(link: str) -> tuple[int, np.ndarray]:
