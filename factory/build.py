@@ -281,7 +281,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     spec = with_model_digests(spec)
     if workers < 1:
         raise ValueError(f"Expected --workers >= 1. Got {workers}")
-    writers = default_writers(device) if writers is None else writers
+    writers = default_writers(device, world) if writers is None else writers
     if writers < 0:
         raise ValueError(f"Expected --writers >= 0. Got {writers}")
     with contextlib.ExitStack() as held:
@@ -376,12 +376,13 @@ def _shard_groups(spec: BuildSpec, todo: list[int], batch: int) -> list[list[int
     return groups
 
 
-def default_writers(device: str) -> int:
+def default_writers(device: str, ranks: int = 1) -> int:
     """Writer processes of a device build: on a GPU the Zarr writes (compression, the read-back
     check, checksums; about 0.1-0.2 s of one core per 1,000 sawyer samples, most of it Python
     that holds the GIL) bound the rate, so they get processes of their own, up to 8 and leaving
-    two cores; on the CPU (where computing dominates) none: threads of the builder write."""
-    return 0 if device == "cpu" else max(0, min(8, (os.cpu_count() or 1) - 2))
+    two cores, shared among the ``ranks`` builds of one host; on the CPU (where computing
+    dominates) none: threads of the builder write."""
+    return 0 if device == "cpu" else max(0, min(8, ((os.cpu_count() or 1) - 2) // max(1, ranks)))
 
 
 def _writer_init(out: str) -> None:
