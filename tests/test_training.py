@@ -700,7 +700,7 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     checkpoint's spec: the same outputs as the network it saved), scored."""
     from training.compare import VARIANTS
     from training.evaluate import evaluate, load_model
-    from training.models import build_model
+    from training.models import KIN_POSES, build_model
 
     run = tmp_path / "kin"
     train(TrainConfig(dataset=tiny_store, out=str(run), epochs=3, hidden=(16, 16), device="cpu",
@@ -715,6 +715,20 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     assert 0 <= row["best_f1_pct"] <= 100
     with pytest.raises(ValueError, match="needs the store's build spec"):
         build_model("kin", ds.robot.dof, ds.robot.shape)
+    # the poses are recorded: a run with 3 reloads with 3; a checkpoint without the field
+    # (kin before it existed) is rebuilt with the 5 it had
+    assert ck["config"]["poses"] == KIN_POSES == model.keypoints.poses
+    for poses in (3, 5):
+        out = tmp_path / f"kin{poses}"
+        train(TrainConfig(dataset=tiny_store, out=str(out), epochs=1, hidden=(16, 16), device="cpu", progress=False,
+                          poses=poses, **{**VARIANTS["kin"], "batch": 8, "warmup": 2}))
+        if poses == 5:
+            old = load_checkpoint(out / "best.pt")
+            del old["config"]["poses"]
+            torch.save(old, out / "best.pt")
+        assert load_model(out)[0].keypoints.poses == poses
+    with pytest.raises(ValueError, match="--poses is the kin model's"):
+        TrainConfig(dataset=tiny_store, model="fc", poses=3)
 
 
 def test_differences_from_the_paper_name_their_size_and_known_cause():

@@ -36,8 +36,10 @@ def load_model(checkpoint, device="cpu"):
     """(model in eval mode, checkpoint dict) from a run folder (its best.pt) or a .pt file."""
     ck = load_checkpoint(checkpoint, map_location=device)
     c = ck["config"]
+    # kin checkpoints from before the poses field took 5
+    poses = c.get("poses") or (5 if c["model"] == "kin" else None)
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"),
-                        ck["dataset"]["spec"])
+                        ck["dataset"]["spec"], poses=poses)
     model.load_state_dict(ck["model_state"])
     return model.to(device).eval(), ck
 

@@ -11,7 +11,7 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   (``training.compare.VARIANTS["fc"]``: batch 1024, AdamW 1e-3 with a cosine to zero, bfloat16
   autocast) trains it at many times the paper recipe's samples/s.
 - ``kin``: ours, ``fc`` fed also the motion's keypoints by the robot's own FK (the link box
-  corners of 5 poses along c0 -> c1, :class:`factory.kinematics.Keypoints`, in grid
+  corners of ``poses`` (default 17) poses along c0 -> c1, :class:`factory.kinematics.Keypoints`, in grid
   coordinates): the network starts from where the links are instead of learning the
   kinematics; the FK runs inside ``forward`` (float32, no gradient). Built with ``spec``, the
   store's build spec (a checkpoint's ``dataset.spec``).
@@ -33,7 +33,7 @@ from torch import nn
 __all__ = ["PaperFC", "LogitFC", "KinFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
 
 MODELS = ("paper", "fc", "kin", "conv")
-KIN_POSES = 5  # poses per motion whose keypoints ``kin`` takes
+KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)
 
 
 def _mlp(sizes, final_relu=True):
@@ -123,9 +123,10 @@ class ConvDecoder(nn.Module):
         return v[:, :X, :Y, :Z].reshape(x.shape[0], -1)
 
 
-def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None) -> nn.Module:
+def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, poses: int | None = None) -> nn.Module:
     """``hidden`` overrides the fully connected widths (tests use small ones); ``spec`` (the
-    store's build spec, a ``BuildSpec`` or its dict) is what ``kin`` computes keypoints of."""
+    store's build spec, a ``BuildSpec`` or its dict) is what ``kin`` computes keypoints of, at
+    ``poses`` poses per motion (default :data:`KIN_POSES`)."""
     grid_shape = tuple(int(s) for s in grid_shape)
     voxels = math.prod(grid_shape)
     kw = {} if hidden is None else {"hidden": tuple(hidden)}
@@ -140,7 +141,7 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None) -> nn.M
             raise ValueError("The kin model needs the store's build spec (its robot's FK)")
         from factory.kinematics import Keypoints
 
-        return KinFC(2 * dof, voxels, Keypoints(spec, KIN_POSES), **kw)
+        return KinFC(2 * dof, voxels, Keypoints(spec, poses or KIN_POSES), **kw)
     if name == "conv":
         return ConvDecoder(2 * dof, grid_shape, **kw)
     raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")

@@ -38,7 +38,7 @@ from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import build_model
+from .models import KIN_POSES, build_model
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
 
@@ -49,7 +49,7 @@ AMPS = ("off", "bf16")
 # Fields added after the first checkpoints: in a run's model key only when not at their default,
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
-               "warmup": 0, "decay_epochs": None, "amp": "off"}
+               "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None}
 
 
 class CheckpointError(ValueError):
@@ -74,6 +74,7 @@ class TrainConfig:
     in_memory: str = "auto"         # auto | yes | no: load the packed split onto the device
     max_minutes: float | None = None  # wall-clock budget; stops after the epoch that passes it
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
+    poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
@@ -90,6 +91,10 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        if self.model == "kin" and self.poses is None:  # recorded, so a checkpoint rebuilds the same inputs
+            object.__setattr__(self, "poses", KIN_POSES)
+        if self.model != "kin" and self.poses is not None:
+            raise ValueError(f"--poses is the kin model's (keypoints of that many poses); --model is {self.model!r}")
         if self.loss is None:
             object.__setattr__(self, "loss", {"paper": "mse", "fc": "bce", "kin": "bce"}.get(self.model, "bce_dice"))
         if self.loss not in LOSSES:
@@ -459,7 +464,7 @@ def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
     ds = open_for_training(cfg.dataset)
     run = RunFolder(cfg, is_main=rank == 0)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden, ds.spec).to(device)
+    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden, ds.spec, poses=cfg.poses).to(device)
     opt = make_optimizer(cfg, model, device)
     st = _State()
     ck = run.resume_state(ds.spec, device)
