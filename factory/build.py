@@ -396,12 +396,14 @@ def _write_in_worker(k: int, c0, c1, packed, record: dict) -> dict:
 
 
 def _writer_pool(out: str, writers: int):
-    """Where shards are written: ``writers`` spawned processes (each writes whole shards, so
-    no shard has two writers), or 4 threads of this process for ``writers=0``."""
+    """Where shards are written, and how many may wait there: ``writers`` spawned processes
+    (each writes whole shards, so no shard has two writers), two shards each; or 4 threads of
+    this process for ``writers=0``, 4 shards in all (host memory stays a few shards)."""
     if writers == 0:
         return ThreadPoolExecutor(max_workers=4), 4
     ctx = mp.get_context("spawn")  # not fork: this process holds CUDA and Zarr's I/O thread
-    return ProcessPoolExecutor(writers, mp_context=ctx, initializer=_writer_init, initargs=(out,)), writers
+    pool = ProcessPoolExecutor(writers, mp_context=ctx, initializer=_writer_init, initargs=(out,))
+    return pool, 2 * writers
 
 
 def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
@@ -416,7 +418,7 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         if stop["now"]:
             raise _Abandon
 
-    pool, width = _writer_pool(ds.path, writers)
+    pool, waiting = _writer_pool(ds.path, writers)
     write = ds.write_shard if writers == 0 else _write_in_worker
     # compute on the device in this thread; compress and write in the pool, one shard each
     with pool:
@@ -435,7 +437,7 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
                 time.sleep(slow)
                 a, b = spec.shard_range(k)
                 rec = _record(gen, b - a, seconds * (b - a) / (end - start))
-                while len(pending) >= 2 * width:
+                while len(pending) >= waiting:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     done += _collect(finished)
                 part = slice(a - start, b - start)
