@@ -17,8 +17,8 @@ from tabulate import tabulate
 from . import paper
 from .metrics import best_f1, conservative, tau_balance
 
-__all__ = ["plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "plot_points", "summary_row",
-           "write_report", "comparison_table"]
+__all__ = ["latency_text", "plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "plot_points",
+           "summary_row", "write_report", "comparison_table"]
 
 
 def _plt():
@@ -137,6 +137,14 @@ def summary_row(name: str, m: dict, dist: dict | None, timing: dict | None = Non
     return row
 
 
+def latency_text(r: dict) -> str:
+    """One pair's prediction latency (ms) of a summary row: on CUDA where it was timed there,
+    else on the CPU, with the CUDA-graph replay's figure beside it where one was measured."""
+    graph = r.get("latency_ms_cuda_graph")
+    return (_fmt(r.get("latency_ms_cuda", r.get("latency_ms_cpu")), ".3f")
+            + ("" if graph is None else f", graphed {graph:.3f}"))
+
+
 def _fmt(v, spec=".1f"):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
@@ -191,9 +199,7 @@ def comparison_table(rows: list[dict]) -> str:
             f"({'/'.join(map(str, p3[2:4])) if p3 else '-'})",
             f"{_fmt(r.get('fp_max_dist'), '.1f')}/{_fmt(r.get('fn_max_dist'), '.1f')} "
             f"({'/'.join(map(str, p3[4:])) if p3 else '-'})",
-            f"{_fmt(r.get('latency_ms_cuda', r.get('latency_ms_cpu')), '.3f')}"
-            + (f", graphed {r['latency_ms_cuda_graph']:.3f}" if r.get("latency_ms_cuda_graph") else "")
-            + f" ({_fmt(p2[1] if p2 else None)})"])
+            f"{latency_text(r)} ({_fmt(p2[1] if p2 else None)})"])
     return _table(body, ["robot", "space usage % (paper)", "best F1 % at tau", "tau_c (paper)",
                          "FP/FN within 1 voxel % (paper)", "FP/FN within 3 % (paper)",
                          "FP/FN max dist (paper)", "predict 1 pair ms (paper)"])

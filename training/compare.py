@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from evaluation.report import latency_text
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
@@ -88,7 +89,7 @@ def compare_report(root) -> Path:
         body.append([f"[{name}]({name}/report.md)", r["epochs"], r["stopped"], f"{r['seconds']:.0f}",
                      f"{m['best_f1_pct']:.2f} ({m['tau_best_f1']:.2f})", f"{m['f1_at_0.5_pct']:.2f}",
                      f"{m['tau_c']:.3f}", f"{fn05:.2f}", "-" if ct is None else f"{ct:.2f}",
-                     "-" if cp is None else f"{cp:.1f}", _latency(m, dev),
+                     "-" if cp is None else f"{cp:.1f}", latency_text(m),
                      f"{m[f'pairs_per_s_{dev}']:,.0f}"])
     for name, rec in runs.items():
         if rec:
@@ -100,12 +101,6 @@ def compare_report(root) -> Path:
     path = root / "comparison.md"
     atomic_write_text(path, "\n".join(lines))
     return path
-
-
-def _latency(m: dict, dev: str) -> str:
-    """One pair's latency, eager, and replayed from a CUDA graph where it was measured."""
-    graph = m.get("latency_ms_cuda_graph")
-    return f"{m[f'latency_ms_{dev}']:.3f}" + ("" if graph is None else f" ({graph:.3f} graphed)")
 
 
 def _spec_line(spec: dict) -> str:
