@@ -35,6 +35,12 @@ def _cli(*args, env=None, **kw):
                           text=True, env={**os.environ, **(env or {})}, **kw)
 
 
+def _store_files(root) -> dict:
+    """Every file of a store but its completion records (they hold timings) and the lock."""
+    return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")
+            if p.is_file() and "records" not in p.parts and p.name != ".lock"}
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("ref") / "ref.zarr")
@@ -79,11 +85,7 @@ def test_shard_groups_are_consecutive_runs_within_a_batch():
 def test_same_command_twice_same_bytes(reference, tmp_path):
     again = build(_spec(), str(tmp_path / "again.zarr"), device="cpu", progress=False)
 
-    def files(root):
-        return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")
-                if p.is_file() and "records" not in p.parts and p.name != ".lock"}
-
-    assert files(again.path) == files(reference.path)
+    assert _store_files(again.path) == _store_files(reference.path)
 
 
 def test_writer_processes_write_the_same_bytes(reference, tmp_path):
@@ -94,11 +96,7 @@ def test_writer_processes_write_the_same_bytes(reference, tmp_path):
     assert default_writers("cpu") == 0 and default_writers("cuda:0") == max(0, min(8, (os.cpu_count() or 1) - 2))
     other = build(_spec(), str(tmp_path / "w.zarr"), device="cpu", writers=2, progress=False)
 
-    def files(root):
-        return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")
-                if p.is_file() and "records" not in p.parts and p.name != ".lock"}
-
-    assert files(other.path) == files(reference.path)
+    assert _store_files(other.path) == _store_files(reference.path)
     sums = [{k: r["sha256"] for k, r in ds.records().items()} for ds in (other, reference)]
     assert sums[0] == sums[1] and len(sums[0]) == 3
     with pytest.raises(ValueError, match="--writers >= 0"):
