@@ -1,6 +1,7 @@
 """The trainer on a tiny store: loss falls, epochs cover the split exactly once, no evaluation
 sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the data split."""
 
+import csv
 import json
 from pathlib import Path
 
@@ -698,6 +699,7 @@ def test_kin_keypoints_are_the_link_box_corners_placed_by_yourdfpy():
 def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     """kin under its recipe: trained, reloaded from best.pt (its FK rebuilt from the
     checkpoint's spec: the same outputs as the network it saved), scored."""
+    from training import CheckpointError
     from training.compare import VARIANTS
     from training.evaluate import evaluate, load_model
     from training.models import KIN_POSES, build_model
@@ -716,17 +718,24 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     with pytest.raises(ValueError, match="needs the store's build spec"):
         build_model("kin", ds.robot.dof, ds.robot.shape)
     # the poses are recorded: a run with 3 reloads with 3; a checkpoint without the field
-    # (kin before it existed) is rebuilt with the 5 it had
+    # (kin before it existed) is rebuilt with the 5 it had, and resumes with --poses 5 alone
     assert ck["config"]["poses"] == KIN_POSES == model.keypoints.poses
     for poses in (3, 5):
         out = tmp_path / f"kin{poses}"
         train(TrainConfig(dataset=tiny_store, out=str(out), epochs=1, hidden=(16, 16), device="cpu", progress=False,
                           poses=poses, **{**VARIANTS["kin"], "batch": 8, "warmup": 2}))
         if poses == 5:
-            old = load_checkpoint(out / "best.pt")
-            del old["config"]["poses"]
-            torch.save(old, out / "best.pt")
+            for name in ("best.pt", "last.pt"):
+                old = load_checkpoint(out / name)
+                del old["config"]["poses"], old["config"]["model_key"]["poses"]
+                torch.save(old, out / name)
         assert load_model(out)[0].keypoints.poses == poses
+    again = dict(dataset=tiny_store, out=str(tmp_path / "kin5"), epochs=2, hidden=(16, 16), device="cpu",
+                 progress=False, resume=True, **{**VARIANTS["kin"], "batch": 8, "warmup": 2})
+    with pytest.raises(CheckpointError, match="made with"):
+        train(TrainConfig(**again, poses=KIN_POSES))
+    train(TrainConfig(**again, poses=5))
+    assert len(list(csv.DictReader(open(tmp_path / "kin5" / "log.csv")))) == 2
     with pytest.raises(ValueError, match="--poses is the kin model's"):
         TrainConfig(dataset=tiny_store, model="fc", poses=3)
 

@@ -34,6 +34,7 @@ __all__ = ["PaperFC", "LogitFC", "KinFC", "PaperDeconv", "ConvDecoder", "build_m
 
 MODELS = ("paper", "fc", "kin", "conv")
 KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)
+KIN_LEGACY_POSES = 5  # what a kin checkpoint from before the poses field took
 
 
 def _mlp(sizes, final_relu=True):

@@ -38,7 +38,7 @@ from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import KIN_POSES, build_model
+from .models import KIN_LEGACY_POSES, KIN_POSES, build_model
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
 
@@ -50,6 +50,11 @@ AMPS = ("off", "bf16")
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
                "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None}
+
+
+def _stored_key(key: dict) -> dict:
+    """A checkpoint's model key with what it predates filled in (kin before poses took 5)."""
+    return {**key, "poses": KIN_LEGACY_POSES} if key.get("model") == "kin" and "poses" not in key else key
 
 
 class CheckpointError(ValueError):
@@ -294,7 +299,7 @@ class RunFolder:
         last = self.path / "last.pt"
         if self.cfg.resume and last.exists():
             ck = load_checkpoint(last, map_location=device)
-            if ck["config"]["model_key"] != json.loads(json.dumps(self.cfg.model_key())):
+            if _stored_key(ck["config"]["model_key"]) != json.loads(json.dumps(self.cfg.model_key())):
                 raise CheckpointError(f"{last}: made with {ck['config']['model_key']}, "
                                       f"not {self.cfg.model_key()}; use another --out or drop --resume")
             if ck["dataset"]["content_key"] != spec.content_key():
