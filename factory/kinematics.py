@@ -1,7 +1,10 @@
-"""Keypoints of a motion by the robot's own forward kinematics, as network inputs.
+"""Keypoints of a motion by the robot's own forward kinematics, and its link-box sweep, as
+network inputs.
 
     kp = Keypoints(spec, poses=5)                  # spec: the store's BuildSpec
     feats = kp(x)                                  # x: (B, 2*dof) normalized (c0, c1)
+    boxes = BoxSweep(spec)
+    inside = boxes(x)                              # (B, voxels) bool: holds the store's volume
 
 For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
 store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
@@ -11,6 +14,12 @@ expressed in grid coordinates scaled to [-1, 1] over the grid's extent. FK is
 dozen tensor operations per call, so a forward stays cheap on a GPU. ``feats`` is
 ``(B, poses * links * 8 * 3)`` float32. The inputs ``x`` are the training inputs: each joint
 mapped linearly from its limits to [-1, 1] (``training.data``).
+
+:class:`BoxSweep` is the store's own sweep (its poses, grid, semantics and kernels) with every
+link's mesh replaced by the mesh's bounding box in the link frame, grown by ``pad``: it holds
+every voxel of the store's volume (a box holds its mesh, and a voxel is on when its cell meets
+the solid, or when its centre is inside it, where an open mesh's generalized winding number
+stays below 1/2 outside its convex hull), and costs a fraction of the meshes' sweep.
 """
 
 from __future__ import annotations
@@ -19,13 +28,15 @@ import itertools
 
 import numpy as np
 import torch
+import trimesh
+import warp as wp
 
 from robots.fk import FoldedFK
 
-from .pipeline import robot_for
+from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints"]
+__all__ = ["Keypoints", "BoxSweep"]
 
 
 class Keypoints:
@@ -74,3 +85,34 @@ class Keypoints:
             path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
             pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
+
+
+class BoxSweep(Generator):
+    """The store's sweep of the links' bounding boxes (grown by ``pad`` metres): ``(B, voxels)``
+    bool for normalized inputs ``x`` on this sweep's device."""
+
+    def __init__(self, spec: BuildSpec | dict, device: str = "cpu", pad: float = 1e-4):
+        self.pad = float(pad)
+        super().__init__(BuildSpec.from_dict(spec) if isinstance(spec, dict) else spec, device)
+        r = self.robot
+        self._lo = torch.as_tensor(r.lower, dtype=torch.float64, device=r.device)
+        self._span = torch.as_tensor(r.upper - r.lower, dtype=torch.float64, device=r.device)
+
+    def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        boxes = []
+        for m in self.robot.meshes:
+            lo, hi = np.asarray(m.bounds, np.float64)
+            b = trimesh.creation.box(bounds=np.stack([lo - self.pad, hi + self.pad]))
+            boxes.append((b.vertices, b.faces))
+        return boxes
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        dof = len(self.robot.lower)
+        if x.ndim != 2 or x.shape[1] != 2 * dof:
+            raise ValueError(f"Expected inputs of shape (B, {2 * dof}). Got {tuple(x.shape)}")
+        q = self._lo + (x.to(self.robot.device, torch.float64).view(-1, 2, dof) + 1) * 0.5 * self._span
+        occ = self.occupancy(q[:, 0], q[:, 1])
+        if occ.device.is_cuda:
+            wp.synchronize_device(occ.device)
+        return wp.to_torch(occ).reshape(x.shape[0], -1).to(x.device).bool()

@@ -72,7 +72,7 @@ class Generator:
         self.robot = robot_for(spec, "cpu").to(self.device, torch.float64)
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
-        self.meshes = LinkMeshes([(m.vertices, m.faces) for m in self.robot.meshes], device=self.device)
+        self.meshes = LinkMeshes(self.link_geometry(), device=self.device)
         self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float64,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3
@@ -80,13 +80,19 @@ class Generator:
         self.batch = batch or max(1, min(4096, budget // per_sample))
         self._rate = None  # samples/s of the last batch (sizes the CPU's next one)
 
-    def poses(self, c0: np.ndarray, c1: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
-        q = self.robot.interpolate(torch.from_numpy(c0), torch.from_numpy(c1), self.steps)
+    def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``[(vertices, faces), ...]`` per link, in the link frames: the robot's meshes."""
+        return [(m.vertices, m.faces) for m in self.robot.meshes]
+
+    def poses(self, c0, c1) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Link poses ``(B, T, L, 4, 4)`` float32 (and the certified pads) of the motions
+        ``c0 -> c1`` (numpy arrays or tensors of joint values)."""
+        q = self.robot.interpolate(torch.as_tensor(c0), torch.as_tensor(c1), self.steps)
         P = link_poses(self.robot, q).float().contiguous()  # (B, T, L, 4, 4)
         pad = certified_pad(q, self.levers).float().contiguous() if self.spec.certified else None
         return P, pad
 
-    def occupancy(self, c0: np.ndarray, c1: np.ndarray) -> wp.array:
+    def occupancy(self, c0, c1) -> wp.array:
         """Unpacked ``(B, X, Y, Z)`` uint8 on the device for one batch."""
         P, pad = self.poses(c0, c1)
         if P.is_cuda:

@@ -489,3 +489,40 @@ def test_revision_diff_of_a_checkout_against_itself():
     here = Generator(BuildSpec(robot="planar", samples=2), "cpu").compute(0, 2)[2]
     assert row["voxels_changed"] == 0 == row["samples_changed"] and row["value"] == 0
     assert row["voxels_on"] == int(np.unpackbits(here, axis=1).sum()) > 0
+
+
+def _normalized(robot, c0, c1):
+    """Training's inputs of pairs: each joint mapped from its limits to [-1, 1] (float32)."""
+    lo, hi = np.asarray(robot.lower, np.float32), np.asarray(robot.upper, np.float32)
+    off, scale = 0.5 * (lo + hi), 2.0 / (hi - lo)
+    return torch.from_numpy(np.concatenate([(c0 - off) * scale, (c1 - off) * scale], 1))
+
+
+@pytest.mark.parametrize("robot", ["ur3", "cl"])
+def test_box_sweep_holds_every_voxel_of_the_sweep(robot, device):
+    """The links' box sweep holds the meshes' sweep of the same pairs (the serial line and the
+    closed loop's IK path), voxel for voxel, and leaves some of its own voxels empty."""
+    from factory.kinematics import BoxSweep
+
+    spec = BuildSpec(robot=robot, samples=6, steps=9)
+    gen = Generator(spec, device)
+    c0, c1 = sample_pairs(gen.robot, spec.seed, 0, 6)
+    truth = torch.from_numpy(swept_occupancy(gen.meshes, gen.poses(c0, c1)[0], gen.grid).numpy()).reshape(6, -1)
+    boxes = BoxSweep(spec, device)(_normalized(gen.robot, c0, c1)).cpu()
+    assert truth.bool().any() and not (truth.bool() & ~boxes).any()
+    assert (boxes & ~truth.bool()).sum() > 0
+
+
+def test_box_sweep_of_box_links_is_the_store(tiny_store):
+    """The tiny arm's links are boxes: their sweep with no growth is its store, voxel for voxel."""
+    from factory.kinematics import BoxSweep
+
+    ds = open_dataset(tiny_store)
+    c0, c1, packed = ds.verified_rows(0, ds.spec.samples)
+    x = _normalized(ds.robot, c0, c1)
+    occ = np.unpackbits(packed, axis=1)[:, :int(np.prod(ds.grid_shape))].astype(bool)
+    np.testing.assert_array_equal(BoxSweep(ds.spec, pad=0.0)(x).numpy(), occ)
+    grown = BoxSweep(ds.spec)(x).numpy()
+    assert (grown >= occ).all()
+    with pytest.raises(ValueError, match="Expected inputs of shape"):
+        BoxSweep(ds.spec)(x[:, :3])

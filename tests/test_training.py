@@ -183,7 +183,7 @@ def test_device_split_same_batches_on_each_device(tiny_store, device):
         np.testing.assert_array_equal(yb.cpu().numpy().astype(bool), want)
 
 
-@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no"), ("kin", "no")])
+@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no"), ("kin", "no"), ("box", "yes")])
 def test_loss_falls(tiny_store, tmp_path, model, in_memory, device):
     """The trainer learns the tiny store on each device (fused Adam and TF32 on CUDA)."""
     s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,
@@ -738,6 +738,33 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
     assert len(list(csv.DictReader(open(tmp_path / "kin5" / "log.csv")))) == 2
     with pytest.raises(ValueError, match="--poses is the kin model's"):
         TrainConfig(dataset=tiny_store, model="fc", poses=3)
+
+
+def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
+    """box under its recipe, reloaded from best.pt: occupancy exactly 0 wherever the links' box
+    sweep is off, a sweep that holds every true voxel; its poses are recorded like kin's."""
+    from factory.kinematics import BoxSweep
+    from training.compare import VARIANTS
+    from training.data import normalizer
+    from training.evaluate import load_model
+    from training.models import OUTSIDE, probabilities
+
+    run = tmp_path / "box"
+    train(TrainConfig(dataset=tiny_store, out=str(run), epochs=2, hidden=(16, 16), device="cpu", progress=False,
+                      poses=3, **{**VARIANTS["box"], "batch": 8, "warmup": 2}))
+    model, ck = load_model(run)
+    assert ck["config"]["model"] == "box" and model.keypoints.poses == 3
+    ds = open_dataset(tiny_store)
+    off, scale = normalizer(ds)
+    c0, c1, packed = ds.verified_rows(0, ds.spec.samples)
+    x = torch.from_numpy(np.concatenate([(c0 - off) * scale, (c1 - off) * scale], 1))
+    inside = BoxSweep(ds.spec)(x)
+    truth = unpack_bits_torch(torch.from_numpy(packed), inside.shape[1]).bool()
+    with torch.no_grad():
+        out = model(x)
+    p = probabilities(model, out)
+    assert not (truth & ~inside).any() and (~inside).any()
+    assert (out[~inside] == OUTSIDE).all() and (p[~inside] == 0).all() and (p[inside] > 0).all()
 
 
 def test_differences_from_the_paper_name_their_size_and_known_cause():

@@ -171,13 +171,14 @@ def _add_train(sub) -> None:
                    help="default: paper, or the --recipe's. paper: FC [500,1000,2000,4000] (deconv "
                         "decoder for 80^3); fc: the same widths with logits (ours; train it with "
                         "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
-                        "(--recipe kin); conv: a 3D transposed-convolution decoder")
+                        "(--recipe kin); box: kin carving the links' bounding-box sweep, which holds the "
+                        "true volume (--recipe box); conv: a 3D transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
                    help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
                         "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
                         "wd 0.01, 100 warm-up steps, cosine to zero at the budget, bf16)")
     t.add_argument("--loss", choices=LOSSES, default=None,
-                   help="default mse for paper, bce for fc and kin, bce_dice for conv; conservative = BCE with "
+                   help="default mse for paper, bce_dice for conv, else bce; conservative = BCE with "
                         "--pos-weight on occupied voxels (few false negatives)")
     t.add_argument("--epochs", type=int, default=100_000,
                    help="upper bound on epochs (default: 100000; early stop or --max-minutes end runs first)")
@@ -206,7 +207,7 @@ def _add_train(sub) -> None:
                    help="--loss conservative: weight of occupied voxels (default: 20)")
     t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
     t.add_argument("--poses", type=int, default=None,
-                   help="kin: poses per motion whose link keypoints it takes (default: 17)")
+                   help="kin, box: poses per motion whose link keypoints it takes (default: 17)")
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
     t.add_argument("--no-tf32", action="store_true",
                    help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")

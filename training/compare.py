@@ -27,11 +27,13 @@ __all__ = ["VARIANTS", "compare", "compare_report"]
 # The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
 # widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
 # at the budget, bfloat16 autocast); kin is fc with the motion's FK keypoints as inputs, under fc's
-# recipe; the conv decoders use lr 1e-3.
+# recipe, and box (kin inside the links' box sweep) under it too; the conv decoders use lr 1e-3.
 VARIANTS = {"paper": dict(model="paper"),
             "fc": dict(model="fc", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
                        schedule="cosine", warmup=100, amp="bf16"),
             "kin": dict(model="kin", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
+                        schedule="cosine", warmup=100, amp="bf16"),
+            "box": dict(model="box", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
                         schedule="cosine", warmup=100, amp="bf16"),
             "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}

@@ -25,7 +25,7 @@ from factory.devices import card, resolve_device
 from factory.files import atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import KIN_LEGACY_POSES, build_model, probabilities
+from .models import KEYPOINT_MODELS, KIN_LEGACY_POSES, build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
@@ -36,7 +36,7 @@ def load_model(checkpoint, device="cpu"):
     """(model in eval mode, checkpoint dict) from a run folder (its best.pt) or a .pt file."""
     ck = load_checkpoint(checkpoint, map_location=device)
     c = ck["config"]
-    poses = c.get("poses") or (KIN_LEGACY_POSES if c["model"] == "kin" else None)
+    poses = c.get("poses") or (KIN_LEGACY_POSES if c["model"] in KEYPOINT_MODELS else None)
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"),
                         ck["dataset"]["spec"], poses=poses)
     model.load_state_dict(ck["model_state"])

@@ -15,6 +15,11 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   coordinates): the network starts from where the links are instead of learning the
   kinematics; the FK runs inside ``forward`` (float32, no gradient). Built with ``spec``, the
   store's build spec (a checkpoint's ``dataset.spec``).
+- ``box``: ours, ``kin`` carving the links' box sweep (:class:`factory.kinematics.BoxSweep`:
+  the store's own sweep with each link's mesh replaced by its bounding box, which holds every
+  voxel of the true volume): ``kin``'s logits where the sweep is on, :data:`OUTSIDE` where it is
+  off, so the network learns only which voxels of the boxes' sweep the meshes leave empty and
+  misses nothing the boxes hold. The sweep runs inside ``forward`` (the store's kernels).
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -30,9 +35,12 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["PaperFC", "LogitFC", "KinFC", "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS"]
+__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "PaperDeconv", "ConvDecoder", "build_model", "probabilities",
+           "MODELS", "KEYPOINT_MODELS"]
 
-MODELS = ("paper", "fc", "kin", "conv")
+MODELS = ("paper", "fc", "kin", "box", "conv")
+KEYPOINT_MODELS = ("kin", "box")  # the models fed keypoints of ``poses`` poses (and built from the spec)
+OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
 KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)
 KIN_LEGACY_POSES = 5  # what a kin checkpoint from before the poses field took
 
@@ -77,6 +85,22 @@ class KinFC(nn.Module):
 
     def forward(self, x):
         return self.net(torch.cat([x, self.keypoints(x).to(x.dtype)], dim=1))
+
+
+class BoxKin(KinFC):
+    """:class:`KinFC` inside the box sweep ``boxes(spec, device)`` (a :class:`factory.kinematics.BoxSweep`
+    made once per device): its logits where the sweep is on, :data:`OUTSIDE` elsewhere."""
+
+    def __init__(self, in_dim: int, voxels: int, keypoints, boxes, hidden=(500, 1000, 2000, 4000)):
+        super().__init__(in_dim, voxels, keypoints, hidden)
+        self._boxes, self._sweeps = boxes, {}
+
+    def forward(self, x):
+        key = str(x.device)
+        if key not in self._sweeps:
+            self._sweeps[key] = self._boxes(key)
+        inside = self._sweeps[key](x)
+        return super().forward(x).masked_fill(~inside, OUTSIDE)
 
 
 class PaperDeconv(nn.Module):
@@ -137,12 +161,15 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         return PaperFC(2 * dof, voxels, **kw)
     if name == "fc":
         return LogitFC(2 * dof, voxels, **kw)
-    if name == "kin":
+    if name in KEYPOINT_MODELS:
         if spec is None:
-            raise ValueError("The kin model needs the store's build spec (its robot's FK)")
-        from factory.kinematics import Keypoints
+            raise ValueError(f"The {name} model needs the store's build spec (its robot's FK)")
+        from factory.kinematics import BoxSweep, Keypoints
 
-        return KinFC(2 * dof, voxels, Keypoints(spec, poses or KIN_POSES), **kw)
+        kp = Keypoints(spec, poses or KIN_POSES)
+        if name == "kin":
+            return KinFC(2 * dof, voxels, kp, **kw)
+        return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device), **kw)
     if name == "conv":
         return ConvDecoder(2 * dof, grid_shape, **kw)
     raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")

@@ -38,7 +38,7 @@ from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import KIN_LEGACY_POSES, KIN_POSES, build_model
+from .models import KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
 
@@ -96,12 +96,13 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.model == "kin" and self.poses is None:  # recorded, so a checkpoint rebuilds the same inputs
+        if self.model in KEYPOINT_MODELS and self.poses is None:  # recorded: a checkpoint rebuilds its inputs
             object.__setattr__(self, "poses", KIN_POSES)
-        if self.model != "kin" and self.poses is not None:
-            raise ValueError(f"--poses is the kin model's (keypoints of that many poses); --model is {self.model!r}")
+        if self.model not in KEYPOINT_MODELS and self.poses is not None:
+            raise ValueError(f"--poses is the kin and box models' (keypoints of that many poses); --model is "
+                             f"{self.model!r}")
         if self.loss is None:
-            object.__setattr__(self, "loss", {"paper": "mse", "fc": "bce", "kin": "bce"}.get(self.model, "bce_dice"))
+            object.__setattr__(self, "loss", {"paper": "mse", "conv": "bce_dice"}.get(self.model, "bce"))
         if self.loss not in LOSSES:
             raise ValueError(f"Expected --loss one of {', '.join(LOSSES)}. Got {self.loss!r}")
         if self.model == "paper" and self.loss != "mse":
