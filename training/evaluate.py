@@ -108,6 +108,9 @@ class GraphedPredictor:
 
 def _graph_latency(model, x1, device, repeats: int) -> dict:
     """One pair's latency through a :class:`GraphedPredictor` (CUDA only)."""
+    why = getattr(model, "not_graphable", None)
+    if why:
+        return {"graph_error": why}
     try:
         predict = GraphedPredictor(model, 1, x1.shape[1], device)
     except RuntimeError as e:  # a model that cannot be captured keeps its eager figure alone

@@ -91,6 +91,8 @@ class BoxKin(KinFC):
     """:class:`KinFC` inside the box sweep ``boxes(spec, device)`` (a :class:`factory.kinematics.BoxSweep`
     made once per device): its logits where the sweep is on, :data:`OUTSIDE` elsewhere."""
 
+    not_graphable = "its box sweep runs Warp kernels that wait on the host: not captured in a CUDA graph"
+
     def __init__(self, in_dim: int, voxels: int, keypoints, boxes, hidden=(500, 1000, 2000, 4000)):
         super().__init__(in_dim, voxels, keypoints, hidden)
         self._boxes, self._sweeps = boxes, {}
