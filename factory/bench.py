@@ -4,6 +4,7 @@ and the time-step study (what the paper's fixed dt misses against a 16x finer sw
     factory bench --robot sawyer --robot kuka80 --device cuda --device cpu
     factory bench --dt-study --device cuda      # every preset
     factory bench --space-usage --robot pr      # Table I's space usage
+    factory bench --box-sweep --robot sawyer    # the links' box sweep as a predictor
 
 Kernel time only: poses are computed first; the timed part is the Warp occupancy kernels and
 bit packing, synchronised. The naive reference is what a user would write without this
@@ -33,7 +34,8 @@ from .spec import BuildSpec
 log = logging.getLogger(__name__)
 
 __all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
-           "space_usage", "space_usage_rows", "space_usage_table", "revision_diff", "revision_table"]
+           "space_usage", "space_usage_rows", "space_usage_table", "revision_diff", "revision_table", "box_sweep",
+           "box_sweep_rows", "box_sweep_table"]
 
 
 def _default_samples(gen: Generator) -> int:
@@ -346,6 +348,55 @@ def space_usage_table(rows: list[dict]) -> str:
         body.append([r["robot"], r["semantics"], f"{r['value']:.1f}", r["paper"], curve, f"{r['seconds']:.0f}"])
     return markdown_table(body, ["robot", "semantics", "space usage %", "paper %",
                                  "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "llrrlr")
+
+
+def box_sweep(name: str, device: str, samples: int = 256) -> dict:
+    """The links' box sweep (:class:`~factory.kinematics.BoxSweep`) as a predictor of the
+    meshes' sweep of the first ``samples`` samples of seed 0: F1, false positives (% of the true
+    volume), false negatives (voxels; 0 by construction), and both sweeps' samples/s on
+    ``device`` (poses and kernels, after a warm-up of 4 samples)."""
+    from robots import sample_pairs
+
+    from .kinematics import BoxSweep
+
+    spec = BuildSpec(robot=name, samples=samples)
+    rates, occ = {}, {}
+    for what, gen in (("mesh", Generator(spec, device)), ("box", BoxSweep(spec, device))):
+        c0, c1 = sample_pairs(gen.robot, spec.seed, 0, samples)
+        gen.occupancy(c0[:4], c1[:4])
+        wp.synchronize_device(gen.device)
+        t0 = time.perf_counter()
+        parts = []
+        for b in range(0, samples, gen.batch):
+            parts.append(gen.occupancy(c0[b:b + gen.batch], c1[b:b + gen.batch]).numpy().reshape(
+                min(gen.batch, samples - b), -1).astype(bool))
+        rates[what] = samples / (time.perf_counter() - t0)
+        occ[what] = np.concatenate(parts)
+    truth, box = occ["mesh"], occ["box"]
+    tp, fp, fn = int((box & truth).sum()), int((box & ~truth).sum()), int((~box & truth).sum())
+    return {"robot": name, "samples": samples, "f1_pct": 200.0 * tp / max(1, 2 * tp + fp + fn),
+            "fp_pct_of_true": 100.0 * fp / max(1, tp + fn), "fn_voxels": fn,
+            "box_samples_per_s": rates["box"], "mesh_samples_per_s": rates["mesh"]}
+
+
+def box_sweep_rows(names, device: str = "auto", samples: int = 256) -> list[dict]:
+    """:func:`box_sweep` for each preset in ``names``, as figure rows (``--json``)."""
+    device = resolve_device(device)
+    rows = []
+    for name in names:
+        r = box_sweep(name, device, samples)
+        rows.append({"figure": f"links' box sweep as a predictor, {name}, {samples:,} samples: best F1",
+                     "value": round(r["f1_pct"], 2), "unit": "%", "card": card(device), **r})
+    return rows
+
+
+def box_sweep_table(rows: list[dict]) -> str:
+    """:func:`box_sweep_rows` as a Markdown table."""
+    body = [[r["robot"], f"{r['samples']:,}", f"{r['f1_pct']:.2f}", f"{r['fp_pct_of_true']:.1f}", r["fn_voxels"],
+             f"{r['box_samples_per_s']:,.0f}", f"{r['mesh_samples_per_s']:,.0f}",
+             f"{r['box_samples_per_s'] / r['mesh_samples_per_s']:.1f}"] for r in rows]
+    return markdown_table(body, ["robot", "samples", "F1 %", "FP % of true volume", "FN voxels",
+                                 "box samples/s", "mesh samples/s", "ratio"], "lrrrrrrr")
 
 
 _CHILD = """

@@ -170,7 +170,16 @@ def _cmd_verify(a):
 
 
 def _cmd_bench(a):
-    from .bench import bench, dt_table, revision_diff, revision_table, space_usage_rows, space_usage_table
+    from .bench import (
+        bench,
+        box_sweep_rows,
+        box_sweep_table,
+        dt_table,
+        revision_diff,
+        revision_table,
+        space_usage_rows,
+        space_usage_table,
+    )
     from .figures import write_figures
 
     if a.revision_diff:
@@ -181,11 +190,16 @@ def _cmd_bench(a):
         if a.json:
             write_figures(a.json, rows)
         return
-    if a.dt_study or a.space_usage:
+    if a.dt_study or a.space_usage or a.box_sweep:
         from robots import PRESETS
 
         names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
         n = a.samples or 256
+        if a.box_sweep:
+            rows = box_sweep_rows(names, device, n)
+            print(box_sweep_table(rows))
+            if a.json:
+                write_figures(a.json, rows)
         if a.space_usage:
             rows = space_usage_rows(names, device, n, a.semantics)
             print(space_usage_table(rows))
@@ -247,6 +261,9 @@ def _build_parser():
                         "robot (default every preset; --samples default 256)")
     b.add_argument("--space-usage", action="store_true",
                    help="instead: Table I's space usage per robot from --samples samples")
+    b.add_argument("--box-sweep", action="store_true",
+                   help="instead: the links' bounding-box sweep (what the box model carves) as a predictor of "
+                        "the meshes' sweep, per robot (default every preset): F1, FP, FN and both rates")
     b.add_argument("--semantics", choices=("overlap", "center"), default="overlap",
                    help="--space-usage: when a voxel is on (default overlap, the stores'; center: its "
                         "centre inside the robot)")
