@@ -526,3 +526,15 @@ def test_box_sweep_of_box_links_is_the_store(tiny_store):
     assert (grown >= occ).all()
     with pytest.raises(ValueError, match="Expected inputs of shape"):
         BoxSweep(ds.spec)(x[:, :3])
+
+
+def test_bench_box_sweep_rows(tmp_path):
+    """``factory bench --box-sweep``: a figure row per robot, the box sweep missing no voxel of
+    the meshes' sweep and adding some."""
+    out = tmp_path / "box.json"
+    r = _cli("bench", "--box-sweep", "--robot", "ur3", "--samples", "6", "--device", "cpu", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    row, = json.loads(out.read_text())["rows"]
+    assert row["robot"] == "ur3" and row["fn_voxels"] == 0 and 0 < row["fp_pct_of_true"]
+    assert 50 < row["value"] < 100 and row["box_samples_per_s"] > 0 and row["mesh_samples_per_s"] > 0
+    assert "| ur3 " in r.stdout
