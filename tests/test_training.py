@@ -809,3 +809,28 @@ def test_graphed_prediction_equals_eager(tiny_store, name):
             torch.testing.assert_close(predict(x), probabilities(model, model(x)))
     t = prediction_timing(model, ds.robot.dof, ds.robot.voxels, "cuda", batch=64, repeats=5)
     assert t["latency_ms_cuda_graph"] > 0 and "graph_error" not in t
+
+
+def test_committed_reports_regenerate_from_their_tracked_files(tmp_path):
+    """``factory report`` over the project's committed reports and figures, from the files git
+    tracks alone (a fresh checkout), writes every Markdown page as committed."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    listed = subprocess.run(["git", "ls-files", "reports", "docs/figures", "docs/figures.md"], cwd=root,
+                            capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    files = listed.stdout.split()
+    for f in files:
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(root / f, tmp_path / f)
+    r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=600, env={**os.environ, "PYTHONPATH": str(root)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    pages = [f for f in files if f.endswith(".md")]
+    assert len(pages) > 10
+    assert [f for f in pages if (tmp_path / f).read_text() != (root / f).read_text()] == []
