@@ -19,7 +19,8 @@ mapped linearly from its limits to [-1, 1] (``training.data``).
 link's mesh replaced by the mesh's bounding box in the link frame, grown by ``pad``: it holds
 every voxel of the store's volume (a box holds its mesh, and a voxel is on when its cell meets
 the solid, or when its centre is inside it, where an open mesh's generalized winding number
-stays below 1/2 outside its convex hull), and costs a fraction of the meshes' sweep.
+stays below 1/2 outside its convex hull). The kernels are the meshes' ones, so it runs at only
+0.9-2.2 times their rate (``factory bench --box-sweep``).
 """
 
 from __future__ import annotations
