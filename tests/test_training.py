@@ -736,7 +736,7 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
         train(TrainConfig(**again, poses=KIN_POSES))
     train(TrainConfig(**again, poses=5))
     assert len(list(csv.DictReader(open(tmp_path / "kin5" / "log.csv")))) == 2
-    with pytest.raises(ValueError, match="--poses is the kin model's"):
+    with pytest.raises(ValueError, match="--poses is the kin and box models"):
         TrainConfig(dataset=tiny_store, model="fc", poses=3)
 
 
