@@ -28,13 +28,12 @@ __all__ = ["VARIANTS", "compare", "compare_report"]
 # widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
 # at the budget, bfloat16 autocast); kin is fc with the motion's FK keypoints as inputs, under fc's
 # recipe, and box (kin inside the links' box sweep) under it too; the conv decoders use lr 1e-3.
+_LARGE_BATCH = dict(loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01, schedule="cosine",
+                    warmup=100, amp="bf16")
 VARIANTS = {"paper": dict(model="paper"),
-            "fc": dict(model="fc", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
-                       schedule="cosine", warmup=100, amp="bf16"),
-            "kin": dict(model="kin", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
-                        schedule="cosine", warmup=100, amp="bf16"),
-            "box": dict(model="box", loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01,
-                        schedule="cosine", warmup=100, amp="bf16"),
+            "fc": dict(model="fc", **_LARGE_BATCH),
+            "kin": dict(model="kin", **_LARGE_BATCH),
+            "box": dict(model="box", **_LARGE_BATCH),
             "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 
