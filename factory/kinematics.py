@@ -19,8 +19,8 @@ mapped linearly from its limits to [-1, 1] (``training.data``).
 link's mesh replaced by the mesh's bounding box in the link frame, grown by ``pad``: it holds
 every voxel of the store's volume (a box holds its mesh, and a voxel is on when its cell meets
 the solid, or when its centre is inside it, where an open mesh's generalized winding number
-stays below 1/2 outside its convex hull). The kernels are the meshes' ones, so it runs at only
-0.9-2.2 times their rate (``factory bench --box-sweep``).
+stays below 1/2 outside its convex hull). The kernels are the meshes' ones, so it is not much
+faster than the meshes' sweep (``factory bench --box-sweep`` measures both).
 """
 
 from __future__ import annotations
@@ -38,6 +38,15 @@ from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
 __all__ = ["Keypoints", "BoxSweep"]
+
+
+def _joint_values(x: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, dof)`` joint values of normalized inputs ``x: (B, 2*dof)`` (each joint's [-1, 1]
+    mapped back to its limits ``lo .. lo + span``), in ``lo``'s dtype and on its device."""
+    dof = lo.shape[0]
+    if x.ndim != 2 or x.shape[1] != 2 * dof:
+        raise ValueError(f"Expected inputs of shape (B, {2 * dof}). Got {tuple(x.shape)}")
+    return lo + (x.to(lo.device, lo.dtype).view(-1, 2, dof) + 1) * 0.5 * span
 
 
 class Keypoints:
@@ -78,11 +87,9 @@ class Keypoints:
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if x.ndim != 2 or x.shape[1] != 2 * self.dof:
-            raise ValueError(f"Expected inputs of shape (B, {2 * self.dof}). Got {tuple(x.shape)}")
         robot, fk, centre, half, lo, span = self._on(x.device)
         with torch.autocast(x.device.type, enabled=False):
-            q = lo + (x.float().view(-1, 2, self.dof) + 1) * 0.5 * span  # (B, 2, dof): joint values
+            q = _joint_values(x, lo, span)  # (B, 2, dof)
             path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
             pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
@@ -109,10 +116,7 @@ class BoxSweep(Generator):
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        dof = len(self.robot.lower)
-        if x.ndim != 2 or x.shape[1] != 2 * dof:
-            raise ValueError(f"Expected inputs of shape (B, {2 * dof}). Got {tuple(x.shape)}")
-        q = self._lo + (x.to(self.robot.device, torch.float64).view(-1, 2, dof) + 1) * 0.5 * self._span
+        q = _joint_values(x, self._lo, self._span)
         occ = self.occupancy(q[:, 0], q[:, 1])
         if occ.device.is_cuda:
             wp.synchronize_device(occ.device)
