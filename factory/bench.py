@@ -354,24 +354,17 @@ def box_sweep(name: str, device: str, samples: int = 256) -> dict:
     """The links' box sweep (:class:`~factory.kinematics.BoxSweep`) as a predictor of the
     meshes' sweep of the first ``samples`` samples of seed 0: F1, false positives (% of the true
     volume), false negatives (voxels; 0 by construction), and both sweeps' samples/s on
-    ``device`` (poses and kernels, after a warm-up of 4 samples)."""
-    from robots import sample_pairs
-
+    ``device`` (sampling, poses, kernels and bit packing, after a warm-up of 4 samples)."""
     from .kinematics import BoxSweep
 
     spec = BuildSpec(robot=name, samples=samples)
     rates, occ = {}, {}
     for what, gen in (("mesh", Generator(spec, device)), ("box", BoxSweep(spec, device))):
-        c0, c1 = sample_pairs(gen.robot, spec.seed, 0, samples)
-        gen.occupancy(c0[:4], c1[:4])
-        wp.synchronize_device(gen.device)
+        gen.compute(0, 4)
         t0 = time.perf_counter()
-        parts = []
-        for b in range(0, samples, gen.batch):
-            parts.append(gen.occupancy(c0[b:b + gen.batch], c1[b:b + gen.batch]).numpy().reshape(
-                min(gen.batch, samples - b), -1).astype(bool))
+        packed = gen.compute(0, samples)[2]
         rates[what] = samples / (time.perf_counter() - t0)
-        occ[what] = np.concatenate(parts)
+        occ[what] = np.unpackbits(packed, axis=1).astype(bool)
     truth, box = occ["mesh"], occ["box"]
     tp, fp, fn = int((box & truth).sum()), int((box & ~truth).sum()), int((~box & truth).sum())
     return {"robot": name, "samples": samples, "f1_pct": 200.0 * tp / max(1, 2 * tp + fp + fn),
