@@ -19,8 +19,9 @@ mapped linearly from its limits to [-1, 1] (``training.data``).
 link's mesh replaced by the mesh's bounding box in the link frame, grown by ``pad``: it holds
 every voxel of the store's volume (a box holds its mesh, and a voxel is on when its cell meets
 the solid, or when its centre is inside it, where an open mesh's generalized winding number
-stays below 1/2 outside its convex hull). The kernels are the meshes' ones, so it is not much
-faster than the meshes' sweep (``factory bench --box-sweep`` measures both).
+stays below 1/2 outside its convex hull). Its links take the two boxes' separating-axis test
+(no triangles, no winding numbers), in the meshes' sweep kernels: the voxels each pose's
+culled box holds are still all tested (``factory bench --box-sweep`` measures both sweeps).
 """
 
 from __future__ import annotations
@@ -97,7 +98,10 @@ class Keypoints:
 
 class BoxSweep(Generator):
     """The store's sweep of the links' bounding boxes (grown by ``pad`` metres): ``(B, voxels)``
-    bool for normalized inputs ``x`` on this sweep's device."""
+    bool for normalized inputs ``x`` on this sweep's device. Its links are boxes: they take
+    the two boxes' separating-axis test (``kernels.LinkMeshes.boxes``)."""
+
+    boxes = True
 
     def __init__(self, spec: BuildSpec | dict, device: str = "cpu", pad: float = 1e-4):
         self.pad = float(pad)

@@ -60,6 +60,10 @@ def certified_pad(q: torch.Tensor, levers: torch.Tensor) -> torch.Tensor:
 class Generator:
     """Computes samples of one spec on one device. Holds the robot and its Warp meshes."""
 
+    #: links that are their own boxes take the boxes' test (``kernels.LinkMeshes.boxes``);
+    #: off for stores, whose volumes are the general test's
+    boxes = False
+
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
         if spec.generator != GENERATOR:
             raise ValueError(f"made by generator revision {spec.generator}; this factory computes revision "
@@ -72,7 +76,7 @@ class Generator:
         self.robot = robot_for(spec, "cpu").to(self.device, torch.float64)
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
-        self.meshes = LinkMeshes(self.link_geometry(), device=self.device)
+        self.meshes = LinkMeshes(self.link_geometry(), device=self.device, boxes=self.boxes)
         self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float64,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3

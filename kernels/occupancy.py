@@ -14,7 +14,8 @@ A voxel is on when the robot occupies it at any of the T poses (the paper's Eq. 
 
 Inside tests use generalized winding numbers, on every mesh (watertight or not), within the
 link's box. ``pad: (B, T)`` metres dilates every pose's test (the ``certified`` time mode): a
-voxel is on when it lies within ``pad`` of the link.
+voxel is on when it lies within ``pad`` of the link. ``LinkMeshes(..., boxes=True)``: links that
+are their own boxes take the two boxes' separating-axis test instead (box sweeps, not stores).
 
 Two layouts compute the same function: ``sparse`` (the default; one thread per voxel of
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
@@ -180,6 +181,51 @@ def _surface_meets_cube(node_lo: wp.array(dtype=wp.vec3), node_hi: wp.array(dtyp
                             return True
         i = nxt
     return False
+
+
+@wp.func
+def _cube_meets_box(R: wp.mat33, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, h: float):
+    """Whether the world-axis cube of half size ``h`` centred at ``c_local`` (link frame; the
+    world's axes there are the rows of ``R``) meets the solid box ``lo, hi`` (link frame): the
+    separating-axis test of two boxes, 15 axes, touching counts as meeting."""
+    d = c_local - 0.5 * (lo + hi)
+    e = 0.5 * (hi - lo)
+    u0 = wp.vec3(R[0, 0], R[0, 1], R[0, 2])
+    u1 = wp.vec3(R[1, 0], R[1, 1], R[1, 2])
+    u2 = wp.vec3(R[2, 0], R[2, 1], R[2, 2])
+    for a in range(3):  # the box's axes
+        if wp.abs(d[a]) > e[a] + h * (wp.abs(u0[a]) + wp.abs(u1[a]) + wp.abs(u2[a])):
+            return False
+    for k in range(3):  # the cube's axes
+        u = u0
+        if k == 1:
+            u = u1
+        elif k == 2:
+            u = u2
+        if wp.abs(wp.dot(d, u)) > h + wp.dot(e, wp.vec3(wp.abs(u[0]), wp.abs(u[1]), wp.abs(u[2]))):
+            return False
+        for a in range(3):  # their cross products
+            ea = wp.vec3(0.0, 0.0, 0.0)
+            ea[a] = 1.0
+            n = wp.cross(ea, u)
+            rb = e[0] * wp.abs(n[0]) + e[1] * wp.abs(n[1]) + e[2] * wp.abs(n[2])
+            rc = h * (wp.abs(wp.dot(n, u0)) + wp.abs(wp.dot(n, u1)) + wp.abs(wp.dot(n, u2)))
+            if wp.abs(wp.dot(d, n)) > rb + rc:
+                return False
+    return True
+
+
+@wp.func
+def _box_link_on(R: wp.mat33, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: float, overlap: int):
+    """The whole per-voxel test against a link that is its own box ``lo, hi`` (a convex solid:
+    its cell meets the surface or its centre is inside exactly when the cell meets the box):
+    ``overlap``, the cell dilated by the pad meets the box; ``center``, the centre lies
+    within the pad of the box."""
+    if overlap == 1:
+        return _cube_meets_box(R, c_local, lo, hi, 0.5 * w + pad)
+    q = wp.vec3(wp.clamp(c_local[0], lo[0], hi[0]), wp.clamp(c_local[1], lo[1], hi[1]),
+                wp.clamp(c_local[2], lo[2], hi[2]))
+    return wp.length(c_local - q) <= pad
 
 
 @wp.func
@@ -353,6 +399,8 @@ class Sweep:
     look_dist: wp.array(dtype=float)     # every link's cells, flat: distance to the surface
     look_sign: wp.array(dtype=wp.uint8)  # the same cells: 0 unknown (open link), 1 outside, 2 inside
     link_closed: wp.array(dtype=int)     # (L,) 1: the link's surface is closed (_closed_surfaces)
+    link_box: wp.array(dtype=int)        # (L,) 1: the link is its own box, tested as one (LinkMeshes.boxes)
+    box_stage: int                       # the stage at which such a link answers its whole test
 
 
 @wp.func
@@ -415,6 +463,10 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
     hi = sw.hi_local[l]
     if not _near_link_box(c_local, lo, hi, sw.w, pad, sw.overlap):
         return False
+    if sw.link_box[l] == 1:
+        if sw.stage != sw.box_stage:
+            return False
+        return _box_link_on(R, c_local, lo, hi, sw.w, pad, sw.overlap)
     mesh = sw.mesh_ids[l]
     if sw.stage == 1:
         # after every pose's surface part: a voxel still off is farther than the surface
@@ -546,11 +598,18 @@ class LinkMeshes:
     CPU and CUDA agree bit for bit only on one tree. CUDA's default LBVH caps its depth with
     very large leaves on dense visual meshes, and its cap leaves no room in Warp's 32-entry
     traversal stack.
+    ``boxes``: a link whose mesh is its own box (closed, every vertex a corner of its bounding
+    box, enclosing the box's volume) takes the two boxes' separating-axis test
+    (:func:`_box_link_on`) instead of the triangle walk and the winding number: the same voxels
+    in exact arithmetic and many times faster, but a voxel whose cell touches such a link
+    within float rounding can come out otherwise, so stores keep the general test (their
+    volumes are their generator revision's) and box sweeps take this one.
     Keeps every ``wp.Mesh`` alive as long as this object lives."""
 
     links: list
     device: str = "cpu"
     bvh: str = "sah"
+    boxes: bool = False
     meshes: list = field(init=False, repr=False)
     closed: np.ndarray = field(init=False, repr=False)
     _lookups: tuple | None = field(default=None, init=False, repr=False)
@@ -585,6 +644,9 @@ class LinkMeshes:
         self.closed = np.array([_closed_surfaces(np.asarray(v, np.float32), np.asarray(f, np.int64))
                                 for v, f in self.links])
         self.closed_ids = wp.array(self.closed.astype(np.int32), dtype=int, device=self.device)
+        self.box = np.array([bool(self.boxes) and c and _is_box(np.asarray(v, np.float32), np.asarray(f, np.int64))
+                             for c, (v, f) in zip(self.closed, self.links)])
+        self.box_ids = wp.array(self.box.astype(np.int32), dtype=int, device=self.device)
         self.lo = wp.array(np.array(lo), dtype=wp.vec3, device=self.device)
         self.extent = np.array(hi) - np.array(lo)  # (L, 3) on the host
         self.hi = wp.array(np.array(hi), dtype=wp.vec3, device=self.device)
@@ -658,6 +720,19 @@ def _closed_surfaces(v: np.ndarray, f: np.ndarray) -> bool:
     e = np.concatenate([g[:, [0, 1]], g[:, [1, 2]], g[:, [2, 0]]]).astype(np.int64)
     n = int(g.max()) + 1
     return bool(np.array_equal(np.sort(e[:, 0] * n + e[:, 1]), np.sort(e[:, 1] * n + e[:, 0])))
+
+
+def _is_box(v: np.ndarray, f: np.ndarray) -> bool:
+    """Whether a closed mesh is its own bounding box as a solid: every vertex a corner of the
+    box, and the volume it encloses the box's (a closed surface on the box's corners that
+    encloses all of its volume bounds exactly the box)."""
+    lo, hi = v.min(0), v.max(0)
+    if not ((v == lo) | (v == hi)).all():
+        return False
+    a, b, c = (v[f[:, k]].astype(np.float64) for k in range(3))
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    box = float(np.prod(hi.astype(np.float64) - lo))
+    return box > 0 and abs(volume - box) <= 1e-6 * box
 
 
 def _as_warp(x, dtype, device, n):
@@ -747,10 +822,13 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     stages = [0, 1] if semantics == "overlap" or pad is not None else [1]
     sw.look_start, sw.look_dims, sw.look_cell, sw.look_dist, sw.look_sign = meshes.lookups()
     sw.link_closed = meshes.closed_ids
+    # a link that is its own box answers its whole test at the first stage
+    sw.link_box, sw.box_stage = meshes.box_ids, stages[0]
     # the inside part asks open links, and closed links whose box is deeper than its least
     # margin (_inside) in every direction: the others cannot hold a voxel no surface reaches
     margin = max(0.5 * grid.voxel - 1e-5, 0.0) if semantics == "overlap" else 0.0
-    deep = np.nonzero(~meshes.closed | (meshes.extent > 2.0 * margin).all(1))[0]
+    deep = ~meshes.closed | (meshes.extent > 2.0 * margin).all(1)
+    deep = np.nonzero(deep & ~(meshes.box & (stages[0] == 0)))[0]
     if not len(deep):
         stages = stages[:1] if stages[0] == 0 else []
     if layout == "dense":

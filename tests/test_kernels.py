@@ -13,12 +13,12 @@ from kernels.occupancy import _closed_surfaces, step_rounds
 GRID = Grid(origin=(-0.6, -0.55, -0.5), voxel=0.1, shape=(12, 11, 10))
 
 
-def _obb_meets_cells(P, half, grid):
-    """Independent reference: which axis-aligned voxel cells meet the box ``half`` at pose P
-    (separating axis theorem for two boxes: 15 axes)."""
+def _obb_meets_cells(P, half, grid, pad=0.0):
+    """Independent reference: which axis-aligned voxel cells (grown by ``pad``) meet the box
+    ``half`` at pose P (separating axis theorem for two boxes: 15 axes)."""
     c = grid.centers().reshape(-1, 3)
     R, t = P[:3, :3], P[:3, 3]
-    h = grid.voxel / 2
+    h = grid.voxel / 2 + pad
     A = np.eye(3)
     axes = [A[i] for i in range(3)] + [R[:, i] for i in range(3)]
     axes += [np.cross(A[i], R[:, j]) for i in range(3) for j in range(3)]
@@ -41,22 +41,70 @@ def _centres_in_box(P, half, grid):
     return (np.abs(local) < half).all(1).reshape(grid.shape)
 
 
-def _run(links, poses, grid=GRID, device="cpu", **kw):
-    lm = LinkMeshes(links, device=device)
+def _run(links, poses, grid=GRID, device="cpu", boxes=False, **kw):
+    lm = LinkMeshes(links, device=device, boxes=boxes)
     return swept_occupancy(lm, np.asarray(poses, np.float32), grid, **kw).numpy().astype(bool)
 
 
-def test_box_at_random_poses_matches_analytic(device, rng):
+@pytest.mark.parametrize("boxes", [False, True])
+def test_box_at_random_poses_matches_analytic(device, rng, boxes):
+    """A box link, by the general test (triangles, winding numbers) and by the boxes' test."""
     half = np.array([0.17, 0.11, 0.23])
     box = trimesh.creation.box(extents=2 * half)
+    assert LinkMeshes([(box.vertices, box.faces)], boxes=boxes).box.tolist() == [boxes]
     for _ in range(6):
         P = random_pose(rng)
         poses = P[None, None, None]
-        over = _run([(box.vertices, box.faces)], poses, device=device)[0]
-        cent = _run([(box.vertices, box.faces)], poses, device=device, semantics="center")[0]
+        over = _run([(box.vertices, box.faces)], poses, device=device, boxes=boxes)[0]
+        cent = _run([(box.vertices, box.faces)], poses, device=device, boxes=boxes, semantics="center")[0]
         np.testing.assert_array_equal(cent, _centres_in_box(P, half, GRID))
         np.testing.assert_array_equal(over, _obb_meets_cells(P, half, GRID))
         assert over.sum() > cent.sum() > 0
+
+
+def test_boxes_test_with_pads_matches_analytic(device, rng):
+    """The boxes' test with a pad: the general test's answer; it holds every cell within the pad
+    of the box (the cube grown by pad / sqrt 3 lies within it of the cell) and no cell whose
+    cube grown by the pad misses the box (``overlap``); the centre lies within the pad of the
+    box (``center``)."""
+    half = np.array([0.13, 0.21, 0.08])
+    box = trimesh.creation.box(extents=2 * half)
+    for p in (0.03, 0.12):
+        P = random_pose(rng)
+        pad = np.full((1, 1), p, np.float32)
+        over = _run([(box.vertices, box.faces)], P[None, None, None], device=device, boxes=True, pad=pad)[0]
+        np.testing.assert_array_equal(over, _run([(box.vertices, box.faces)], P[None, None, None], device=device,
+                                                 pad=pad)[0])
+        within = _obb_meets_cells(P, half, GRID, pad=p / np.sqrt(3))
+        assert not (within & ~over).any() and not (over & ~_obb_meets_cells(P, half, GRID, pad=p)).any()
+        assert over.sum() > within.sum() > 0
+        cent = _run([(box.vertices, box.faces)], P[None, None, None], device=device, boxes=True, pad=pad,
+                    semantics="center")[0]
+        local = (GRID.centers().reshape(-1, 3) - P[:3, 3]) @ P[:3, :3]
+        d = np.linalg.norm(np.maximum(np.abs(local) - half, 0), axis=1).reshape(GRID.shape)
+        np.testing.assert_array_equal(cent, d <= p)
+
+
+def test_boxes_test_only_for_boxes_and_same_sweeps(device, rng):
+    """Only a closed mesh on its box's corners enclosing the box's volume is a box (not an open
+    box, a tetrahedron on its corners, a sphere); a sweep of boxes and other links comes out the
+    same by both tests, both semantics, with and without pads."""
+    box = trimesh.creation.box(extents=(0.25, 0.1, 0.15))
+    corners = box.vertices[[0, 3, 5, 6]]
+    tet = trimesh.Trimesh(corners, trimesh.convex.convex_hull(corners).faces)
+    open_box = trimesh.Trimesh(box.vertices, box.faces[2:], process=False)
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    links = [(m.vertices, m.faces) for m in (box, tet, open_box, ball, trimesh.creation.box(extents=(0.3, 0.05, 0.05)))]
+    assert LinkMeshes(links, boxes=True).box.tolist() == [True, False, False, False, True]
+    poses = np.stack([random_pose(rng, spread=0.3) for _ in range(2 * 9 * 5)]).reshape(2, 9, 5, 4, 4)
+    pad = rng.uniform(0, 0.05, (2, 9)).astype(np.float32)
+    for sem in ("overlap", "center"):
+        for kw in ({}, {"pad": pad}):
+            ref = _run(links, poses, device=device, semantics=sem, **kw)
+            np.testing.assert_array_equal(_run(links, poses, device=device, boxes=True, semantics=sem, **kw), ref)
+            np.testing.assert_array_equal(_run(links, poses, device=device, boxes=True, semantics=sem,
+                                               layout="dense", **kw), ref)
+            assert ref.sum() > 0
 
 
 def test_sphere_bounds(device, rng):
