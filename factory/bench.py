@@ -350,46 +350,54 @@ def space_usage_table(rows: list[dict]) -> str:
                                  "at 1/16, 1/8, 1/4, 1/2 of the samples", "s"], "llrrlr")
 
 
-def box_sweep(name: str, device: str, samples: int = 256) -> dict:
-    """The links' box sweep (:class:`~factory.kinematics.BoxSweep`) as a predictor of the
-    meshes' sweep of the first ``samples`` samples of seed 0: F1, false positives (% of the true
-    volume), false negatives (voxels; 0 by construction), and both sweeps' samples/s on
-    ``device`` (sampling, poses, kernels and bit packing, after a warm-up of 4 samples)."""
+def box_sweep(name: str, device: str, samples: int = 256, per_link=(1,)) -> list[dict]:
+    """The links' box sweep (:class:`~factory.kinematics.BoxSweep`, with each of ``per_link``
+    boxes per link) as a predictor of the meshes' sweep of the first ``samples`` samples of seed
+    0: F1, false positives (% of the true volume), false negatives (voxels; 0 by construction),
+    and both sweeps' samples/s on ``device`` (sampling, poses, kernels and bit packing, after a
+    warm-up of 4 samples). One dict per box count."""
     from .kinematics import BoxSweep
 
     spec = BuildSpec(robot=name, samples=samples)
-    rates, occ = {}, {}
-    for what, gen in (("mesh", Generator(spec, device)), ("box", BoxSweep(spec, device))):
+
+    def run(gen):
         gen.compute(0, 4)
         t0 = time.perf_counter()
         packed = gen.compute(0, samples)[2]
-        rates[what] = samples / (time.perf_counter() - t0)
-        occ[what] = np.unpackbits(packed, axis=1).astype(bool)
-    truth, box = occ["mesh"], occ["box"]
-    tp, fp, fn = int((box & truth).sum()), int((box & ~truth).sum()), int((~box & truth).sum())
-    return {"robot": name, "samples": samples, "f1_pct": 200.0 * tp / max(1, 2 * tp + fp + fn),
-            "fp_pct_of_true": 100.0 * fp / max(1, tp + fn), "fn_voxels": fn,
-            "box_samples_per_s": rates["box"], "mesh_samples_per_s": rates["mesh"]}
+        return samples / (time.perf_counter() - t0), np.unpackbits(packed, axis=1).astype(bool)
+
+    mesh_rate, truth = run(Generator(spec, device))
+    rows = []
+    for k in per_link:
+        rate, box = run(BoxSweep(spec, device, per_link=k))
+        tp, fp, fn = int((box & truth).sum()), int((box & ~truth).sum()), int((~box & truth).sum())
+        rows.append({"robot": name, "samples": samples, "boxes_per_link": int(k),
+                     "f1_pct": 200.0 * tp / max(1, 2 * tp + fp + fn), "fp_pct_of_true": 100.0 * fp / max(1, tp + fn),
+                     "fn_voxels": fn, "box_samples_per_s": rate, "mesh_samples_per_s": mesh_rate})
+    return rows
 
 
-def box_sweep_rows(names, device: str = "auto", samples: int = 256) -> list[dict]:
+def box_sweep_rows(names, device: str = "auto", samples: int = 256, per_link=(1,)) -> list[dict]:
     """:func:`box_sweep` for each preset in ``names``, as figure rows (``--json``)."""
     device = resolve_device(device)
     rows = []
     for name in names:
-        r = box_sweep(name, device, samples)
-        rows.append({"figure": f"links' box sweep as a predictor, {name}, {samples:,} samples: best F1",
-                     "value": round(r["f1_pct"], 2), "unit": "%", "card": card(device), **r})
+        for r in box_sweep(name, device, samples, per_link):
+            k = r["boxes_per_link"]
+            rows.append({"figure": f"links' box sweep ({k} box{'es' if k > 1 else ''} a link) as a predictor, "
+                                   f"{name}, {samples:,} samples: best F1",
+                         "value": round(r["f1_pct"], 2), "unit": "%", "card": card(device), **r})
     return rows
 
 
 def box_sweep_table(rows: list[dict]) -> str:
     """:func:`box_sweep_rows` as a Markdown table."""
-    body = [[r["robot"], f"{r['samples']:,}", f"{r['f1_pct']:.2f}", f"{r['fp_pct_of_true']:.1f}", r["fn_voxels"],
-             f"{r['box_samples_per_s']:,.0f}", f"{r['mesh_samples_per_s']:,.0f}",
-             f"{r['box_samples_per_s'] / r['mesh_samples_per_s']:.1f}"] for r in rows]
-    return markdown_table(body, ["robot", "samples", "F1 %", "FP % of true volume", "FN voxels",
-                                 "box samples/s", "mesh samples/s", "ratio"], "lrrrrrrr")
+    body = [[r["robot"], r["boxes_per_link"], f"{r['samples']:,}", f"{r['f1_pct']:.2f}",
+             f"{r['fp_pct_of_true']:.1f}", r["fn_voxels"], f"{r['box_samples_per_s']:,.0f}",
+             f"{r['mesh_samples_per_s']:,.0f}", f"{r['box_samples_per_s'] / r['mesh_samples_per_s']:.1f}"]
+            for r in rows]
+    return markdown_table(body, ["robot", "boxes a link", "samples", "F1 %", "FP % of true volume", "FN voxels",
+                                 "box samples/s", "mesh samples/s", "ratio"], "lrrrrrrrr")
 
 
 _CHILD = """

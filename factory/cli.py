@@ -196,7 +196,7 @@ def _cmd_bench(a):
         names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
         n = a.samples or 256
         if a.box_sweep:
-            rows = box_sweep_rows(names, device, n)
+            rows = box_sweep_rows(names, device, n, a.boxes_per_link or [1])
             print(box_sweep_table(rows))
             if a.json:
                 write_figures(a.json, rows)
@@ -264,6 +264,9 @@ def _build_parser():
     b.add_argument("--box-sweep", action="store_true",
                    help="instead: the links' bounding-box sweep (what the box model carves) as a predictor of "
                         "the meshes' sweep, per robot (default every preset): F1, FP, FN and both rates")
+    b.add_argument("--boxes-per-link", type=int, nargs="+", metavar="K",
+                   help="--box-sweep: each K boxes per link, slabs of the link's box shrunk to its surface "
+                        "(default 1: the links' boxes)")
     b.add_argument("--semantics", choices=("overlap", "center"), default="overlap",
                    help="--space-usage: when a voxel is on (default overlap, the stores'; center: its "
                         "centre inside the robot)")

@@ -16,12 +16,14 @@ dozen tensor operations per call, so a forward stays cheap on a GPU. ``feats`` i
 mapped linearly from its limits to [-1, 1] (``training.data``).
 
 :class:`BoxSweep` is the store's own sweep (its poses, grid, semantics and kernels) with every
-link's mesh replaced by the mesh's bounding box in the link frame, grown by ``pad``: it holds
-every voxel of the store's volume (a box holds its mesh, and a voxel is on when its cell meets
-the solid, or when its centre is inside it, where an open mesh's generalized winding number
-stays below 1/2 outside its convex hull). Its links take the two boxes' separating-axis test
-(no triangles, no winding numbers), in the meshes' sweep kernels: the voxels each pose's
-culled box holds are still all tested (``factory bench --box-sweep`` measures both sweeps).
+link's mesh replaced by ``per_link`` boxes in the link frame (:func:`link_boxes`; one: the
+mesh's bounding box), grown by ``pad``: it holds every voxel of the store's volume (the boxes
+hold the link's solid, and a voxel is on when its cell meets the solid, or when its centre is
+inside it, where an open mesh's generalized winding number stays below 1/2 outside its convex
+hull: an open mesh's boxes are cut from its hull). Its links take the two boxes'
+separating-axis test (no triangles, no winding numbers), in the meshes' sweep kernels: the
+voxels each pose's culled box holds are still all tested (``factory bench --box-sweep``
+measures both sweeps).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from robots.fk import FoldedFK
 from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints", "BoxSweep"]
+__all__ = ["Keypoints", "BoxSweep", "link_boxes"]
 
 
 def _joint_values(x: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
@@ -96,27 +98,110 @@ class Keypoints:
             return ((pts - centre) / half).reshape(x.shape[0], -1)
 
 
+def _crossings(v: np.ndarray, f: np.ndarray, axis: int, z: float) -> np.ndarray:
+    """Where the triangles' edges cross the plane ``x[axis] = z``: ``(n, 3)`` points."""
+    a = v[f].reshape(-1, 3)
+    b = v[np.roll(f, -1, axis=1)].reshape(-1, 3)
+    da, db = a[:, axis] - z, b[:, axis] - z
+    m = (da * db) < 0
+    t = (da[m] / (da[m] - db[m]))[:, None]
+    p = a[m] + t * (b[m] - a[m])
+    p[:, axis] = z
+    return p
+
+
+def _slab_bounds(v: np.ndarray, f: np.ndarray, axis: int, slabs: int) -> np.ndarray:
+    """``(slabs, 2, 3)``: the bounds of the surface within each of ``slabs`` even slabs of its
+    bounding box along ``axis`` (nan where none of it lies). A triangle's part in a slab is a
+    polygon whose corners are its vertices in the slab and its edges' crossings of the planes."""
+    z = np.linspace(v[:, axis].min(), v[:, axis].max(), slabs + 1)
+    cross = [_crossings(v, f, axis, zz) for zz in z]
+    out = np.full((slabs, 2, 3), np.nan)
+    for m in range(slabs):
+        pts = np.concatenate([v[(v[:, axis] >= z[m]) & (v[:, axis] <= z[m + 1])], cross[m], cross[m + 1]])
+        if len(pts):
+            out[m] = pts.min(0), pts.max(0)
+    return out
+
+
+def _least_runs(bounds: np.ndarray, count: int) -> tuple[float, list[tuple[np.ndarray, np.ndarray]]]:
+    """The least total volume of at most ``count`` runs of consecutive slabs covering them all
+    (each run: the union of its slabs' ``bounds``), and the runs' boxes (empty runs left out)."""
+    n = len(bounds)
+
+    def box(i, j):
+        b = bounds[i:j]
+        if np.isnan(b[:, 0, 0]).all():
+            return None
+        return np.nanmin(b[:, 0], 0), np.nanmax(b[:, 1], 0)
+
+    vol = np.zeros((n + 1, n + 1))
+    for i in range(n):
+        for j in range(i + 1, n + 1):
+            r = box(i, j)
+            vol[i, j] = 0.0 if r is None else float(np.prod(r[1] - r[0]))
+    cost = np.full((count + 1, n + 1), np.inf)
+    cut = np.zeros((count + 1, n + 1), int)
+    cost[0, 0] = 0.0
+    for k in range(1, count + 1):
+        for j in range(1, n + 1):
+            c = cost[k - 1, :j] + vol[:j, j]
+            cut[k, j] = int(np.argmin(c))
+            cost[k, j] = c[cut[k, j]]
+    k = int(np.argmin(cost[1:, n])) + 1
+    runs, j = [], n
+    for kk in range(k, 0, -1):
+        runs.append((cut[kk, j], j))
+        j = cut[kk, j]
+    return float(cost[k, n]), [r for r in (box(i, j) for i, j in runs[::-1]) if r is not None]
+
+
+def link_boxes(vertices, faces, count: int, candidates: int = 16) -> list[tuple[np.ndarray, np.ndarray]]:
+    """At most ``count`` boxes ``(lo, hi)`` in the link frame whose union holds a closed
+    surface's solid: its bounding box cut into slabs along one axis, at ``count - 1`` of
+    ``candidates - 1`` even cut planes, each slab shrunk to the bounds of the surface within it
+    (the least total volume over the three axes). Exact: a point of the solid in a slab leaves
+    the solid along either other axis at a surface point in the slab, and across the slab's
+    plane the solid's section is bounded by surface points in that plane; a slab no surface
+    meets holds none of the solid. ``count`` 1: the bounding box."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if count <= 1:
+        return [(v.min(0), v.max(0))]
+    return min((_least_runs(_slab_bounds(v, f, axis, candidates), count) for axis in range(3)),
+               key=lambda r: r[0])[1]
+
+
 class BoxSweep(Generator):
-    """The store's sweep of the links' bounding boxes (grown by ``pad`` metres): ``(B, voxels)``
+    """The store's sweep of ``per_link`` boxes a link (grown by ``pad`` metres): ``(B, voxels)``
     bool for normalized inputs ``x`` on this sweep's device. Its links are boxes: they take
     the two boxes' separating-axis test (``kernels.LinkMeshes.boxes``)."""
 
     boxes = True
 
-    def __init__(self, spec: BuildSpec | dict, device: str = "cpu", pad: float = 1e-4):
-        self.pad = float(pad)
+    def __init__(self, spec: BuildSpec | dict, device: str = "cpu", pad: float = 1e-4, per_link: int = 1):
+        self.pad, self.per_link = float(pad), int(per_link)
+        if self.per_link < 1:
+            raise ValueError(f"Expected at least one box per link. Got {per_link}")
         super().__init__(BuildSpec.from_dict(spec) if isinstance(spec, dict) else spec, device)
         r = self.robot
         self._lo = torch.as_tensor(r.lower, dtype=torch.float64, device=r.device)
         self._span = torch.as_tensor(r.upper - r.lower, dtype=torch.float64, device=r.device)
 
     def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        boxes = []
-        for m in self.robot.meshes:
-            lo, hi = np.asarray(m.bounds, np.float64)
-            b = trimesh.creation.box(bounds=np.stack([lo - self.pad, hi + self.pad]))
-            boxes.append((b.vertices, b.faces))
+        boxes, self._owner = [], []
+        for n, m in enumerate(self.robot.meshes):
+            # an open mesh's inside (winding number >= 1/2) lies in its convex hull: cut that
+            surface = m if (m.is_watertight and m.is_winding_consistent) or self.per_link == 1 else m.convex_hull
+            for lo, hi in link_boxes(surface.vertices, surface.faces, self.per_link):
+                b = trimesh.creation.box(bounds=np.stack([lo - self.pad, hi + self.pad]))
+                boxes.append((b.vertices, b.faces))
+                self._owner.append(n)
         return boxes
+
+    def poses(self, c0, c1):
+        P, pad = super().poses(c0, c1)
+        return P[:, :, self._owner].contiguous(), pad
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

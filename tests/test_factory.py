@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import trimesh
 from conftest import table_rows
 
 from factory.build import build
@@ -498,19 +499,49 @@ def _normalized(robot, c0, c1):
     return torch.from_numpy(np.concatenate([(c0 - off) * scale, (c1 - off) * scale], 1))
 
 
-@pytest.mark.parametrize("robot", ["ur3", "cl"])
+@pytest.mark.parametrize("robot", ["ur3", "cl", "sawyer"])
 def test_box_sweep_holds_every_voxel_of_the_sweep(robot, device):
     """The links' box sweep holds the meshes' sweep of the same pairs (the serial line and the
-    closed loop's IK path), voxel for voxel, and leaves some of its own voxels empty."""
+    closed loop's IK path; open and closed meshes), voxel for voxel, and leaves some of its own
+    voxels empty; with 4 boxes a link it still holds it, inside the one-box sweep, and tighter."""
     from factory.kinematics import BoxSweep
 
     spec = BuildSpec(robot=robot, samples=6, steps=9)
     gen = Generator(spec, device)
     c0, c1 = sample_pairs(gen.robot, spec.seed, 0, 6)
     truth = torch.from_numpy(swept_occupancy(gen.meshes, gen.poses(c0, c1)[0], gen.grid).numpy()).reshape(6, -1)
-    boxes = BoxSweep(spec, device)(_normalized(gen.robot, c0, c1)).cpu()
+    x = _normalized(gen.robot, c0, c1)
+    boxes = BoxSweep(spec, device)(x).cpu()
     assert truth.bool().any() and not (truth.bool() & ~boxes).any()
     assert (boxes & ~truth.bool()).sum() > 0
+    slabs = BoxSweep(spec, device, per_link=4)
+    assert len(slabs.meshes) > len(gen.meshes)
+    tight = slabs(x).cpu()
+    assert not (truth.bool() & ~tight).any() and not (tight & ~boxes).any()
+    assert tight.sum() < boxes.sum()
+
+
+def test_link_boxes_hold_the_solid(rng):
+    """Slabs of a closed mesh's box shrunk to its surface hold every point of its solid and of
+    its surface, in less volume than the box; one box is the bounding box."""
+    from factory.kinematics import link_boxes
+
+    torus = trimesh.creation.torus(0.2, 0.05, major_sections=32, minor_sections=12)
+    torus.apply_transform(trimesh.transformations.rotation_matrix(0.7, [1, 1, 0]))
+    lo, hi = torus.bounds
+    (blo, bhi), = link_boxes(torus.vertices, torus.faces, 1)
+    np.testing.assert_array_equal(blo, lo)
+    np.testing.assert_array_equal(bhi, hi)
+    pts = rng.uniform(lo, hi, (20000, 3))
+    pts = np.concatenate([pts[torus.contains(pts)], torus.sample(5000, seed=1), torus.vertices])
+    for k in (2, 4, 7):
+        boxes = link_boxes(torus.vertices, torus.faces, k)
+        assert len(boxes) <= k
+        held = np.zeros(len(pts), bool)
+        for b0, b1 in boxes:
+            held |= ((pts >= b0 - 1e-9) & (pts <= b1 + 1e-9)).all(1)
+        assert held.all(), (k, (~held).sum())
+        assert sum(np.prod(b1 - b0) for b0, b1 in boxes) < 0.95 * np.prod(hi - lo)
 
 
 def test_box_sweep_of_box_links_is_the_store(tiny_store):

@@ -742,18 +742,26 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
 
 def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     """box under its recipe, reloaded from best.pt: occupancy exactly 0 wherever the links' box
-    sweep is off, a sweep that holds every true voxel; its poses are recorded like kin's."""
+    sweep is off, a sweep that holds every true voxel; its poses and boxes per link are
+    recorded (a checkpoint from before the boxes field reloads with one box a link)."""
     from factory.kinematics import BoxSweep
     from training.compare import VARIANTS
     from training.data import normalizer
     from training.evaluate import load_model
-    from training.models import OUTSIDE, probabilities
+    from training.models import BOX_PER_LINK, OUTSIDE, probabilities
 
     run = tmp_path / "box"
     train(TrainConfig(dataset=tiny_store, out=str(run), epochs=2, hidden=(16, 16), device="cpu", progress=False,
                       poses=3, **{**VARIANTS["box"], "batch": 8, "warmup": 2}))
     model, ck = load_model(run)
     assert ck["config"]["model"] == "box" and model.keypoints.poses == 3
+    assert ck["config"]["boxes_per_link"] == BOX_PER_LINK == model._boxes("cpu").per_link
+    old = load_checkpoint(run / "best.pt")
+    del old["config"]["boxes_per_link"], old["config"]["model_key"]["boxes_per_link"]
+    torch.save(old, tmp_path / "old.pt")
+    assert load_model(tmp_path / "old.pt")[0]._boxes("cpu").per_link == 1
+    with pytest.raises(ValueError, match="--boxes-per-link is the box model's"):
+        TrainConfig(dataset=tiny_store, model="kin", boxes_per_link=2)
     ds = open_dataset(tiny_store)
     off, scale = normalizer(ds)
     c0, c1, packed = ds.verified_rows(0, ds.spec.samples)

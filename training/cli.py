@@ -15,7 +15,8 @@ def _cmd_train(a):
 
     recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
-                                        "warmup", "decay_epochs", "amp", "poses") if getattr(a, k) is not None}
+                                        "warmup", "decay_epochs", "amp", "poses", "boxes_per_link")
+             if getattr(a, k) is not None}
     model = a.model or recipe.get("model", "paper")
     cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
                       epochs=a.epochs, patience=a.patience, seed=a.seed, device=a.device,
@@ -208,6 +209,9 @@ def _add_train(sub) -> None:
     t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
     t.add_argument("--poses", type=int, default=None,
                    help="kin, box: poses per motion whose link keypoints it takes (default: 17)")
+    t.add_argument("--boxes-per-link", type=int, default=None,
+                   help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
+                        "(default: 4; more: a tighter sweep, computed more slowly; 1: the links' boxes)")
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
     t.add_argument("--no-tf32", action="store_true",
                    help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")

@@ -25,7 +25,7 @@ from factory.devices import card, resolve_device
 from factory.files import atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import KEYPOINT_MODELS, KIN_LEGACY_POSES, build_model, probabilities
+from .models import BOX_LEGACY_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, build_model, probabilities
 from .trainer import CheckpointError, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
@@ -37,8 +37,9 @@ def load_model(checkpoint, device="cpu"):
     ck = load_checkpoint(checkpoint, map_location=device)
     c = ck["config"]
     poses = c.get("poses") or (KIN_LEGACY_POSES if c["model"] in KEYPOINT_MODELS else None)
+    per_link = c.get("boxes_per_link") or (BOX_LEGACY_PER_LINK if c["model"] == "box" else None)
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"),
-                        ck["dataset"]["spec"], poses=poses)
+                        ck["dataset"]["spec"], poses=poses, boxes_per_link=per_link)
     model.load_state_dict(ck["model_state"])
     return model.to(device).eval(), ck
 

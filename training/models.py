@@ -16,10 +16,11 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   kinematics; the FK runs inside ``forward`` (float32, no gradient). Built with ``spec``, the
   store's build spec (a checkpoint's ``dataset.spec``).
 - ``box``: ours, ``kin`` carving the links' box sweep (:class:`factory.kinematics.BoxSweep`:
-  the store's own sweep with each link's mesh replaced by its bounding box, which holds every
-  voxel of the true volume): ``kin``'s logits where the sweep is on, :data:`OUTSIDE` where it is
-  off, so the network learns only which voxels of the boxes' sweep the meshes leave empty and
-  misses nothing the boxes hold. The sweep runs inside ``forward`` (the store's kernels).
+  the store's own sweep with each link's mesh replaced by :data:`BOX_PER_LINK` boxes that hold
+  it, so the sweep holds every voxel of the true volume): ``kin``'s logits where the sweep is
+  on, :data:`OUTSIDE` where it is off, so the network learns only which voxels of the boxes'
+  sweep the meshes leave empty and misses nothing the boxes hold. The sweep runs inside
+  ``forward`` (the store's kernels, the boxes' test).
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -36,13 +37,15 @@ import torch
 from torch import nn
 
 __all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "PaperDeconv", "ConvDecoder", "build_model", "probabilities",
-           "MODELS", "KEYPOINT_MODELS"]
+           "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
 
 MODELS = ("paper", "fc", "kin", "box", "conv")
 KEYPOINT_MODELS = ("kin", "box")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
 KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)
 KIN_LEGACY_POSES = 5  # what a kin checkpoint from before the poses field took
+BOX_PER_LINK = 4  # boxes per link in ``box``'s sweep (factory.kinematics.link_boxes)
+BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link field took
 
 
 def _mlp(sizes, final_relu=True):
@@ -150,10 +153,12 @@ class ConvDecoder(nn.Module):
         return v[:, :X, :Y, :Z].reshape(x.shape[0], -1)
 
 
-def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, poses: int | None = None) -> nn.Module:
+def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, poses: int | None = None,
+                boxes_per_link: int | None = None) -> nn.Module:
     """``hidden`` overrides the fully connected widths (tests use small ones); ``spec`` (the
     store's build spec, a ``BuildSpec`` or its dict) is what ``kin`` computes keypoints of, at
-    ``poses`` poses per motion (default :data:`KIN_POSES`)."""
+    ``poses`` poses per motion (default :data:`KIN_POSES`), and what ``box`` sweeps, with
+    ``boxes_per_link`` boxes per link (default :data:`BOX_PER_LINK`)."""
     grid_shape = tuple(int(s) for s in grid_shape)
     voxels = math.prod(grid_shape)
     kw = {} if hidden is None else {"hidden": tuple(hidden)}
@@ -171,7 +176,8 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         kp = Keypoints(spec, poses or KIN_POSES)
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
-        return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device), **kw)
+        per_link = boxes_per_link or BOX_PER_LINK
+        return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":
         return ConvDecoder(2 * dof, grid_shape, **kw)
     raise ValueError(f"Expected --model one of {', '.join(MODELS)}. Got {name!r}")

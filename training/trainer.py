@@ -38,7 +38,7 @@ from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
+from .models import BOX_LEGACY_PER_LINK, BOX_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
 
@@ -49,12 +49,18 @@ AMPS = ("off", "bf16")
 # Fields added after the first checkpoints: in a run's model key only when not at their default,
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
-               "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None}
+               "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None,
+               "boxes_per_link": None}
 
 
 def _stored_key(key: dict) -> dict:
-    """A checkpoint's model key with what it predates filled in (kin before poses took 5)."""
-    return {**key, "poses": KIN_LEGACY_POSES} if key.get("model") == "kin" and "poses" not in key else key
+    """A checkpoint's model key with what it predates filled in (kin before poses took 5, box
+    before boxes_per_link swept one box a link)."""
+    if key.get("model") == "kin" and "poses" not in key:
+        return {**key, "poses": KIN_LEGACY_POSES}
+    if key.get("model") == "box" and "boxes_per_link" not in key:
+        return {**key, "boxes_per_link": BOX_LEGACY_PER_LINK}
+    return key
 
 
 class CheckpointError(ValueError):
@@ -80,6 +86,7 @@ class TrainConfig:
     max_minutes: float | None = None  # wall-clock budget; stops after the epoch that passes it
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
+    boxes_per_link: int | None = None  # box: boxes per link in its sweep (None: BOX_PER_LINK)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
@@ -101,6 +108,12 @@ class TrainConfig:
         if self.model not in KEYPOINT_MODELS and self.poses is not None:
             raise ValueError(f"--poses is the kin and box models' (keypoints of that many poses); --model is "
                              f"{self.model!r}")
+        if self.model == "box" and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds its sweep
+            object.__setattr__(self, "boxes_per_link", BOX_PER_LINK)
+        if self.model != "box" and self.boxes_per_link is not None:
+            raise ValueError(f"--boxes-per-link is the box model's; --model is {self.model!r}")
+        if self.boxes_per_link is not None and self.boxes_per_link < 1:
+            raise ValueError(f"Expected --boxes-per-link >= 1. Got {self.boxes_per_link}")
         if self.loss is None:
             object.__setattr__(self, "loss", {"paper": "mse", "conv": "bce_dice"}.get(self.model, "bce"))
         if self.loss not in LOSSES:
@@ -470,7 +483,8 @@ def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
     ds = open_for_training(cfg.dataset)
     run = RunFolder(cfg, is_main=rank == 0)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden, ds.spec, poses=cfg.poses).to(device)
+    model = build_model(cfg.model, ds.robot.dof, ds.robot.shape, cfg.hidden, ds.spec, poses=cfg.poses,
+                        boxes_per_link=cfg.boxes_per_link).to(device)
     opt = make_optimizer(cfg, model, device)
     st = _State()
     ck = run.resume_state(ds.spec, device)
