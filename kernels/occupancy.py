@@ -556,6 +556,29 @@ def sweep_dense(
 
 
 @wp.kernel
+def round_items(counts: wp.array(dtype=int), steps: wp.array(dtype=int), links: wp.array(dtype=int),
+                num_samples: int, num_steps: int, num_links: int,
+                items: wp.array(dtype=int), item_counts: wp.array(dtype=wp.int64)):
+    """One round's items ``(step, sample, link)``, step-major as :func:`_round_launches` orders
+    them, and their voxel counts (int64, for the scan)."""
+    j = wp.tid()
+    nl = links.shape[0]
+    s = steps[j / (num_samples * nl)]
+    r = j % (num_samples * nl)
+    item = ((r / nl) * num_steps + s) * num_links + links[r % nl]
+    items[j] = item
+    item_counts[j] = wp.int64(counts[item])
+
+
+@wp.kernel
+def exclusive_offsets(inclusive: wp.array(dtype=wp.int64), item_counts: wp.array(dtype=wp.int64),
+                      offsets: wp.array(dtype=int)):
+    """int32 exclusive offsets from an int64 inclusive scan (its total known to fit)."""
+    j = wp.tid()
+    offsets[j] = int(inclusive[j] - item_counts[j])
+
+
+@wp.kernel
 def check_poses(poses: wp.array(dtype=wp.mat44), tol: float, bad: wp.array(dtype=int)):
     tid = wp.tid()
     P = poses[tid]
@@ -861,19 +884,62 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
 
 def _launch_sparse(sw, out, counts, boxes, stages, deep):
     """The sparse launches of ``stages``; ``counts: (B*T*L,)`` voxels in each item's box
-    ``boxes = (box_lo, box_hi)``, ``deep``: the links the inside part asks."""
+    ``boxes = (box_lo, box_hi)``, ``deep``: the links the inside part asks.
+
+    Every round's thread map is built on the device (:func:`_device_rounds`: one read of the
+    rounds' totals per stage); a round of more threads than one launch takes is split on the
+    host (:func:`_round_launches`). Both maps give each (item, voxel) one thread."""
     L = sw.num_links
-    c = counts.numpy().reshape(-1, sw.steps, L)
+    dev = out.device
+    host = None
     for sw.stage in stages:
         # the inside part asks only links deep enough to hold a voxel no surface reaches
         links = np.arange(L) if sw.stage == 0 else deep
-        for mapping, total in _round_launches(c, links, *boxes, out.device, _MAX_THREADS):
-            wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=out.device)
+        for r, (mapping, total) in enumerate(_device_rounds(counts, links, sw.steps, L, boxes, dev)):
+            if total < _MAX_THREADS and not _HOST_ROUNDS:
+                if total > 0:
+                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev)
+                continue
+            if host is None:
+                host = counts.numpy().reshape(-1, sw.steps, L)
+            for m, t in _round_launches(host, links, *boxes, dev, _MAX_THREADS, only=r):
+                wp.launch(sweep_sparse, dim=t, inputs=[*m, sw, out], device=dev)
 
 
-def _round_launches(c, links, box_lo, box_hi, dev, limit):
+_HOST_ROUNDS = False  # every round's thread map on the host (the reference the tests compare)
+
+
+def _device_rounds(counts, links, steps: int, L: int, boxes, dev):
+    """Per round of :func:`step_rounds`: ``(thread map, threads)`` with the map built on the
+    device (items, their counts' int64 scan, int32 offsets where the total fits a launch)."""
+    B = counts.shape[0] // (steps * L)
+    links_d = wp.array(np.asarray(links, np.int32), dtype=int, device=dev)
+    rounds, lasts = [], []
+    for st in step_rounds(steps):
+        n = len(st) * B * len(links)
+        items = wp.empty(n, dtype=int, device=dev)
+        cnt = wp.empty(n, dtype=wp.int64, device=dev)
+        wp.launch(round_items, dim=n, inputs=[counts, wp.array(st.astype(np.int32), dtype=int, device=dev),
+                                              links_d, B, steps, L, items, cnt], device=dev)
+        inc = wp.empty(n, dtype=wp.int64, device=dev)
+        wp.utils.array_scan(cnt, inc, inclusive=True)
+        rounds.append((items, cnt, inc, n))
+        lasts.append(inc[n - 1:n])
+    totals = wp.empty(len(rounds), dtype=wp.int64, device=dev)
+    for r, last in enumerate(lasts):
+        wp.copy(totals, last, dest_offset=r, count=1)
+    for (items, cnt, inc, n), total in zip(rounds, totals.numpy().tolist()):
+        offs = None
+        if 0 < total < _MAX_THREADS:
+            offs = wp.empty(n, dtype=int, device=dev)
+            wp.launch(exclusive_offsets, dim=n, inputs=[inc, cnt, offs], device=dev)
+        yield [offs, items, n, *boxes], int(total)
+
+
+def _round_launches(c, links, box_lo, box_hi, dev, limit, only=None):
     """The sparse launches of the items ``(b, s, l in links)``, round by round
-    (:func:`step_rounds`), each under ``limit`` threads: ``(thread map, threads)``."""
+    (:func:`step_rounds`; ``only``: that round alone), each under ``limit`` threads:
+    ``(thread map, threads)``."""
     B, T, L = c.shape
     # step-major (T, B, L'): a round's counts are whole planes; a launch's items run
     # (step, sample, link), in any order the same voxels
@@ -881,7 +947,9 @@ def _round_launches(c, links, box_lo, box_hi, dev, limit):
     # int32 item indices (B*T*L < 2^31, checked by the caller); prefix sums in int32 where the
     # round's total fits, else int64 on the host (the launches stay int32)
     col = (np.arange(B, dtype=np.int32)[None, :, None] * T)
-    for steps in step_rounds(T):
+    for r, steps in enumerate(step_rounds(T)):
+        if only is not None and r != only:
+            continue
         items = ((col + steps.astype(np.int32)[:, None, None]) * L + links.astype(np.int32)).reshape(-1)
         counts = c[steps].reshape(-1)
         wide = int(counts.sum(dtype=np.int64)) >= 1 << 31

@@ -252,6 +252,23 @@ def test_layouts_and_devices_agree_bit_for_bit(device, rng):
             np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
 
 
+def test_thread_maps_on_the_device_the_host_and_split_agree(device, rng, monkeypatch):
+    """The sparse layout's thread maps built on the device, on the host, and split into launches
+    of few threads each (the host split, for rounds too large for one launch) give the same voxels."""
+    import kernels.occupancy as occupancy
+
+    links = _robot_like_links(rng)
+    poses = np.stack([random_pose(rng, spread=0.3) for _ in range(2 * 13 * 3)]).reshape(2, 13, 3, 4, 4)
+    pad = rng.uniform(0, 0.04, (2, 13)).astype(np.float32)
+    ref = _run(links, poses, device=device, pad=pad)
+    assert ref.sum() > 0
+    monkeypatch.setattr(occupancy, "_HOST_ROUNDS", True)
+    np.testing.assert_array_equal(_run(links, poses, device=device, pad=pad), ref)
+    monkeypatch.setattr(occupancy, "_HOST_ROUNDS", False)
+    monkeypatch.setattr(occupancy, "_MAX_THREADS", 97)
+    np.testing.assert_array_equal(_run(links, poses, device=device, pad=pad), ref)
+
+
 def test_step_rounds_partition_the_steps():
     for steps in (1, 2, 5, 16, 17, 101, 201):
         rounds = step_rounds(steps)
