@@ -126,7 +126,8 @@ def _slab_bounds(v: np.ndarray, f: np.ndarray, axis: int, slabs: int) -> np.ndar
 
 def _least_runs(bounds: np.ndarray, count: int) -> tuple[float, list[tuple[np.ndarray, np.ndarray]]]:
     """The least total volume of at most ``count`` runs of consecutive slabs covering them all
-    (each run: the union of its slabs' ``bounds``), and the runs' boxes (empty runs left out)."""
+    (each run: the union of its slabs' ``bounds``), and the runs' boxes (empty runs left out):
+    the fewest runs within 0.1 % of that volume (a box's slabs are the box: one run)."""
     n = len(bounds)
 
     def box(i, j):
@@ -148,7 +149,7 @@ def _least_runs(bounds: np.ndarray, count: int) -> tuple[float, list[tuple[np.nd
             c = cost[k - 1, :j] + vol[:j, j]
             cut[k, j] = int(np.argmin(c))
             cost[k, j] = c[cut[k, j]]
-    k = int(np.argmin(cost[1:, n])) + 1
+    k = int(np.flatnonzero(cost[1:, n] <= cost[1:, n].min() * 1.001)[0]) + 1
     runs, j = [], n
     for kk in range(k, 0, -1):
         runs.append((cut[kk, j], j))
