@@ -936,7 +936,7 @@ def _device_rounds(counts, links, steps: int, L: int, boxes, dev):
         yield [offs, items, n, *boxes], int(total)
 
 
-def _round_launches(c, links, box_lo, box_hi, dev, limit, only=None):
+def _round_launches(c, links, box_lo, box_hi, dev, limit, *, only=None):
     """The sparse launches of the items ``(b, s, l in links)``, round by round
     (:func:`step_rounds`; ``only``: that round alone), each under ``limit`` threads:
     ``(thread map, threads)``."""

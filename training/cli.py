@@ -206,12 +206,7 @@ def _add_train(sub) -> None:
                    help="wall-clock budget; stops after the epoch that passes it (default: none)")
     t.add_argument("--pos-weight", type=float, default=20.0,
                    help="--loss conservative: weight of occupied voxels (default: 20)")
-    t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
-    t.add_argument("--poses", type=int, default=None,
-                   help="kin, box: poses per motion whose link keypoints it takes (default: 17)")
-    t.add_argument("--boxes-per-link", type=int, default=None,
-                   help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
-                        "(default: 4; more: a tighter sweep, computed more slowly; 1: the links' boxes)")
+    _add_model_shape(t)
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
     t.add_argument("--no-tf32", action="store_true",
                    help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
@@ -219,6 +214,16 @@ def _add_train(sub) -> None:
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
+
+
+def _add_model_shape(t) -> None:
+    """The options that shape the model itself (recorded in its checkpoint)."""
+    t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
+    t.add_argument("--poses", type=int, default=None,
+                   help="kin, box: poses per motion whose link keypoints it takes (default: 17)")
+    t.add_argument("--boxes-per-link", type=int, default=None,
+                   help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
+                        "(default: 4; more: a tighter sweep, computed more slowly; 1: the links' boxes)")
 
 
 def _add_evaluate(sub) -> None:
