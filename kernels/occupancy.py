@@ -624,7 +624,7 @@ class LinkMeshes:
     ``boxes``: a link whose mesh is its own box (closed, every vertex a corner of its bounding
     box, enclosing the box's volume) takes the two boxes' separating-axis test
     (:func:`_box_link_on`) instead of the triangle walk and the winding number: the same voxels
-    in exact arithmetic and many times faster, but a voxel whose cell touches such a link
+    in exact arithmetic and cheaper per voxel, but a voxel whose cell touches such a link
     within float rounding can come out otherwise, so stores keep the general test (their
     volumes are their generator revision's) and box sweeps take this one.
     Keeps every ``wp.Mesh`` alive as long as this object lives."""
