@@ -25,8 +25,8 @@ from factory.devices import card, resolve_device
 from factory.files import atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import BOX_LEGACY_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, build_model, probabilities
-from .trainer import CheckpointError, load_checkpoint, set_tf32
+from .models import build_model, probabilities
+from .trainer import CheckpointError, _stored_key, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
            "training_times", "tf32_matmuls"]
@@ -35,11 +35,9 @@ __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_n
 def load_model(checkpoint, device="cpu"):
     """(model in eval mode, checkpoint dict) from a run folder (its best.pt) or a .pt file."""
     ck = load_checkpoint(checkpoint, map_location=device)
-    c = ck["config"]
-    poses = c.get("poses") or (KIN_LEGACY_POSES if c["model"] in KEYPOINT_MODELS else None)
-    per_link = c.get("boxes_per_link") or (BOX_LEGACY_PER_LINK if c["model"] == "box" else None)
+    c = _stored_key(ck["config"])  # what a checkpoint from before a field took
     model = build_model(c["model"], int(c["dof"]), tuple(c["grid_shape"]), c.get("hidden"),
-                        ck["dataset"]["spec"], poses=poses, boxes_per_link=per_link)
+                        ck["dataset"]["spec"], poses=c.get("poses"), boxes_per_link=c.get("boxes_per_link"))
     model.load_state_dict(ck["model_state"])
     return model.to(device).eval(), ck
 

@@ -54,8 +54,8 @@ _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, 
 
 
 def _stored_key(key: dict) -> dict:
-    """A checkpoint's model key with what it predates filled in (kin before poses took 5, box
-    before boxes_per_link swept one box a link)."""
+    """A checkpoint's model key (or config) with what it predates filled in (kin before poses
+    took 5, box before boxes_per_link swept one box a link)."""
     if key.get("model") == "kin" and "poses" not in key:
         return {**key, "poses": KIN_LEGACY_POSES}
     if key.get("model") == "box" and "boxes_per_link" not in key:
