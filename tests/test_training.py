@@ -775,6 +775,41 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     assert (out[~inside] == OUTSIDE).all() and (p[~inside] == 0).all() and (p[inside] > 0).all()
 
 
+def test_box_sweeps_kept_per_row_equal_the_sweep_and_train_the_same(tiny_store, tmp_path, monkeypatch):
+    """box keeps each store row's sweep (packed) once computed: read back it is the sweep of
+    that row, in any batch and order; rows past the budget are swept, not kept; and training
+    with kept sweeps ends on the same parameters as sweeping at every step."""
+    from factory.kinematics import BoxSweep
+    from training import models
+    from training.compare import VARIANTS
+    from training.models import SweepCache
+
+    split = DeviceSplit(tiny_store, "train", "cpu", seed=0)
+    x, rows = split.x, torch.arange(len(split.x)) + split.start
+    boxes = BoxSweep(open_dataset(tiny_store).spec)
+    want = boxes(x)
+    assert want.any() and (~want).any()
+    cache = SweepCache(boxes, want.shape[1], "cpu")
+    order = torch.randperm(len(x), generator=torch.Generator().manual_seed(1))
+    for b in (order[:7], order[5:30], order, order[:7]):
+        assert torch.equal(cache(x[b], rows[b]), want[b])
+    assert len(cache) == len(x)
+    small = SweepCache(boxes, want.shape[1], "cpu", budget=cache.row_bytes * int(rows[10]))
+    assert torch.equal(small(x[:10], rows[:10]), want[:10]) and len(small) == 10
+    assert torch.equal(small(x[5:20], rows[5:20]), want[5:20]) and len(small) == 10
+
+    cfg = dict(dataset=tiny_store, epochs=2, hidden=(16, 16), device="cpu", progress=False, poses=3,
+               in_memory="yes", **{**VARIANTS["box"], "batch": 8, "warmup": 2})
+    train(TrainConfig(out=str(tmp_path / "kept"), **cfg))
+    monkeypatch.setattr(models, "CACHE_CPU_BYTES", 0)
+    train(TrainConfig(out=str(tmp_path / "swept"), **cfg))
+    a = load_checkpoint(tmp_path / "kept" / "last.pt")["model_state"]
+    b = load_checkpoint(tmp_path / "swept" / "last.pt")["model_state"]
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
 def test_differences_from_the_paper_name_their_size_and_known_cause():
     """A figure 5 points or more from the paper's is listed with its signed size; mico's space
     usage with its measured cause, a figure without one as not measured; close ones are not."""

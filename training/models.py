@@ -36,8 +36,8 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "PaperDeconv", "ConvDecoder", "build_model", "probabilities",
-           "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
+__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "PaperDeconv", "ConvDecoder", "build_model",
+           "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
 
 MODELS = ("paper", "fc", "kin", "box", "conv")
 KEYPOINT_MODELS = ("kin", "box")  # the models fed keypoints of ``poses`` poses (and built from the spec)
@@ -46,6 +46,8 @@ KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 poi
 KIN_LEGACY_POSES = 5  # what a kin checkpoint from before the poses field took
 BOX_PER_LINK = 4  # boxes per link in ``box``'s sweep (factory.kinematics.link_boxes)
 BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link field took
+CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take (SweepCache)
+CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 
 
 def _mlp(sizes, final_relu=True):
@@ -92,20 +94,88 @@ class KinFC(nn.Module):
 
 class BoxKin(KinFC):
     """:class:`KinFC` inside the box sweep ``boxes(spec, device)`` (a :class:`factory.kinematics.BoxSweep`
-    made once per device): its logits where the sweep is on, :data:`OUTSIDE` elsewhere."""
+    made once per device): its logits where the sweep is on, :data:`OUTSIDE` elsewhere.
+
+    ``forward(x, rows)`` with the store rows of ``x`` (the trainer passes them, ``takes_rows``)
+    sweeps each row once per device and keeps it, packed (:class:`SweepCache`), so that later
+    epochs read the sweep instead of computing it; without ``rows`` every call sweeps."""
 
     not_graphable = "its box sweep runs Warp kernels that wait on the host: not captured in a CUDA graph"
+    takes_rows = True
 
     def __init__(self, in_dim: int, voxels: int, keypoints, boxes, hidden=(500, 1000, 2000, 4000)):
         super().__init__(in_dim, voxels, keypoints, hidden)
-        self._boxes, self._sweeps = boxes, {}
+        self._boxes, self._sweeps, self._caches = boxes, {}, {}
+        self.voxels = voxels
 
-    def forward(self, x):
+    def sweep(self, x):
         key = str(x.device)
         if key not in self._sweeps:
             self._sweeps[key] = self._boxes(key)
-        inside = self._sweeps[key](x)
+        return self._sweeps[key](x)
+
+    def forward(self, x, rows=None):
+        if rows is None:
+            inside = self.sweep(x)
+        else:
+            key = str(x.device)
+            if key not in self._caches:
+                self._caches[key] = SweepCache(self.sweep, self.voxels, x.device)
+            inside = self._caches[key](x, rows)
         return super().forward(x).masked_fill(~inside, OUTSIDE)
+
+
+class SweepCache:
+    """Each store row's ``sweep`` ((B, voxels) bool of inputs ``x``) computed once, kept packed
+    (a bit a voxel) on ``device``, in at most ``budget`` bytes (default: :data:`CACHE_FRACTION`
+    of the GPU's free memory when first used, :data:`CACHE_CPU_BYTES` on the CPU); rows past
+    the budget are swept at every call. ``cache(x, rows)`` equals ``sweep(x)``."""
+
+    def __init__(self, sweep, voxels: int, device, budget: int | None = None):
+        self.sweep, self.voxels, self.device = sweep, int(voxels), torch.device(device)
+        self.row_bytes = -(-self.voxels // 8)
+        if budget is None:
+            if self.device.type == "cuda":
+                budget = int(CACHE_FRACTION * torch.cuda.mem_get_info(self.device)[0])
+            else:
+                budget = CACHE_CPU_BYTES
+        self.max_rows = int(budget) // self.row_bytes
+        self.packed = torch.zeros((0, self.row_bytes), dtype=torch.uint8, device=self.device)
+        self.known = torch.zeros(0, dtype=torch.bool, device=self.device)
+        self._shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=self.device)
+
+    def __len__(self) -> int:
+        """Rows kept."""
+        return int(self.known.sum())
+
+    def _grow(self, rows: int) -> None:
+        n = min(self.max_rows, max(rows, 2 * len(self.known)))
+        packed = torch.zeros((n, self.row_bytes), dtype=torch.uint8, device=self.device)
+        known = torch.zeros(n, dtype=torch.bool, device=self.device)
+        packed[:len(self.known)], known[:len(self.known)] = self.packed, self.known
+        self.packed, self.known = packed, known
+
+    def _pack(self, bits: torch.Tensor) -> torch.Tensor:
+        b = torch.nn.functional.pad(bits.to(torch.uint8), (0, 8 * self.row_bytes - self.voxels))
+        return (b.view(len(b), self.row_bytes, 8) << self._shifts).sum(-1, dtype=torch.uint8)
+
+    def _unpack(self, packed: torch.Tensor) -> torch.Tensor:
+        bits = (packed.unsqueeze(-1) >> self._shifts) & 1
+        return bits.view(len(packed), -1)[:, :self.voxels].bool()
+
+    def __call__(self, x: torch.Tensor, rows) -> torch.Tensor:
+        rows = torch.as_tensor(rows, device=self.device).long()
+        top = int(rows.max()) + 1 if len(rows) else 0
+        if top > self.max_rows:
+            return self.sweep(x)
+        if top > len(self.known):
+            self._grow(top)
+        new = ~self.known[rows]
+        if bool(new.any()):
+            fresh = rows[new]
+            self.packed[fresh] = self._pack(self.sweep(x[new]))
+            self.known[fresh] = True
+        return self._unpack(self.packed[rows])
 
 
 class PaperDeconv(nn.Module):

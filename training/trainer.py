@@ -388,6 +388,12 @@ def make_batches(cfg: TrainConfig, device) -> Batches:
                    len(stream), False)
 
 
+def _forward(net, x, rows):
+    """``net(x)``, told the store ``rows`` of ``x`` when it keeps work per row (``takes_rows``:
+    box's sweeps)."""
+    return net(x, rows) if getattr(getattr(net, "module", net), "takes_rows", False) else net(x)
+
+
 def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0) -> tuple[float, int]:
     """One pass over the training batches: ``(mean loss over ranks, steps taken)``. ``lr``: a
     function of the global step (from ``step``) that sets the learning rate before each step."""
@@ -395,12 +401,12 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
     device = next(net.parameters()).device
     tot, cnt, steps = torch.zeros((), device=device), torch.zeros((), device=device), 0
     with _join(net, world):  # ranks may hold a few samples more or fewer
-        for x, y, _ in batches:
+        for x, y, rows in batches:
             if lr is not None:
                 for group in opt.param_groups:
                     group["lr"] = lr(step + steps)
             with _autocast(cfg, device):
-                loss = _loss(cfg, net(x), y)
+                loss = _loss(cfg, _forward(net, x, rows), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -416,9 +422,9 @@ def eval_loss(cfg: TrainConfig, model, batches, world: int) -> float:
     model.eval()
     device = next(model.parameters()).device
     tot, cnt = torch.zeros((), device=device), torch.zeros((), device=device)
-    for x, y, _ in batches:
-        with _autocast(cfg, device):
-            tot += _loss(cfg, model(x), y).float() * len(x)  # no DDP collectives: ranks may differ in count
+    for x, y, rows in batches:
+        with _autocast(cfg, device):  # no DDP collectives: ranks may differ in count
+            tot += _loss(cfg, _forward(model, x, rows), y).float() * len(x)
         cnt += len(x)
     return _all_mean(tot, cnt, world)
 
