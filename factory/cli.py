@@ -196,6 +196,8 @@ def _cmd_bench(a):
         names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
         n = a.samples or 256
         if a.box_sweep:
+            if min(a.boxes_per_link or [1]) < 1:
+                raise ValueError(f"Expected --boxes-per-link counts >= 1. Got {a.boxes_per_link}")
             rows = box_sweep_rows(names, device, n, a.boxes_per_link or [1])
             print(box_sweep_table(rows))
             if a.json:

@@ -569,3 +569,7 @@ def test_bench_box_sweep_rows(tmp_path):
     assert row["robot"] == "ur3" and row["fn_voxels"] == 0 and 0 < row["fp_pct_of_true"]
     assert 50 < row["value"] < 100 and row["box_samples_per_s"] > 0 and row["mesh_samples_per_s"] > 0
     assert "| ur3 " in r.stdout
+    bad = _cli("bench", "--box-sweep", "--robot", "ur3", "--boxes-per-link", "4", "0", "--device", "cpu",
+               "--json", str(tmp_path / "bad.json"))
+    assert bad.returncode == 1 and bad.stdout == "" and not (tmp_path / "bad.json").exists()
+    assert bad.stderr.strip() == "factory: Expected --boxes-per-link counts >= 1. Got [4, 0]"
