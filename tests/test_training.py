@@ -177,7 +177,7 @@ def test_device_split_same_batches_on_each_device(tiny_store, device):
     got = list(DeviceSplit(tiny_store, "train", device, seed=5).batches(5, epoch=3))
     assert len(got) == len(ref) == -(-48 // 5)
     for (xa, ya, ra), (xb, yb, rb) in zip(ref, got):
-        assert xb.device.type == torch.device(device).type
+        assert xb.device.type == torch.device(device).type and rb.device.type == "cpu"
         assert torch.equal(xa, xb.cpu()) and torch.equal(ya, yb.cpu()) and torch.equal(ra, rb.cpu())
         want = ds.occupancy_grids(rb.cpu().numpy()).reshape(len(rb), -1)
         np.testing.assert_array_equal(yb.cpu().numpy().astype(bool), want)

@@ -221,7 +221,8 @@ class DeviceSplit:
     """A whole split loaded once onto ``device`` (packed), served as shuffled batches.
 
     ``for x, y, rows in split.batches(100, epoch)``: ``x (B, 2*dof)``, ``y (B, V)`` float32
-    unpacked on the device, and the store rows. Order depends only on (seed, epoch, rank); ranks get disjoint slices."""
+    unpacked on the device, and the store rows (on the CPU). Order depends only on (seed, epoch,
+    rank); ranks get disjoint slices."""
 
     def __init__(self, path: str, split: str, device, seed: int = 0, *, rank: int | None = None,
                  world: int | None = None, limit: int | None = None):
@@ -252,14 +253,15 @@ class DeviceSplit:
         else:
             g = torch.Generator().manual_seed(int(self.seed) * 1_000_003 + int(epoch))
             order = torch.randperm(n, generator=g)
-        mine = order[self.rank::self.world].to(self.x.device)
+        rows_all = order[self.rank::self.world]
+        mine = rows_all.to(self.x.device)
         # gather and unpack several batches at once (a handful of launches per block, not per
         # batch); blocks hold whole batches, so the batches are those of a per-batch loop
         per = max(1, self.block_bytes // (4 * self.voxels) // batch) * batch
         for s in range(0, len(mine), per):
             blk = mine[s:s + per]
             xs, ys = self.x[blk], unpack_bits_torch(self.packed[blk], self.voxels)
-            rows = blk + self.start
+            rows = rows_all[s:s + per] + self.start  # on the host: reading them costs no wait on the device
             for b in range(0, len(blk), batch):
                 yield xs[b:b + batch], ys[b:b + batch], rows[b:b + batch]
 

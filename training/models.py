@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -141,7 +142,7 @@ class SweepCache:
                 budget = CACHE_CPU_BYTES
         self.max_rows = int(budget) // self.row_bytes
         self.packed = torch.zeros((0, self.row_bytes), dtype=torch.uint8, device=self.device)
-        self.known = torch.zeros(0, dtype=torch.bool, device=self.device)
+        self.known = np.zeros(0, dtype=bool)  # on the host: which rows are kept, asked without waiting
         self._shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=self.device)
 
     def __len__(self) -> int:
@@ -151,9 +152,8 @@ class SweepCache:
     def _grow(self, rows: int) -> None:
         n = min(self.max_rows, max(rows, 2 * len(self.known)))
         packed = torch.zeros((n, self.row_bytes), dtype=torch.uint8, device=self.device)
-        known = torch.zeros(n, dtype=torch.bool, device=self.device)
-        packed[:len(self.known)], known[:len(self.known)] = self.packed, self.known
-        self.packed, self.known = packed, known
+        packed[:len(self.known)] = self.packed
+        self.packed, self.known = packed, np.concatenate([self.known, np.zeros(n - len(self.known), bool)])
 
     def _pack(self, bits: torch.Tensor) -> torch.Tensor:
         b = torch.nn.functional.pad(bits.to(torch.uint8), (0, 8 * self.row_bytes - self.voxels))
@@ -164,18 +164,20 @@ class SweepCache:
         return bits.view(len(packed), -1)[:, :self.voxels].bool()
 
     def __call__(self, x: torch.Tensor, rows) -> torch.Tensor:
-        rows = torch.as_tensor(rows, device=self.device).long()
+        """The sweep of ``x``, whose store rows are ``rows`` (best on the CPU: no wait on the device)."""
+        rows = torch.as_tensor(rows).cpu().numpy().astype(np.int64)
         top = int(rows.max()) + 1 if len(rows) else 0
         if top > self.max_rows:
             return self.sweep(x)
         if top > len(self.known):
             self._grow(top)
+        index = torch.from_numpy(rows).to(self.device)
         new = ~self.known[rows]
-        if bool(new.any()):
-            fresh = rows[new]
-            self.packed[fresh] = self._pack(self.sweep(x[new]))
-            self.known[fresh] = True
-        return self._unpack(self.packed[rows])
+        if new.any():
+            fresh = torch.from_numpy(new).to(self.device)
+            self.packed[index[fresh]] = self._pack(self.sweep(x[fresh]))
+            self.known[rows[new]] = True
+        return self._unpack(self.packed[index])
 
 
 class PaperDeconv(nn.Module):
