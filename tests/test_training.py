@@ -775,28 +775,41 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     assert (out[~inside] == OUTSIDE).all() and (p[~inside] == 0).all() and (p[inside] > 0).all()
 
 
-def test_box_sweeps_kept_per_row_equal_the_sweep_and_train_the_same(tiny_store, tmp_path, monkeypatch):
-    """box keeps each store row's sweep (packed) once computed: read back it is the sweep of
-    that row, in any batch and order; rows past the budget are swept, not kept; and training
-    with kept sweeps ends on the same parameters as sweeping at every step."""
+def test_box_sweeps_kept_per_row_are_the_sweep(tiny_store, device):
+    """box keeps each store row's sweep (packed, on the device) once computed: read back it is
+    the sweep of that row, in any batch and order; rows past the budget are swept, not kept."""
     from factory.kinematics import BoxSweep
-    from training import models
-    from training.compare import VARIANTS
     from training.models import SweepCache
 
-    split = DeviceSplit(tiny_store, "train", "cpu", seed=0)
+    split = DeviceSplit(tiny_store, "train", device, seed=0)
     x, rows = split.x, torch.arange(len(split.x)) + split.start
-    boxes = BoxSweep(open_dataset(tiny_store).spec)
+    boxes = BoxSweep(open_dataset(tiny_store).spec, device)
     want = boxes(x)
-    assert want.any() and (~want).any()
-    cache = SweepCache(boxes, want.shape[1], "cpu")
+    assert want.device == x.device and want.any() and (~want).any()
+    cache = SweepCache(boxes, want.shape[1], device)
+    assert cache.max_rows > len(x)  # the default budget holds the split
     order = torch.randperm(len(x), generator=torch.Generator().manual_seed(1))
     for b in (order[:7], order[5:30], order, order[:7]):
-        assert torch.equal(cache(x[b], rows[b]), want[b])
-    assert len(cache) == len(x)
-    small = SweepCache(boxes, want.shape[1], "cpu", budget=cache.row_bytes * int(rows[10]))
+        assert torch.equal(cache(x[b.to(x.device)], rows[b]), want[b.to(x.device)])
+    assert len(cache) == len(x) and cache.packed.device == x.device
+    small = SweepCache(boxes, want.shape[1], device, budget=cache.row_bytes * int(rows[10]))
     assert torch.equal(small(x[:10], rows[:10]), want[:10]) and len(small) == 10
     assert torch.equal(small(x[5:20], rows[5:20]), want[5:20]) and len(small) == 10
+
+
+def test_box_trains_the_same_with_its_sweeps_kept(tiny_store, tmp_path, monkeypatch):
+    """The trainer hands box its batches' store rows, so box keeps their sweeps; training so ends
+    on the same parameters as sweeping at every step."""
+    from training import models
+    from training.compare import VARIANTS
+    from training.trainer import _forward
+
+    split = DeviceSplit(tiny_store, "train", "cpu", seed=0)
+    model = build_model("box", 2, (12, 12, 8), (16, 16), spec=open_dataset(tiny_store).spec, poses=3)
+    x, _, rows = next(split.batches(16, epoch=0))
+    with torch.no_grad():
+        out = _forward(model, x, rows)
+    assert len(model._caches["cpu"]) == 16 and torch.equal(out, model(x))
 
     cfg = dict(dataset=tiny_store, epochs=2, hidden=(16, 16), device="cpu", progress=False, poses=3,
                in_memory="yes", **{**VARIANTS["box"], "batch": 8, "warmup": 2})
