@@ -230,6 +230,20 @@ def test_resume_equals_uninterrupted(tiny_store, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
 
 
+def test_time_budget_stops_within_an_epoch(tiny_store, tmp_path):
+    """A budget that is over before training starts still takes one step, then stops: the same
+    budget binds every model whatever its epoch's length; an epoch's rate counts the samples it saw."""
+    s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "t"), epochs=5, max_minutes=1e-9,
+                          in_memory="yes", **SMALL))
+    assert s["stopped"] == "time budget" and s["epochs"] == 1 and s["steps"] == 1
+    import csv
+
+    row, = csv.DictReader(open(tmp_path / "t" / "log.csv"))
+    assert float(row["train_samples_per_s"]) == pytest.approx(8 / float(row["epoch_seconds"]))
+    full = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "f"), epochs=1, in_memory="yes", **SMALL))
+    assert full["steps"] == 48 // 8
+
+
 def test_schedule_warms_up_then_follows_the_cosine_to_the_nearer_horizon():
     from training.trainer import Schedule
 

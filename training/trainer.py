@@ -394,14 +394,19 @@ def _forward(net, x, rows):
     return net(x, rows) if getattr(getattr(net, "module", net), "takes_rows", False) else net(x)
 
 
-def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0) -> tuple[float, int]:
-    """One pass over the training batches: ``(mean loss over ranks, steps taken)``. ``lr``: a
-    function of the global step (from ``step``) that sets the learning rate before each step."""
+def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0,
+                deadline: float | None = None) -> tuple[float, int, int]:
+    """One pass over the training batches: ``(mean loss over ranks, steps taken, samples seen
+    here)``. ``lr``: a function of the global step (from ``step``) that sets the learning rate
+    before each step. ``deadline`` (``time.perf_counter()``; one process only: ranks would have
+    to agree): no step starts after it, but the first."""
     net.train()
     device = next(net.parameters()).device
-    tot, cnt, steps = torch.zeros((), device=device), torch.zeros((), device=device), 0
+    tot, cnt, steps, seen = torch.zeros((), device=device), torch.zeros((), device=device), 0, 0
     with _join(net, world):  # ranks may hold a few samples more or fewer
         for x, y, rows in batches:
+            if steps and deadline is not None and time.perf_counter() >= deadline:
+                break
             if lr is not None:
                 for group in opt.param_groups:
                     group["lr"] = lr(step + steps)
@@ -411,9 +416,10 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
             loss.backward()
             opt.step()
             steps += 1
+            seen += len(x)
             tot += loss.detach() * len(x)
             cnt += len(x)
-    return _all_mean(tot, cnt, world), steps
+    return _all_mean(tot, cnt, world), steps, seen
 
 
 @torch.no_grad()
@@ -514,6 +520,8 @@ def train(cfg: TrainConfig) -> dict:
     batches = make_batches(cfg, device)
     elapsed0, t_start = (st.history[-1]["elapsed_seconds"] if st.history else 0.0), time.perf_counter()
     first = st.epoch + 1
+    # one process stops mid-epoch at the budget (the budget is the same for every model, whatever its epoch)
+    deadline = (t_start + 60 * cfg.max_minutes - elapsed0) if cfg.max_minutes is not None and world <= 1 else None
     sched = Schedule.for_run(cfg, batches.n_train) if cfg.schedule != "constant" or cfg.warmup else None
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
@@ -522,7 +530,8 @@ def train(cfg: TrainConfig) -> dict:
         t0 = time.perf_counter()
         lr = None if sched is None else functools.partial(sched, elapsed=_agreed(
             elapsed0 + time.perf_counter() - t_start, world))
-        train_loss, steps = train_epoch(cfg, net, opt, batches.train(st.epoch), world, lr=lr, step=st.step)
+        train_loss, steps, seen = train_epoch(cfg, net, opt, batches.train(st.epoch), world, lr=lr, step=st.step,
+                                              deadline=deadline)
         loss = eval_loss(cfg, model, batches.eval(), world)
         st.step += steps
         secs = time.perf_counter() - t0
@@ -532,7 +541,7 @@ def train(cfg: TrainConfig) -> dict:
         elapsed = elapsed0 + time.perf_counter() - t_start
         row = {"epoch": st.epoch, "step": st.step, "train_loss": train_loss, "eval_loss": loss,
                "best_eval_loss": st.best_loss, "epoch_seconds": secs,
-               "train_samples_per_s": batches.n_train * world / secs, "elapsed_seconds": elapsed}
+               "train_samples_per_s": seen * world / secs, "elapsed_seconds": elapsed}
         st.history.append(row)
         if run.is_main:
             run.log(row)
