@@ -203,7 +203,8 @@ def _add_train(sub) -> None:
     t.add_argument("--in-memory", choices=("auto", "yes", "no"), default="auto",
                    help="load the packed split onto the device once (auto: when it fits)")
     t.add_argument("--max-minutes", type=float, default=None,
-                   help="wall-clock budget; stops after the epoch that passes it (default: none)")
+                   help="wall-clock budget: no step starts after it, then the epoch is scored (under "
+                        "torchrun: stops after the epoch that passes it; default: none)")
     t.add_argument("--pos-weight", type=float, default=20.0,
                    help="--loss conservative: weight of occupied voxels (default: 20)")
     _add_model_shape(t)

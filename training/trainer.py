@@ -83,7 +83,7 @@ class TrainConfig:
     device: str = "auto"
     workers: int = 0                # DataLoader workers for the streaming path
     in_memory: str = "auto"         # auto | yes | no: load the packed split onto the device
-    max_minutes: float | None = None  # wall-clock budget; stops after the epoch that passes it
+    max_minutes: float | None = None  # wall-clock budget: no step starts after it (several ranks: the epoch ends)
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
     boxes_per_link: int | None = None  # box: boxes per link in its sweep (None: BOX_PER_LINK)
