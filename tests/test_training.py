@@ -12,7 +12,16 @@ from conftest import table_rows
 from torch.utils.data import DataLoader
 
 from factory.store import open_dataset
-from training import DeviceSplit, StoreStream, TrainConfig, collate, load_checkpoint, train, unpack_bits_torch
+from training import (
+    DeviceSplit,
+    StoreStream,
+    TrainConfig,
+    collate,
+    load_checkpoint,
+    pack_bits_torch,
+    train,
+    unpack_bits_torch,
+)
 from training.models import build_model
 
 SMALL = dict(hidden=(32, 64), batch=8, progress=False, device="cpu")
@@ -23,6 +32,10 @@ def test_unpack_bits_torch_matches_store(tiny_store):
     packed = torch.from_numpy(ds.occupancy[0:6])
     got = unpack_bits_torch(packed, 12 * 12 * 8).numpy().astype(bool)
     np.testing.assert_array_equal(got, ds.occupancy_grids(slice(0, 6)).reshape(6, -1))
+    assert torch.equal(pack_bits_torch(torch.from_numpy(got)), packed)
+    odd = torch.rand(5, 13, generator=torch.Generator().manual_seed(2)) < 0.5  # not whole bytes
+    assert torch.equal(pack_bits_torch(odd), torch.from_numpy(np.packbits(odd.numpy(), axis=1)))
+    assert torch.equal(unpack_bits_torch(pack_bits_torch(odd), 13, torch.bool), odd)
 
 
 @pytest.mark.parametrize("workers", [0, 2])

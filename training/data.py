@@ -52,12 +52,21 @@ def normalizer(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (lo + hi), 2.0 / np.maximum(hi - lo, 1e-9)
 
 
-def unpack_bits_torch(packed: torch.Tensor, voxels: int) -> torch.Tensor:
-    """``(B, nbytes)`` uint8 (MSB first, as the store writes) -> ``(B, voxels)`` float32,
-    on the tensor's device."""
+def unpack_bits_torch(packed: torch.Tensor, voxels: int, dtype=torch.float32) -> torch.Tensor:
+    """``(B, nbytes)`` uint8 (MSB first, as the store writes) -> ``(B, voxels)`` ``dtype``
+    (float32 unless told), on the tensor's device."""
     shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.uint8)
     bits = (packed.unsqueeze(-1) >> shifts) & 1
-    return bits.reshape(packed.shape[0], -1)[:, :voxels].float()
+    return bits.reshape(packed.shape[0], -1)[:, :voxels].to(dtype)
+
+
+def pack_bits_torch(bits: torch.Tensor) -> torch.Tensor:
+    """``(B, voxels)`` 0/1 (any dtype) -> ``(B, ceil(voxels / 8))`` uint8, MSB first: the store's
+    packing (``np.packbits``), on the tensor's device; :func:`unpack_bits_torch` undoes it."""
+    nbytes = -(-bits.shape[1] // 8)
+    b = torch.nn.functional.pad(bits.to(torch.uint8), (0, 8 * nbytes - bits.shape[1]))
+    shifts = torch.arange(7, -1, -1, device=bits.device, dtype=torch.uint8)
+    return (b.view(len(b), nbytes, 8) << shifts).sum(-1, dtype=torch.uint8)
 
 
 def _split_range(ds: Dataset, split: str, limit: int | None = None) -> range:

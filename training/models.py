@@ -20,7 +20,8 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   it, so the sweep holds every voxel of the true volume): ``kin``'s logits where the sweep is
   on, :data:`OUTSIDE` where it is off, so the network learns only which voxels of the boxes'
   sweep the meshes leave empty and misses nothing the boxes hold. The sweep runs inside
-  ``forward`` (the store's kernels, the boxes' test).
+  ``forward`` (the store's kernels, the boxes' test); in training, once per store row
+  (:class:`SweepCache`).
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -36,6 +37,8 @@ import math
 import numpy as np
 import torch
 from torch import nn
+
+from .data import pack_bits_torch, unpack_bits_torch
 
 __all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "PaperDeconv", "ConvDecoder", "build_model",
            "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
@@ -143,7 +146,6 @@ class SweepCache:
         self.max_rows = int(budget) // self.row_bytes
         self.packed = torch.zeros((0, self.row_bytes), dtype=torch.uint8, device=self.device)
         self.known = np.zeros(0, dtype=bool)  # on the host: which rows are kept, asked without waiting
-        self._shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=self.device)
 
     def __len__(self) -> int:
         """Rows kept."""
@@ -154,14 +156,6 @@ class SweepCache:
         packed = torch.zeros((n, self.row_bytes), dtype=torch.uint8, device=self.device)
         packed[:len(self.known)] = self.packed
         self.packed, self.known = packed, np.concatenate([self.known, np.zeros(n - len(self.known), bool)])
-
-    def _pack(self, bits: torch.Tensor) -> torch.Tensor:
-        b = torch.nn.functional.pad(bits.to(torch.uint8), (0, 8 * self.row_bytes - self.voxels))
-        return (b.view(len(b), self.row_bytes, 8) << self._shifts).sum(-1, dtype=torch.uint8)
-
-    def _unpack(self, packed: torch.Tensor) -> torch.Tensor:
-        bits = (packed.unsqueeze(-1) >> self._shifts) & 1
-        return bits.view(len(packed), -1)[:, :self.voxels].bool()
 
     def __call__(self, x: torch.Tensor, rows) -> torch.Tensor:
         """The sweep of ``x``, whose store rows are ``rows`` (best on the CPU: no wait on the device)."""
@@ -175,9 +169,9 @@ class SweepCache:
         new = ~self.known[rows]
         if new.any():
             fresh = torch.from_numpy(new).to(self.device)
-            self.packed[index[fresh]] = self._pack(self.sweep(x[fresh]))
+            self.packed[index[fresh]] = pack_bits_torch(self.sweep(x[fresh]))
             self.known[rows[new]] = True
-        return self._unpack(self.packed[index])
+        return unpack_bits_torch(self.packed[index], self.voxels, torch.bool)
 
 
 class PaperDeconv(nn.Module):
