@@ -196,9 +196,10 @@ def _cmd_bench(a):
         names, device = a.robot or list(PRESETS), (a.device or ["auto"])[0]
         n = a.samples or 256
         if a.box_sweep:
-            if min(a.boxes_per_link or [1]) < 1:
-                raise ValueError(f"Expected --boxes-per-link counts >= 1. Got {a.boxes_per_link}")
-            rows = box_sweep_rows(names, device, n, a.boxes_per_link or [1])
+            per_link = a.boxes_per_link or [1]
+            if min(per_link) < 1:
+                raise ValueError(f"Expected --boxes-per-link counts >= 1. Got {per_link}")
+            rows = box_sweep_rows(names, device, n, per_link)
             print(box_sweep_table(rows))
             if a.json:
                 write_figures(a.json, rows)

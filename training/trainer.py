@@ -402,7 +402,7 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
     to agree): no step starts after it, but the first."""
     net.train()
     device = next(net.parameters()).device
-    tot, cnt, steps, seen = torch.zeros((), device=device), torch.zeros((), device=device), 0, 0
+    tot, steps, seen = torch.zeros((), device=device), 0, 0
     with _join(net, world):  # ranks may hold a few samples more or fewer
         for x, y, rows in batches:
             if steps and deadline is not None and time.perf_counter() >= deadline:
@@ -418,8 +418,7 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
             steps += 1
             seen += len(x)
             tot += loss.detach() * len(x)
-            cnt += len(x)
-    return _all_mean(tot, cnt, world), steps, seen
+    return _all_mean(tot, torch.tensor(float(seen), device=device), world), steps, seen
 
 
 @torch.no_grad()
