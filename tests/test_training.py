@@ -271,6 +271,26 @@ def test_schedule_warms_up_then_follows_the_cosine_to_the_nearer_horizon():
     assert [flat(0), flat(1), flat(2), flat(99)] == [0.25, 0.5, 0.5, 0.5]
 
 
+def test_bf16_recipe_is_float32_where_bfloat16_is_not_native(tiny_store, tmp_path):
+    """amp=bf16 on a CPU without native bfloat16 (emulated there, several times slower) trains
+    bit for bit as amp=off, and its summary says off; on one with it, the forward is bfloat16."""
+    from training.compare import VARIANTS
+    from training.trainer import _autocast, bf16_native
+
+    native = bf16_native("cpu")
+    kw = {**SMALL, **VARIANTS["fc"], "batch": 8, "epochs": 2, "device": "cpu"}
+    with _autocast(TrainConfig(dataset=tiny_store, **kw), "cpu"):
+        dtype = torch.nn.functional.linear(torch.ones(2, 3), torch.ones(4, 3)).dtype
+    assert dtype == (torch.bfloat16 if native else torch.float32)
+    a = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "bf16"), **kw))
+    b = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "off"), **{**kw, "amp": "off"}))
+    assert (a["amp"], b["amp"]) == ("bf16" if native else "off", "off")
+    if not native:
+        pa, pb = (load_checkpoint(tmp_path / r / "last.pt")["model_state"] for r in ("bf16", "off"))
+        for k, v in pa.items():
+            torch.testing.assert_close(v, pb[k], rtol=0, atol=0)
+
+
 def test_fc_recipe_trains_and_resumes_bit_identically(tiny_store, tmp_path):
     """Ours (logits, BCE, AdamW, warm-up and cosine, bfloat16 autocast): the loss falls, the
     optimizer ran at the schedule's rate, and a resumed run ends where an uninterrupted one does."""

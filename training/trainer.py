@@ -25,6 +25,7 @@ import csv
 import dataclasses
 import functools
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,7 +41,9 @@ from factory.files import atomic_file, atomic_write_text
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import BOX_LEGACY_PER_LINK, BOX_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
 
-__all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError"]
+__all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp"]
+
+log = logging.getLogger(__name__)
 
 LOSSES = ("mse", "bce", "bce_dice", "conservative")
 OPTIMIZERS = ("adam", "adamw")
@@ -198,8 +201,24 @@ class Schedule:
         return cls(cfg, steps, None if cfg.max_minutes is None else 60 * cfg.max_minutes)
 
 
+def bf16_native(device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with
+    AVX512-BF16 or AMX (oneDNN's check). Elsewhere bfloat16 is emulated, several times slower
+    than float32, so ``amp="bf16"`` trains in float32 there."""
+    d = torch.device(device)
+    if d.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return d.type == "cpu" and check is not None and bool(check())
+
+
+def effective_amp(cfg: TrainConfig, device) -> str:
+    """The autocast a run takes on ``device``: ``cfg.amp``, but ``off`` where bf16 is not native."""
+    return "bf16" if cfg.amp == "bf16" and bf16_native(device) else "off"
+
+
 def _autocast(cfg: TrainConfig, device):
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16")
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=effective_amp(cfg, device) == "bf16")
 
 
 def _loss(cfg: TrainConfig, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -504,6 +523,8 @@ def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
         opt.load_state_dict(ck["optimizer_state"])
         st = _State(ck["history"], ck["epoch"], ck["step"], ck["best_loss"], ck["best_epoch"])
     run.open_log(st.history)
+    if cfg.amp != effective_amp(cfg, device) and run.is_main:
+        log.info("bf16 autocast off: %s computes bfloat16 without native support, slower than float32", device)
     return _Parts(cfg, model, opt, ds, run), st
 
 
@@ -557,7 +578,8 @@ def train(cfg: TrainConfig) -> dict:
     summary = {"epochs": len(st.history), "last_epoch": st.epoch, "best_epoch": st.best_epoch,
                "best_eval_loss": st.best_loss, "stopped": stopped, "steps": st.step,
                "seconds": st.history[-1]["elapsed_seconds"] if st.history else 0.0,
-               "in_memory": batches.in_memory, "world_size": world, "rank": rank, "device": device}
+               "in_memory": batches.in_memory, "world_size": world, "rank": rank, "device": device,
+               "amp": effective_amp(cfg, device)}
     return _finish(parts, st, summary)
 
 
