@@ -429,12 +429,12 @@ def test_cpu_bar_moves_within_seconds_and_ctrl_c_stops_soon(tmp_path, workers):
     far longer, with one process or several; a Ctrl-C stops the build within seconds, with
     one line saying how to resume, and the resume completes the store."""
     out = str(tmp_path / "k80.zarr")
-    args = [sys.executable, "-m", "factory", "build", "--robot", "kuka80", "--samples", "16",
-            "--shard-size", "8", "--device", "cpu", "--workers", workers, "--out", out]
+    args = [sys.executable, "-m", "factory", "build", "--robot", "kuka80", "--samples", "64",
+            "--shard-size", "32", "--device", "cpu", "--workers", workers, "--out", out]
     r = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     ups = _bar_updates(r.stderr)
-    assert ups[-1][0] == 16 and len({n for n, _ in ups}) >= 4, ups
+    assert ups[-1][0] == 64 and len({n for n, _ in ups}) >= 4, ups
     gaps = [b[1] - a[1] for a, b in zip(ups, ups[1:])]
     assert ups[-1][1] > 5 and max(gaps) <= 5, ups  # a shard alone takes longer than 5 s
     again = str(tmp_path / "again.zarr")
