@@ -201,6 +201,7 @@ class Schedule:
         return cls(cfg, steps, None if cfg.max_minutes is None else 60 * cfg.max_minutes)
 
 
+@functools.cache  # asked at every step (the autocast): the answer is the machine's
 def bf16_native(device) -> bool:
     """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with
     AVX512-BF16 or AMX (oneDNN's check). Elsewhere bfloat16 is emulated, several times slower
