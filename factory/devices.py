@@ -2,15 +2,19 @@
 commit of the code that ran. Every report, benchmark and figure names all three.
 
     from factory.devices import card, git_commit, resolve_device
-    card(resolve_device("auto"))        # 'NVIDIA H100 80GB HBM3' or 'CPU x86_64'
+    card(resolve_device("auto"))
+    # 'NVIDIA H100 80GB HBM3', or 'CPU Intel(R) Xeon(R) Processor @ 2.00GHz, 2 cores, native bfloat16'
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import platform
 import subprocess
 from pathlib import Path
 
-__all__ = ["resolve_device", "card", "git_commit", "command_line"]
+__all__ = ["resolve_device", "card", "bf16_native", "git_commit", "command_line"]
 
 
 def resolve_device(device: str) -> str:
@@ -37,15 +41,41 @@ def resolve_device(device: str) -> str:
     return device
 
 
+@functools.cache  # asked at every training step (the autocast): the answer is the machine's
+def bf16_native(device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with
+    AVX512-BF16 or AMX (oneDNN's check). Elsewhere bfloat16 is emulated, several times slower
+    than float32."""
+    import torch
+
+    d = torch.device(device)
+    if d.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return d.type == "cpu" and check is not None and bool(check())
+
+
+def _cpu_model() -> str:
+    """The processor's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def card(device: str) -> str:
-    """The hardware behind ``device``: the GPU's name, or ``CPU <processor>``."""
+    """The hardware behind ``device``: the GPU's name, or ``CPU <model>, <N> cores[, native
+    bfloat16]`` (the cores this process may use; whether the bf16 recipes' autocast is taken)."""
     import torch
 
     if str(device).startswith("cuda"):
         return torch.cuda.get_device_name(torch.device(device))
-    import platform
-
-    return f"CPU {platform.processor() or platform.machine()}"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"CPU {_cpu_model()}, {cores} cores" + (", native bfloat16" if bf16_native("cpu") else "")
 
 
 def command_line() -> str:

@@ -72,8 +72,9 @@ _HEADER = """# Current figures
 
 Written by `factory report` from the JSON files in [figures/](figures/) (one per command:
 `factory bench --json FILE` writes one); do not edit by hand. Each row: the figure, the card
-or machine, the commit whose code produced it, and the command. "CPU x86_64 (2 cores)" is the
-CI-class machine; older commits stay named while a figure has not been measured again.
+or machine, the commit whose code produced it, and the command. A CPU card names the processor,
+the cores used and whether it computes bfloat16 natively; "CPU x86_64 (2 cores)" in older rows
+is the CI-class machine. Older commits stay named while a figure has not been measured again.
 
 """
 

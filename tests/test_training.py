@@ -291,6 +291,25 @@ def test_bf16_recipe_is_float32_where_bfloat16_is_not_native(tiny_store, tmp_pat
             torch.testing.assert_close(v, pb[k], rtol=0, atol=0)
 
 
+def test_cpu_card_names_the_processor_its_cores_and_native_bfloat16():
+    """A CPU figure's card says what ran it: the model of /proc/cpuinfo, the cores this process
+    may use, and whether the bf16 recipes' autocast was taken there (it is what moves their rate)."""
+    import os
+    import re
+    from pathlib import Path
+
+    from factory.devices import card
+
+    name = card("cpu")
+    cpuinfo = Path("/proc/cpuinfo")
+    models = re.findall(r"^model name\s*:\s*(.+?)\s*$", cpuinfo.read_text(), re.M) if cpuinfo.exists() else []
+    if models:
+        assert name.startswith(f"CPU {models[0]}, ")
+    assert f", {len(os.sched_getaffinity(0))} cores" in name
+    native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert name.endswith(", native bfloat16") == native
+
+
 def test_fc_recipe_trains_and_resumes_bit_identically(tiny_store, tmp_path):
     """Ours (logits, BCE, AdamW, warm-up and cosine, bfloat16 autocast): the loss falls, the
     optimizer ran at the schedule's rate, and a resumed run ends where an uninterrupted one does."""

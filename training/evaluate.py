@@ -312,6 +312,6 @@ def _header(ck: dict, checkpoint, path, ds, device) -> str:
 
 
 def device_name(device) -> str:
-    """``cuda:0 (NVIDIA H100 80GB HBM3)``, ``cpu (x86_64)``."""
+    """``cuda:0 (NVIDIA H100 80GB HBM3)``, ``cpu (Intel(R) Xeon(R) Processor @ 2.00GHz, 2 cores)``."""
     name = card(device)
     return f"{device} ({name[4:] if name.startswith('CPU ') else name})"

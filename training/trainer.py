@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from factory.devices import resolve_device
+from factory.devices import bf16_native, resolve_device
 from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
@@ -199,18 +199,6 @@ class Schedule:
     def for_run(cls, cfg: TrainConfig, n_train: int) -> Schedule:
         steps = (cfg.decay_epochs or cfg.epochs) * math.ceil(n_train / cfg.batch)
         return cls(cfg, steps, None if cfg.max_minutes is None else 60 * cfg.max_minutes)
-
-
-@functools.cache  # asked at every step (the autocast): the answer is the machine's
-def bf16_native(device) -> bool:
-    """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with
-    AVX512-BF16 or AMX (oneDNN's check). Elsewhere bfloat16 is emulated, several times slower
-    than float32, so ``amp="bf16"`` trains in float32 there."""
-    d = torch.device(device)
-    if d.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-    return d.type == "cpu" and check is not None and bool(check())
 
 
 def effective_amp(cfg: TrainConfig, device) -> str:
