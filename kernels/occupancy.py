@@ -20,10 +20,10 @@ are their own boxes take the two boxes' separating-axis test instead (box sweeps
 Two layouts compute the same function: ``sparse`` (the default; one thread per voxel of
 each pose's culled link box, a prefix sum over (sample, step, link) items, launched in
 coarse-to-fine rounds of steps that skip voxels already on) and ``dense`` (one thread per
-sample and voxel, looping over steps and links). Both call the same per-voxel test, so they
-agree bit for bit; the tests check that, and CPU against CUDA. Every pose's surface part runs
-before any winding number, so that the costly sign of an open mesh is asked only of voxels
-that no surface reaches.
+sample and voxel, looping over steps and links; ``kernels/dense.py``, its own Warp module).
+Both call the same per-voxel test, so they agree bit for bit; the tests check that, and CPU
+against CUDA. Every pose's surface part runs before any winding number, so that the costly
+sign of an open mesh is asked only of voxels that no surface reaches.
 """
 
 from __future__ import annotations
@@ -79,7 +79,9 @@ _init_warp()
 # one block size for every launch of the module: Warp compiles a module once per block size
 # it is launched with (~11 s each on a fresh H100 machine), so the sparse sweep's 64 is the
 # default; and no adjoint code (nothing here is differentiated): half the compile time
-wp.set_module_options({"fuse_fp": False, "block_dim": _BLOCK_DIM, "enable_backward": False})
+# (kernels/dense.py, the dense layout, takes the same options: its voxels equal these bit for bit)
+MODULE_OPTIONS = {"fuse_fp": False, "block_dim": _BLOCK_DIM, "enable_backward": False}
+wp.set_module_options(MODULE_OPTIONS)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -530,32 +532,6 @@ def sweep_sparse(
 
 
 @wp.kernel
-def sweep_dense(
-    box_lo: wp.array(dtype=wp.vec3i),
-    box_hi: wp.array(dtype=wp.vec3i),
-    sw: Sweep,
-    occ: wp.array(dtype=wp.uint8),
-):
-    tid = wp.tid()
-    if occ[tid] != wp.uint8(0):
-        return
-    b = tid / sw.voxels
-    v = tid % sw.voxels
-    i = v / (sw.sy * sw.sz)
-    j = (v / sw.sz) % sw.sy
-    kk = v % sw.sz
-    for s in range(sw.steps):
-        for l in range(sw.num_links):
-            item = (b * sw.steps + s) * sw.num_links + l
-            blo = box_lo[item]
-            bhi = box_hi[item]
-            if i >= blo[0] and i <= bhi[0] and j >= blo[1] and j <= bhi[1] and kk >= blo[2] and kk <= bhi[2]:
-                if _item_voxel_on(sw, item, v):
-                    occ[tid] = wp.uint8(1)
-                    return
-
-
-@wp.kernel
 def round_items(counts: wp.array(dtype=int), steps: wp.array(dtype=int), links: wp.array(dtype=int),
                 num_samples: int, num_steps: int, num_links: int,
                 items: wp.array(dtype=int), item_counts: wp.array(dtype=wp.int64)):
@@ -855,6 +831,8 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     if not len(deep):
         stages = stages[:1] if stages[0] == 0 else []
     if layout == "dense":
+        from .dense import sweep_dense  # its own module: compiled only when asked for
+
         for sw.stage in stages:
             wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:

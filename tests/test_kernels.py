@@ -252,6 +252,19 @@ def test_layouts_and_devices_agree_bit_for_bit(device, rng):
             np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
 
 
+def test_the_dense_layout_is_a_module_of_its_own_with_the_sparse_modules_options():
+    """A build (sparse) compiles none of the dense layout's code, and the dense module rounds as
+    the sparse one does (no FMA contraction), which the bit-for-bit test above relies on."""
+    import kernels.dense
+    import kernels.occupancy
+
+    sparse, dense = wp.get_module("kernels.occupancy"), wp.get_module("kernels.dense")
+    assert "sweep_sparse" in sparse.kernels and "sweep_dense" not in sparse.kernels
+    assert list(dense.kernels) == ["sweep_dense"]
+    for key, value in kernels.occupancy.MODULE_OPTIONS.items():
+        assert sparse.options[key] == dense.options[key] == value, key
+
+
 def test_thread_maps_on_the_device_the_host_and_split_agree(device, rng, monkeypatch):
     """The sparse layout's thread maps built on the device, on the host, and split into launches
     of few threads each (the host split, for rounds too large for one launch) give the same voxels."""
