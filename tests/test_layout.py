@@ -2,6 +2,8 @@
 arrays; factory uses kernels and robots; training reads stores only through factory."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -48,6 +50,20 @@ def test_kernels_import_no_torch():
         mods |= {n.module.split(".")[0] for n in ast.walk(tree)
                  if isinstance(n, ast.ImportFrom) and n.module and n.level == 0}
         assert "torch" not in mods, py
+
+
+def test_the_command_line_is_built_without_torch_scipy_or_matplotlib():
+    """``factory --help`` and the dataset commands' parsing import none of training's heavy
+    dependencies (the plugin's choices come from training.options), and the plugin's
+    subcommands are still there."""
+    code = ("import sys; from factory.cli import _build_parser; p = _build_parser(); "
+            "sub = next(a for a in p._actions if a.dest == 'command'); "
+            "print(sorted(sub.choices)); "
+            "print(sorted(m for m in ('torch', 'scipy', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=ROOT).stdout.splitlines()
+    assert {"build", "train", "evaluate", "study", "compare", "report"} <= set(ast.literal_eval(out[0]))
+    assert out[1] == "[]"
 
 
 MAX_POSITIONAL = 6      # parameters a call may pass by position (self and cls not counted)

@@ -17,10 +17,10 @@ import torch
 from factory.devices import card, resolve_device
 from factory.figures import format_value, markdown_table
 
-from .compare import VARIANTS
 from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
+from .options import VARIANTS
 from .trainer import TrainConfig, _autocast, _loss, make_optimizer
 
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]

@@ -10,7 +10,7 @@ __all__ = ["register"]
 
 
 def _cmd_train(a):
-    from .compare import VARIANTS
+    from .options import VARIANTS
     from .trainer import TrainConfig, train
 
     recipe = VARIANTS[a.recipe] if a.recipe else {}
@@ -114,7 +114,7 @@ def register(sub) -> None:
 
 
 def _extend_bench(sub) -> None:
-    from .models import MODELS
+    from .options import MODELS
 
     b = sub.choices.get("bench")
     if b is None:
@@ -157,9 +157,8 @@ def _cmd_bench(a, kernels) -> None:
 
 
 def _add_train(sub) -> None:
-    from .compare import VARIANTS as RECIPES
-    from .models import MODELS
-    from .trainer import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
+    from .options import AMPS, LOSSES, MODELS, OPTIMIZERS, SCHEDULES
+    from .options import VARIANTS as RECIPES
 
     t = sub.add_parser(
         "train", help="train a swept-volume predictor on a store (the paper's network by default)",
@@ -253,7 +252,7 @@ def _add_evaluate(sub) -> None:
 
 
 def _add_compare(sub) -> None:
-    from .compare import VARIANTS
+    from .options import VARIANTS
 
     c = sub.add_parser(
         "compare", help="the paper's network and ours on one store, the same training budget each",
@@ -273,15 +272,15 @@ def _add_compare(sub) -> None:
 
 
 def _cmd_compare(a):
-    from .compare import VARIANTS, compare
+    from .compare import compare
+    from .options import VARIANTS
 
     print(compare(a.store, a.minutes, a.out, a.device, patience=a.patience,
                   variants=tuple(a.variant or VARIANTS), hidden=a.hidden, progress=not a.no_progress))
 
 
 def _add_study(sub) -> None:
-    from .models import MODELS
-    from .study import STUDIES
+    from .options import MODELS, STUDIES
 
     s = sub.add_parser(
         "study", help="build, train and evaluate a robot set (resolution, robots) or one robot "

@@ -20,23 +20,10 @@ from factory.files import atomic_write_text
 
 from .data import open_for_training
 from .evaluate import evaluate
+from .options import VARIANTS
 from .trainer import TrainConfig, train
 
 __all__ = ["VARIANTS", "compare", "compare_report"]
-
-# The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
-# widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
-# at the budget, bfloat16 autocast); kin is fc with the motion's FK keypoints as inputs, under fc's
-# recipe, and box (kin inside the links' box sweep) under it too; the conv decoders use lr 1e-3.
-_LARGE_BATCH = dict(loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01, schedule="cosine",
-                    warmup=100, amp="bf16")
-VARIANTS = {"paper": dict(model="paper"),
-            "fc": dict(model="fc", **_LARGE_BATCH),
-            "kin": dict(model="kin", **_LARGE_BATCH),
-            "box": dict(model="box", **_LARGE_BATCH),
-            "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
-            "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
-
 
 def compare(store: str, minutes: float, out: str, device: str = "auto", *, patience: int = 100,
             variants=tuple(VARIANTS), hidden=None, progress: bool = True, command: str | None = None) -> Path:

@@ -28,7 +28,7 @@ from factory.devices import resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
-from .compare import VARIANTS  # each model's recipe: the paper's for its network, ours for fc and conv
+from .options import VARIANTS  # each model's recipe: the paper's for its network, ours for fc and conv
 
 __all__ = ["DataScaleConfig", "run_data_scale", "data_scale_report"]
 

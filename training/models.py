@@ -39,11 +39,11 @@ import torch
 from torch import nn
 
 from .data import pack_bits_torch, unpack_bits_torch
+from .options import MODELS
 
 __all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "PaperDeconv", "ConvDecoder", "build_model",
            "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
 
-MODELS = ("paper", "fc", "kin", "box", "conv")
 KEYPOINT_MODELS = ("kin", "box")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
 KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)

@@ -28,11 +28,10 @@ from factory.devices import git_commit, resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
 
+from .options import STUDIES, VARIANTS
+
 __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report", "study_folders",
            "index_reports"]
-
-STUDIES = {"resolution": paper.RESOLUTION_SET,
-           "robots": tuple(r for r in paper.TABLE_I if r not in paper.RESOLUTION_SET[1:])}
 
 
 @dataclass(frozen=True)
@@ -65,7 +64,6 @@ class StudyConfig:
         for name in ("samples", "patience", "epochs", "workers", "jobs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"Expected --{name} >= 1. Got {getattr(self, name)}")
-        from .compare import VARIANTS
 
         for what in ("model", "ours"):
             if getattr(self, what) is not None and getattr(self, what) not in VARIANTS:
@@ -126,7 +124,6 @@ def _check_settings(cfg: StudyConfig) -> None:
 
 def run_robot(cfg: StudyConfig, name: str) -> str:
     """Build, train and evaluate one robot of the study (each step skipped when finished)."""
-    from .compare import VARIANTS
     from .evaluate import evaluate
     from .trainer import TrainConfig, train
 
@@ -155,7 +152,6 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
 def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
     """``cfg.ours`` on the robot's store for as long as ``cfg.model`` trained there
     (``runs/<robot>-<ours>``, evaluated into ``<robot>-<ours>/``)."""
-    from .compare import VARIANTS
     from .evaluate import evaluate
     from .trainer import TrainConfig, train
 

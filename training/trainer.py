@@ -40,15 +40,12 @@ from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
 from .models import BOX_LEGACY_PER_LINK, BOX_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
+from .options import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp"]
 
 log = logging.getLogger(__name__)
 
-LOSSES = ("mse", "bce", "bce_dice", "conservative")
-OPTIMIZERS = ("adam", "adamw")
-SCHEDULES = ("constant", "cosine")
-AMPS = ("off", "bf16")
 # Fields added after the first checkpoints: in a run's model key only when not at their default,
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
