@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from .occupancy import MODULE_OPTIONS, Sweep, _item_voxel_on
+from ._warp import MODULE_OPTIONS
+from .occupancy import Sweep, _item_voxel_on
 
 wp.set_module_options(MODULE_OPTIONS)
 

@@ -28,14 +28,15 @@ sign of an open mesh is asked only of voxels that no surface reaches.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
 
+from ._warp import MODULE_OPTIONS
 from .bvh import build_bvh
 from .grid import Grid
+from .lookup import _winding_number, lookup_cells
 
 __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
 
@@ -43,44 +44,6 @@ SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
-_BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100
-
-# Warp's start-up banner and module-load lines stay out of the output (and of progress bars),
-# unless FACTORY_VERBOSE is set (``factory --verbose`` sets it, for its workers too)
-if not os.environ.get("FACTORY_VERBOSE"):
-    wp.config.quiet = True                   # Warp <= 1.19
-    if hasattr(wp, "LOG_ERROR"):
-        wp.config.log_level = wp.LOG_ERROR   # Warp >= 1.20
-
-
-def _init_warp() -> None:
-    """``wp.init()``; where no CUDA driver is installed, without the native warning that says
-    so (printed by Warp's C library, past its log level): the CPU path is the one meant there."""
-    import ctypes.util
-    import sys
-
-    if ctypes.util.find_library("cuda") is not None or os.environ.get("FACTORY_VERBOSE"):
-        wp.init()
-        return
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            wp.init()
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-
-_init_warp()
-# no FMA contraction: clang (CPU) and NVRTC (CUDA) then round every product and sum alike, so
-# threshold decisions (distance against w/2, the separating axes) agree across devices
-# one block size for every launch of the module: Warp compiles a module once per block size
-# it is launched with (~11 s each on a fresh H100 machine), so the sparse sweep's 64 is the
-# default; and no adjoint code (nothing here is differentiated): half the compile time
-# (kernels/dense.py, the dense layout, takes the same options: its voxels equal these bit for bit)
-MODULE_OPTIONS = {"fuse_fp": False, "block_dim": _BLOCK_DIM, "enable_backward": False}
 wp.set_module_options(MODULE_OPTIONS)
 
 
@@ -123,13 +86,6 @@ def tri_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
         if _axis_separates(wp.cross(u, e2), v0, v1, v2, h):
             return False
     return True
-
-
-@wp.func_native("return wp::mesh_query_winding_number(mesh, p, accuracy);")
-def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
-    """Warp's generalized winding number (what ``mesh_query_point_sign_winding_number`` signs
-    by), without that query's nearest-point search."""
-    ...
 
 
 @wp.func
@@ -297,27 +253,6 @@ def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin:
     if g != wp.uint8(0):
         return g == wp.uint8(2)
     return _winding_number(mesh, c_local, 2.0) > 0.5  # Warp's signed query's threshold
-
-
-@wp.kernel
-def lookup_cells(mesh: wp.uint64, closed: int, lo: wp.vec3, cell: float, ny: int, nz: int,
-                 dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
-    """One link's lookup: for each cell of its box, the distance from the cell's centre to the
-    surface and, for a closed link, the centre's sign (1 outside, 2 inside; off a closed
-    surface the winding number is an integer, the same on the ball of that radius)."""
-    tid = wp.tid()
-    q = lo + wp.vec3(float(tid / (ny * nz)) + 0.5, float((tid / nz) % ny) + 0.5, float(tid % nz) + 0.5) * cell
-    qn = wp.mesh_query_point_no_sign(mesh, q, 1.0e6)
-    d = float(0.0)
-    if qn.result:
-        d = wp.length(q - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
-    dist[tid] = d
-    g = wp.uint8(0)
-    if closed == 1 and d > 0.0:
-        g = wp.uint8(1)
-        if _winding_number(mesh, q, 2.0) > 0.5:
-            g = wp.uint8(2)
-    sign[tid] = g
 
 
 # ----------------------------------------------------------------------------- kernels

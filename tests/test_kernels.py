@@ -252,17 +252,22 @@ def test_layouts_and_devices_agree_bit_for_bit(device, rng):
             np.testing.assert_array_equal(got, ref, err_msg=f"{device} {layout} {sem}")
 
 
-def test_the_dense_layout_is_a_module_of_its_own_with_the_sparse_modules_options():
-    """A build (sparse) compiles none of the dense layout's code, and the dense module rounds as
-    the sparse one does (no FMA contraction), which the bit-for-bit test above relies on."""
-    import kernels.dense
-    import kernels.occupancy
+def test_kernels_the_build_does_not_launch_on_its_device_are_modules_of_their_own():
+    """A module compiles all its kernels at its first launch: the dense layout (a reference) is a
+    module of its own, so a build compiles none of it; the lookups (always on the host) are one
+    too, so a GPU build compiles only them for the CPU. Every module rounds alike (no FMA
+    contraction), which the bit-for-bit tests rely on."""
+    from kernels import dense, lookup, occupancy
+    from kernels._warp import MODULE_OPTIONS
 
-    sparse, dense = wp.get_module("kernels.occupancy"), wp.get_module("kernels.dense")
-    assert "sweep_sparse" in sparse.kernels and "sweep_dense" not in sparse.kernels
-    assert list(dense.kernels) == ["sweep_dense"]
-    for key, value in kernels.occupancy.MODULE_OPTIONS.items():
-        assert sparse.options[key] == dense.options[key] == value, key
+    modules = {m.__name__: wp.get_module(m.__name__) for m in (occupancy, dense, lookup)}
+    sweeps = set(modules["kernels.occupancy"].kernels)
+    assert "sweep_sparse" in sweeps and not sweeps & {"sweep_dense", "lookup_cells"}
+    assert list(modules["kernels.dense"].kernels) == ["sweep_dense"]
+    assert list(modules["kernels.lookup"].kernels) == ["lookup_cells"]
+    for name, module in modules.items():
+        for key, value in MODULE_OPTIONS.items():
+            assert module.options[key] == value, (name, key)
 
 
 def test_thread_maps_on_the_device_the_host_and_split_agree(device, rng, monkeypatch):
