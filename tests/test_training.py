@@ -910,6 +910,22 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
     few = difference_lines({"ur3": {"space_usage_pct": 30.0}}, {"ur3": 3000})
     assert few == ["- ur3: space usage 30.0 % against the paper's 42.3 % (-12.3 points). Measured on 3,000 "
                    "samples: a union of fewer than Table I's 100,000 covers less."]
+    # a best F1 whose training did not end by early stop says so, with the paper's training time
+    budget = difference_lines(rows, training={"pr": {"stopped": "time budget", "epochs": 31, "seconds": 6.2}})
+    assert budget[1] == ("- pr: best F1 79.6 % against the paper's 97.3 % (-17.7 points). Its training ended by "
+                         "its time budget after 31 epochs (6 s; the paper's took 3100 s), not by early stop: "
+                         "not yet the network's F1 on these data.")
+    # trained to early stop, with our space usage off the paper's: the part of the F1 difference
+    # that the other robots' F1-against-usage line predicts (here F1 = 40 + usage / 2 exactly)
+    line = {"ur3": (30.0, 55.0), "ur5": (50.0, 65.0), "baxter": (70.0, 75.0)}
+    trend = {n: {"space_usage_pct": u, "best_f1_pct": f} for n, (u, f) in line.items()}
+    trend["mico"] = {"space_usage_pct": 48.7, "best_f1_pct": 69.5}
+    early = {n: {"stopped": "early stop", "epochs": 400, "seconds": 300.0} for n in trend}
+    mico_f1 = [ln for ln in difference_lines(trend, training=early) if ln.startswith("- mico: best F1")]
+    assert mico_f1 == ["- mico: best F1 69.5 % against the paper's 56.2 % (+13.3 points). Our mico covers 48.7 % "
+                       "of its grid against the paper's 35.1 %; over the other 3 robots here F1 changes +0.50 "
+                       "points per point of space usage (least squares), which accounts for +6.8 of the +13.3 "
+                       "points."]
 
 
 @pytest.mark.parametrize("name", ["fc", "kin"])

@@ -276,13 +276,39 @@ def _paper_figures(name: str) -> dict:
     return out
 
 
-def difference_lines(rows: dict, samples: dict | None = None) -> list[str]:
+_ENDED_BY = {"time budget": "its time budget", "epochs": "its epoch limit"}
+
+
+def _f1_cause(name: str, rows: dict, training: dict) -> str | None:
+    """What the runs measured about a best-F1 difference: a training that did not end by early
+    stop (the paper's did); else, where our space usage differs from the paper's, how much of
+    the difference the F1-against-space-usage line of the other robots of ``rows`` predicts."""
+    t = training.get(name) or {}
+    if t.get("stopped") in _ENDED_BY:
+        theirs = paper.TABLE_II.get(name, (None,))[0]
+        return (f"Its training ended by {_ENDED_BY[t['stopped']]} after {t.get('epochs')} epochs "
+                f"({t.get('seconds', math.nan):.0f} s" + (f"; the paper's took {theirs} s" if theirs else "")
+                + "), not by early stop: not yet the network's F1 on these data.")
+    usage, theirs = rows[name].get("space_usage_pct"), paper.TABLE_I[name][3]
+    others = [n for n, r in rows.items() if n != name
+              and r.get("space_usage_pct") is not None and r.get("best_f1_pct") is not None]
+    if usage is None or abs(usage - theirs) < DIFF_POINTS or len(others) < 3:
+        return None
+    slope = np.polyfit([rows[n]["space_usage_pct"] for n in others], [rows[n]["best_f1_pct"] for n in others], 1)[0]
+    diff = rows[name]["best_f1_pct"] - paper.TEXT["f1"][name][0]
+    return (f"Our {name} covers {usage:.1f} % of its grid against the paper's {theirs} %; over the other "
+            f"{len(others)} robots here F1 changes {slope:+.2f} points per point of space usage (least "
+            f"squares), which accounts for {slope * (usage - theirs):+.1f} of the {diff:+.1f} points.")
+
+
+def difference_lines(rows: dict, samples: dict | None = None, training: dict | None = None) -> list[str]:
     """One line per figure of ``rows`` (robot -> evaluation summary) at least
     :data:`DIFF_POINTS` from the paper's: by how much, and its measured cause where known
-    (``samples``: robot -> samples of its store; a union of fewer than the paper's 100,000
-    covers less of the workspace)."""
+    (``samples``: robot -> samples of its store, a union of fewer than the paper's 100,000
+    covers less of the workspace; ``training``: robot -> its training's summary, for a best F1:
+    :func:`_f1_cause`)."""
     keys = {"space usage": "space_usage_pct", "best F1": "best_f1_pct"}
-    samples = samples or {}
+    samples, training = samples or {}, training or {}
     lines = []
     for name, r in rows.items():
         for what, theirs in _paper_figures(name).items():
@@ -291,8 +317,9 @@ def difference_lines(rows: dict, samples: dict | None = None) -> list[str]:
                 continue
             n = samples.get(name) or 100_000
             few = what == "space usage" and n < 100_000 and (name, what) not in CAUSES
+            measured = _f1_cause(name, rows, training) if what == "best F1" else None
             cause = (f"Measured on {n:,} samples: a union of fewer than Table I's 100,000 covers less." if few
-                     else CAUSES.get((name, what), "Cause not measured.").format(**CAUSE_FIGURES))
+                     else measured or CAUSES.get((name, what), "Cause not measured.").format(**CAUSE_FIGURES))
             lines.append(f"- {name}: {what} {ours:.1f} % against the paper's {theirs} % "
                          f"({ours - theirs:+.1f} points). {cause}")
     return lines or [f"- None: every figure the paper gives is within {DIFF_POINTS:g} points of ours."]
@@ -309,7 +336,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
     hold in Table I's order, the paper's three trends checked on the set each is about (F1
     against grid size on the resolution set, F1 against space usage on the base set, error
     distances on all), and two figures. A robot in several folders is taken from the first."""
-    rows, source, samples = {}, {}, {}
+    rows, source, samples, training = {}, {}, {}, {}
     headers = []
     for d in map(Path, dirs):
         settings = _study_settings(d)
@@ -318,6 +345,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
             name = f.parent.name
             if name in paper.TABLE_I and name not in rows:
                 rows[name], source[name], samples[name] = json.loads(f.read_text()), d.name, settings.get("samples")
+                training[name] = _read(d / "runs" / name / "summary.json")
     if not rows:
         raise ValueError(f"no robot summaries under {', '.join(dirs)}")
     rows = {n: rows[n] for n in paper.TABLE_I if n in rows}
@@ -352,7 +380,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
     lines += ["## The paper's trends on our numbers", ""]
     lines += [t for t in (_f1_against_size(res), _f1_against_usage(base), _within3(rows)) if t]
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
-    lines += difference_lines(rows, samples)
+    lines += difference_lines(rows, samples, training)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     path = root / "report.md"
     atomic_write_text(path, "\n".join(lines))
@@ -429,7 +457,8 @@ def study_report(root) -> Path:
                                        "batched pairs/s", "card", "commit"], "llrrlrrll"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
-    lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")))
+    lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")),
+                              {n: _read(root / "runs" / n / "summary.json") for n in rows})
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs]
     lines += ["", "Per-robot reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in rows), ""]
     path = root / "report.md"
