@@ -1,28 +1,15 @@
 """The paper's metrics, tables and figures, on arrays (no store or checkpoint knowledge).
 
-Its names load on first use (PEP 562): ``evaluation.paper`` (the paper's numbers) imports no
-scipy or matplotlib.
+Its names load on first use (``lazy_loader``, SPEC 1): ``evaluation.paper`` (the paper's
+numbers) imports no scipy or matplotlib.
 """
 
-from __future__ import annotations
+import lazy_loader as lazy
 
-import importlib
-
-_EXPORTS = {"CollisionCounts": "collision", "make_obstacles": "collision", "ErrorDistances": "distance",
-            "error_distances": "distance", "surface": "distance", "TAUS": "metrics", "ThresholdCounts": "metrics",
-            "best_f1": "metrics", "conservative": "metrics", "counts_numpy": "metrics",
-            "metrics_from_counts": "metrics", "tau_balance": "metrics", "comparison_table": "report",
-            "summary_row": "report", "write_report": "report"}
-
-__all__ = list(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *__all__])
-
+__getattr__, __dir__, __all__ = lazy.attach(__name__, submod_attrs={
+    "collision": ["CollisionCounts", "make_obstacles"],
+    "distance": ["ErrorDistances", "error_distances", "surface"],
+    "metrics": ["TAUS", "ThresholdCounts", "best_f1", "conservative", "counts_numpy", "metrics_from_counts",
+                "tau_balance"],
+    "report": ["comparison_table", "summary_row", "write_report"],
+})

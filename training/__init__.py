@@ -1,28 +1,16 @@
 """Training swept-volume predictors on factory stores (the paper's networks and ours).
 
-Its names load on first use (PEP 562), so that importing a light submodule (``training.cli``,
-``training.options``: what ``factory`` needs to build its command line) imports no torch.
+Its names load on first use (``lazy_loader``, SPEC 1), so that importing a light submodule
+(``training.cli``, ``training.options``: what ``factory`` needs to build its command line)
+imports no torch.
 """
 
-from __future__ import annotations
+import lazy_loader as lazy
 
-import importlib
-
-_EXPORTS = {"DeviceSplit": "data", "StoreStream": "data", "collate": "data", "normalizer": "data",
-            "open_for_training": "data", "pack_bits_torch": "data", "unpack_bits_torch": "data",
-            "MODELS": "options", "LOSSES": "options", "build_model": "models", "probabilities": "models",
-            "CheckpointError": "trainer", "TrainConfig": "trainer", "load_checkpoint": "trainer",
-            "train": "trainer"}
-
-__all__ = list(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *__all__])
-
+__getattr__, __dir__, __all__ = lazy.attach(__name__, submod_attrs={
+    "data": ["DeviceSplit", "StoreStream", "collate", "normalizer", "open_for_training", "pack_bits_torch",
+             "unpack_bits_torch"],
+    "models": ["build_model", "probabilities"],
+    "options": ["LOSSES", "MODELS"],
+    "trainer": ["CheckpointError", "TrainConfig", "load_checkpoint", "train"],
+})
