@@ -40,4 +40,3 @@ def sweep_dense(
                 if _item_voxel_on(sw, item, v):
                     occ[tid] = wp.uint8(1)
                     return
-

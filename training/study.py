@@ -279,10 +279,11 @@ def _paper_figures(name: str) -> dict:
 _ENDED_BY = {"time budget": "its time budget", "epochs": "its epoch limit"}
 
 
-def _f1_cause(name: str, rows: dict, training: dict) -> str | None:
+def _f1_cause(name: str, rows: dict, training: dict, diff: float) -> str | None:
     """What the runs measured about a best-F1 difference: a training that did not end by early
     stop (the paper's did); else, where our space usage differs from the paper's, how much of
-    the difference the F1-against-space-usage line of the other robots of ``rows`` predicts."""
+    the difference ``diff`` (points) the F1-against-space-usage line of the other robots of
+    ``rows`` predicts."""
     t = training.get(name) or {}
     if t.get("stopped") in _ENDED_BY:
         theirs = paper.TABLE_II.get(name, (None,))[0]
@@ -295,7 +296,6 @@ def _f1_cause(name: str, rows: dict, training: dict) -> str | None:
     if usage is None or abs(usage - theirs) < DIFF_POINTS or len(others) < 3:
         return None
     slope = np.polyfit([rows[n]["space_usage_pct"] for n in others], [rows[n]["best_f1_pct"] for n in others], 1)[0]
-    diff = rows[name]["best_f1_pct"] - paper.TEXT["f1"][name][0]
     return (f"Our {name} covers {usage:.1f} % of its grid against the paper's {theirs} %; over the other "
             f"{len(others)} robots here F1 changes {slope:+.2f} points per point of space usage (least "
             f"squares), which accounts for {slope * (usage - theirs):+.1f} of the {diff:+.1f} points.")
@@ -317,7 +317,7 @@ def difference_lines(rows: dict, samples: dict | None = None, training: dict | N
                 continue
             n = samples.get(name) or 100_000
             few = what == "space usage" and n < 100_000 and (name, what) not in CAUSES
-            measured = _f1_cause(name, rows, training) if what == "best F1" else None
+            measured = _f1_cause(name, rows, training, ours - theirs) if what == "best F1" else None
             cause = (f"Measured on {n:,} samples: a union of fewer than Table I's 100,000 covers less." if few
                      else measured or CAUSES.get((name, what), "Cause not measured.").format(**CAUSE_FIGURES))
             lines.append(f"- {name}: {what} {ours:.1f} % against the paper's {theirs} % "
@@ -446,8 +446,9 @@ def study_report(root) -> Path:
     lines += _ours_lines(root, settings, rows)
     lines += ["## Training", ""]
     body = []
+    training = {n: _read(root / "runs" / n / "summary.json") for n in rows}
     for n, r in rows.items():
-        t, p2 = _read(root / "runs" / n / "summary.json"), paper.TABLE_II.get(n, (None,))[0]
+        t, p2 = training[n], paper.TABLE_II.get(n, (None,))[0]
         rate = r.get("pairs_per_s_cuda", r.get("pairs_per_s_cpu"))
         commit = runs[n].get("commit", "-")
         body.append([n, settings.get("model"), t.get("epochs"), t.get("best_epoch"), t.get("stopped"),
@@ -457,8 +458,7 @@ def study_report(root) -> Path:
                                        "batched pairs/s", "card", "commit"], "llrrlrrll"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
-    lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")),
-                              {n: _read(root / "runs" / n / "summary.json") for n in rows})
+    lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")), training)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figs]
     lines += ["", "Per-robot reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in rows), ""]
     path = root / "report.md"
