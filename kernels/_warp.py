@@ -38,8 +38,8 @@ def _init_warp() -> None:
 
 
 _init_warp()
-# every kernel module of the package takes these options (kernels.occupancy, kernels.dense,
-# kernels.lookup): no FMA contraction, so that clang (CPU) and NVRTC (CUDA) round every product
+# every kernel module of the package takes these options (kernels.occupancy, kernels.dense):
+# no FMA contraction, so that clang (CPU) and NVRTC (CUDA) round every product
 # and sum alike and threshold decisions (distance against w/2, the separating axes) agree across
 # devices, and the dense layout's voxels equal the sparse one's bit for bit; one block size for
 # every launch of a module: Warp compiles a module once per block size it is launched with

@@ -36,7 +36,6 @@ import warp as wp
 from ._warp import MODULE_OPTIONS
 from .bvh import build_bvh
 from .grid import Grid
-from .lookup import _winding_number, lookup_cells
 
 __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
 
@@ -48,6 +47,35 @@ wp.set_module_options(MODULE_OPTIONS)
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+@wp.func_native("return wp::mesh_query_winding_number(mesh, p, accuracy);")
+def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
+    """Warp's generalized winding number (what ``mesh_query_point_sign_winding_number`` signs
+    by), without that query's nearest-point search."""
+    ...
+
+
+@wp.kernel
+def lookup_cells(mesh: wp.uint64, closed: int, lo: wp.vec3, cell: float, ny: int, nz: int, start: int,
+                 dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
+    """One link's lookup: for each cell of its box, the distance from the cell's centre to the
+    surface and, for a closed link, the centre's sign (1 outside, 2 inside; off a closed
+    surface the winding number is an integer, the same on the ball of that radius), at
+    ``dist[start:]`` and ``sign[start:]``."""
+    tid = wp.tid()
+    q = lo + wp.vec3(float(tid / (ny * nz)) + 0.5, float((tid / nz) % ny) + 0.5, float(tid % nz) + 0.5) * cell
+    qn = wp.mesh_query_point_no_sign(mesh, q, 1.0e6)
+    d = float(0.0)
+    if qn.result:
+        d = wp.length(q - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
+    dist[start + tid] = d
+    g = wp.uint8(0)
+    if closed == 1 and d > 0.0:
+        g = wp.uint8(1)
+        if _winding_number(mesh, q, 2.0) > 0.5:
+            g = wp.uint8(2)
+    sign[start + tid] = g
 
 
 @wp.func
@@ -608,36 +636,28 @@ class LinkMeshes:
         return len(self.meshes)
 
     def lookups(self):
-        """Every link's lookup cells (:func:`lookup_cells`; built once, on the host, so that
-        every device reads the same cells): ``(start, dims, cell, dist, sign)`` device arrays."""
+        """Every link's lookup cells (:func:`lookup_cells`; built once, on the meshes' device):
+        ``(start, dims, cell, dist, sign)`` device arrays. Devices may round a cell's distance
+        differently; the voxels do not depend on it: every decision the sweeps take from a
+        cell carries a margin, and where the margin does not decide, the exact test does."""
         if self._lookups is None:
-            start, dims, cells, dist, sign, at = [], [], [], [], [], 0
-            for n, (v, f) in enumerate(self.links):
-                v = np.asarray(v, np.float32)
-                closed = self.closed[n]
-                lo, ext = v.min(0), self.extent[n]
-                cell = float(max(ext.max() / _LOOKUP_CELLS, 1e-4))
-                d = np.maximum(np.ceil(ext / cell).astype(int), 1)
-                mesh = self.meshes[n] if self.device == "cpu" else wp.Mesh(
-                    points=wp.array(v, dtype=wp.vec3, device="cpu"),
-                    indices=wp.array(np.asarray(f, np.int32).reshape(-1), dtype=int, device="cpu"),
-                    support_winding_number=True, bvh_constructor=self.bvh)
-                m = int(d.prod())
-                dd, ss = wp.zeros(m, dtype=float, device="cpu"), wp.zeros(m, dtype=wp.uint8, device="cpu")
-                wp.launch(lookup_cells, dim=m, inputs=[mesh.id, int(closed), wp.vec3(*lo), cell, int(d[1]),
-                                                       int(d[2]), dd, ss], device="cpu")
-                dist.append(dd.numpy())
-                sign.append(ss.numpy())
-                start.append(at)
-                dims.append(tuple(int(x) for x in d))
+            dev, dims, cells = self.device, [], []
+            for n in range(len(self.links)):
+                cell = float(max(self.extent[n].max() / _LOOKUP_CELLS, 1e-4))
+                dims.append(np.maximum(np.ceil(self.extent[n] / cell).astype(int), 1))
                 cells.append(cell)
-                at += m
-            dev = self.device
-            self._lookups = (wp.array(np.array(start, np.int32), dtype=int, device=dev),
+            sizes = np.array([int(d.prod()) for d in dims])
+            start = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
+            dist = wp.empty(int(sizes.sum()), dtype=float, device=dev)
+            sign = wp.empty(int(sizes.sum()), dtype=wp.uint8, device=dev)
+            lo = self.lo.numpy()
+            for n, (m, d) in enumerate(zip(self.meshes, dims)):
+                wp.launch(lookup_cells, dim=int(sizes[n]), inputs=[m.id, int(self.closed[n]), wp.vec3(*lo[n]),
+                                                                   cells[n], int(d[1]), int(d[2]), int(start[n]),
+                                                                   dist, sign], device=dev)
+            self._lookups = (wp.array(start, dtype=int, device=dev),
                              wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=dev),
-                             wp.array(np.array(cells, np.float32), dtype=float, device=dev),
-                             wp.array(np.concatenate(dist), dtype=float, device=dev),
-                             wp.array(np.concatenate(sign), dtype=wp.uint8, device=dev))
+                             wp.array(np.array(cells, np.float32), dtype=float, device=dev), dist, sign)
         return self._lookups
 
 

@@ -254,20 +254,47 @@ def test_layouts_and_devices_agree_bit_for_bit(device, rng):
 
 def test_kernels_the_build_does_not_launch_on_its_device_are_modules_of_their_own():
     """A module compiles all its kernels at its first launch: the dense layout (a reference) is a
-    module of its own, so a build compiles none of it; the lookups (always on the host) are one
-    too, so a GPU build compiles only them for the CPU. Every module rounds alike (no FMA
-    contraction), which the bit-for-bit tests rely on."""
-    from kernels import dense, lookup, occupancy
+    module of its own, so a build compiles none of it; the lookups, computed on the build's
+    device, are in the sweeps' module, so a build compiles one module, for its device alone.
+    Every module rounds alike (no FMA contraction), which the bit-for-bit tests rely on."""
+    from kernels import dense, occupancy
     from kernels._warp import MODULE_OPTIONS
 
-    modules = {m.__name__: wp.get_module(m.__name__) for m in (occupancy, dense, lookup)}
+    modules = {m.__name__: wp.get_module(m.__name__) for m in (occupancy, dense)}
     sweeps = set(modules["kernels.occupancy"].kernels)
-    assert "sweep_sparse" in sweeps and not sweeps & {"sweep_dense", "lookup_cells"}
+    assert {"sweep_sparse", "lookup_cells"} <= sweeps and "sweep_dense" not in sweeps
     assert list(modules["kernels.dense"].kernels) == ["sweep_dense"]
-    assert list(modules["kernels.lookup"].kernels) == ["lookup_cells"]
     for name, module in modules.items():
         for key, value in MODULE_OPTIONS.items():
             assert module.options[key] == value, (name, key)
+
+
+def test_lookups_are_distances_and_signs_and_agree_across_devices(device, rng):
+    """The links' lookups, computed on the meshes' own device (a GPU build compiles nothing for the
+    CPU): each cell holds its centre's distance to the surface (trimesh's closest point) and, on
+    a closed link, its side (trimesh's contains), none on an open one; and every device's cells
+    equal the CPU's bit for bit."""
+    links = _robot_like_links(rng)
+    links.append((links[0][0], links[0][1][1:]))  # an open link: no signs
+    meshes = LinkMeshes(links, device=device)
+    start, dims, cell, dist, sign = (a.numpy() for a in meshes.lookups())
+    for n, (v, f) in enumerate(links):
+        lo = np.asarray(v, np.float32).min(0)
+        idx = np.stack(np.meshgrid(*(np.arange(d) for d in dims[n]), indexing="ij"), -1).reshape(-1, 3)
+        q = (lo + (idx.astype(np.float32) + 0.5) * cell[n]).astype(np.float64)
+        at = slice(start[n], start[n] + len(q))
+        mesh = trimesh.Trimesh(v, f, process=False)
+        _, d, _ = trimesh.proximity.closest_point(mesh, q)
+        np.testing.assert_allclose(dist[at], d, atol=2e-6)
+        if n == 3:
+            assert (sign[at] == 0).all()
+        else:
+            clear = d > 1e-3  # contains' rays are not asked at the surface
+            np.testing.assert_array_equal(sign[at][clear], np.where(mesh.contains(q[clear]), 2, 1))
+            assert (sign[at] == 2).any() and (sign[at] == 1).any()
+    if device != "cpu":
+        for r, g in zip(LinkMeshes(links, device="cpu").lookups(), (start, dims, cell, dist, sign)):
+            np.testing.assert_array_equal(g, r.numpy())
 
 
 def test_thread_maps_on_the_device_the_host_and_split_agree(device, rng, monkeypatch):
