@@ -49,35 +49,6 @@ wp.set_module_options(MODULE_OPTIONS)
 # ----------------------------------------------------------------------------- helpers
 
 
-@wp.func_native("return wp::mesh_query_winding_number(mesh, p, accuracy);")
-def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
-    """Warp's generalized winding number (what ``mesh_query_point_sign_winding_number`` signs
-    by), without that query's nearest-point search."""
-    ...
-
-
-@wp.kernel
-def lookup_cells(mesh: wp.uint64, closed: int, lo: wp.vec3, cell: float, ny: int, nz: int, start: int,
-                 dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
-    """One link's lookup: for each cell of its box, the distance from the cell's centre to the
-    surface and, for a closed link, the centre's sign (1 outside, 2 inside; off a closed
-    surface the winding number is an integer, the same on the ball of that radius), at
-    ``dist[start:]`` and ``sign[start:]``."""
-    tid = wp.tid()
-    q = lo + wp.vec3(float(tid / (ny * nz)) + 0.5, float((tid / nz) % ny) + 0.5, float(tid % nz) + 0.5) * cell
-    qn = wp.mesh_query_point_no_sign(mesh, q, 1.0e6)
-    d = float(0.0)
-    if qn.result:
-        d = wp.length(q - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
-    dist[start + tid] = d
-    g = wp.uint8(0)
-    if closed == 1 and d > 0.0:
-        g = wp.uint8(1)
-        if _winding_number(mesh, q, 2.0) > 0.5:
-            g = wp.uint8(2)
-    sign[start + tid] = g
-
-
 @wp.func
 def _axis_separates(axis: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
     # box centred at the origin with half size h on every axis
@@ -114,6 +85,13 @@ def tri_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, h: float):
         if _axis_separates(wp.cross(u, e2), v0, v1, v2, h):
             return False
     return True
+
+
+@wp.func_native("return wp::mesh_query_winding_number(mesh, p, accuracy);")
+def _winding_number(mesh: wp.uint64, p: wp.vec3, accuracy: float) -> float:
+    """Warp's generalized winding number (what ``mesh_query_point_sign_winding_number`` signs
+    by), without that query's nearest-point search."""
+    ...
 
 
 @wp.func
@@ -281,6 +259,28 @@ def _inside(mesh: wp.uint64, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin:
     if g != wp.uint8(0):
         return g == wp.uint8(2)
     return _winding_number(mesh, c_local, 2.0) > 0.5  # Warp's signed query's threshold
+
+
+@wp.kernel
+def lookup_cells(mesh: wp.uint64, closed: int, lo: wp.vec3, cell: float, ny: int, nz: int, start: int,
+                 dist: wp.array(dtype=float), sign: wp.array(dtype=wp.uint8)):
+    """One link's lookup: for each cell of its box, the distance from the cell's centre to the
+    surface and, for a closed link, the centre's sign (1 outside, 2 inside; off a closed
+    surface the winding number is an integer, the same on the ball of that radius), at
+    ``dist[start:]`` and ``sign[start:]``."""
+    tid = wp.tid()
+    q = lo + wp.vec3(float(tid / (ny * nz)) + 0.5, float((tid / nz) % ny) + 0.5, float(tid % nz) + 0.5) * cell
+    qn = wp.mesh_query_point_no_sign(mesh, q, 1.0e6)
+    d = float(0.0)
+    if qn.result:
+        d = wp.length(q - wp.mesh_eval_position(mesh, qn.face, qn.u, qn.v))
+    dist[start + tid] = d
+    g = wp.uint8(0)
+    if closed == 1 and d > 0.0:
+        g = wp.uint8(1)
+        if _winding_number(mesh, q, 2.0) > 0.5:
+            g = wp.uint8(2)
+    sign[start + tid] = g
 
 
 # ----------------------------------------------------------------------------- kernels
