@@ -273,10 +273,14 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     ``workers``: CPU processes, each computing whole shards (the bar's first line says when
     more would use idle cores). ``writers``: processes that write a one-device build's shards
     (``None``: :func:`default_writers`; 0: threads of this process)."""
+    import kernels
+
+    rank, world, local = join("gloo")
+    if workers == 1:  # one process computes: its kernels compile while torch and the robot load
+        kernels.preload(rank_device(device, local, world))
     from .devices import resolve_device
     from .pipeline import check_sizes, robot_for
 
-    rank, world, local = join("gloo")
     device = resolve_device(rank_device(device, local, world))
     spec = with_model_digests(spec)
     if workers < 1:

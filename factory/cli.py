@@ -108,6 +108,10 @@ def _spec_from_args(a):
 
 
 def _cmd_build(a):
+    if a.workers == 1 and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        import kernels  # the kernels compile while torch loads (build() would start later)
+
+        kernels.preload(a.device)
     from .build import build
 
     spec = _spec_from_args(a)

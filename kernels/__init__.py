@@ -7,7 +7,7 @@ Imports only Warp and numpy: it knows no other project package.
 """
 
 from .grid import Grid
-from .occupancy import LAYOUTS, SEMANTICS, LinkMeshes, pack_bits, swept_occupancy, unpack_bits
+from .occupancy import LAYOUTS, SEMANTICS, LinkMeshes, pack_bits, preload, swept_occupancy, unpack_bits
 
-__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "pack_bits", "swept_occupancy",
+__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "pack_bits", "preload", "swept_occupancy",
            "unpack_bits"]

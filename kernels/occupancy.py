@@ -28,7 +28,10 @@ sign of an open mesh is asked only of voxels that no surface reaches.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -37,7 +40,7 @@ from ._warp import MODULE_OPTIONS
 from .bvh import build_bvh
 from .grid import Grid
 
-__all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "SEMANTICS", "LAYOUTS"]
+__all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "preload", "SEMANTICS", "LAYOUTS"]
 
 SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense")
@@ -642,6 +645,7 @@ class LinkMeshes:
         cell carries a margin, and where the margin does not decide, the exact test does."""
         if self._lookups is None:
             dev, dims, cells = self.device, [], []
+            _ready(dev)
             for n in range(len(self.links)):
                 cell = float(max(self.extent[n].max() / _LOOKUP_CELLS, 1e-4))
                 dims.append(np.maximum(np.ceil(self.extent[n] / cell).astype(int), 1))
@@ -735,6 +739,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         raise ValueError(f"Expected a kernels.Grid. Got {type(grid).__name__}")
     B, T = _validate_poses(poses, meshes)
     L, dev = len(meshes), meshes.device
+    _ready(dev)
     n = B * T * L
     if n >= 1 << 31:
         raise ValueError(f"Expected fewer than 2^31 (sample, step, link) items per call. Got {n}: "
@@ -907,6 +912,7 @@ def pack_bits(occ: wp.array) -> wp.array:
     voxels = int(np.prod(occ.shape[1:]))
     flat = occ.reshape((B, voxels))
     out = wp.empty((B, (voxels + 7) // 8), dtype=wp.uint8, device=occ.device)
+    _ready(str(occ.device))
     wp.launch(pack_kernel, dim=out.shape, inputs=[flat, voxels, out], device=occ.device)
     return out
 
@@ -918,3 +924,55 @@ def unpack_bits(packed: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     bits = np.unpackbits(packed, axis=-1, count=voxels)
     return bits.reshape(packed.shape[:-1] + tuple(shape)).astype(bool)
 
+
+_PRELOADS: dict[str, subprocess.Popen] = {}
+
+
+def preload(device: str = "auto") -> str | None:
+    """Compile this module for ``device`` into Warp's kernel cache in a process of its own, so
+    that a command's start-up (its imports, the robot's meshes) hides the compile: seconds on a
+    machine whose cache is empty (where the cache holds it, the process only loads it). The
+    first launch on that device waits for that process and loads the cached module. ``auto``:
+    the first CUDA device where Warp sees one, else the CPU; a device Warp does not know
+    preloads nothing (the command reports it). Returns the device, or None.
+
+    A process, not a thread: a command that stops early (bad input, Ctrl-C, which reaches the
+    process too) returns at once, and nothing but Warp's own cache sees the compile."""
+    gpus = wp.get_cuda_device_count()
+    if device in ("auto", "cpu"):
+        dev = "cuda:0" if device == "auto" and gpus else "cpu"
+    elif device.startswith("cuda") and gpus:  # asked of a machine without one, Warp prints errors
+        try:
+            dev = str(wp.get_device(device))
+        except (RuntimeError, ValueError):
+            return None
+    else:
+        return None
+    if dev not in _PRELOADS and not _cached(dev):
+        if dev != "cpu":  # this process's context first: where a GPU admits one process, the
+            wp.get_device(dev).context  # noqa: B018  (preload then fails and the launch compiles)
+        root = str(Path(__file__).resolve().parents[1])  # this package, wherever it is imported from
+        code = (f"import sys; sys.path.insert(0, {root!r}); import warp as wp; import {__name__}; "
+                f"wp.load_module({__name__!r}, device={dev!r})")
+        _PRELOADS[dev] = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return dev
+
+
+def _cached(dev: str) -> bool:
+    """Whether Warp's kernel cache holds this module's binary for ``dev`` (no process to start).
+    Reads the cache's layout (a folder per module variant, a binary per target); where that
+    layout differs, answers False and the preload loads what the cache holds."""
+    module = wp.get_module(__name__)
+    block = 1 if dev == "cpu" else module.options["block_dim"]
+    folder = Path(wp.config.kernel_cache_dir or "", module.get_module_identifier(block))
+    target = ".o" if dev == "cpu" else f".sm{wp.get_device(dev).arch}."
+    return folder.is_dir() and any(target in p.name for p in folder.iterdir())
+
+
+def _ready(dev: str) -> None:
+    """Wait for :func:`preload`'s compile for ``dev``, if one was started (before a launch).
+    Should it have failed, the launch compiles the module itself and says why."""
+    proc = _PRELOADS.get(dev)
+    if proc is not None and proc.poll() is None:
+        proc.wait()

@@ -269,6 +269,40 @@ def test_kernels_the_build_does_not_launch_on_its_device_are_modules_of_their_ow
             assert module.options[key] == value, (name, key)
 
 
+def test_preload_compiles_the_variant_the_sweeps_launch(device, tmp_path):
+    """``kernels.preload`` compiles into Warp's kernel cache the very module variant (block
+    size, options) that the launches use: in a fresh process over an empty cache, the sweep
+    (which waits for the preload) loads the module from the cache instead of compiling it,
+    the cache holds that one variant, and a preload now would find it there."""
+    import os
+    import subprocess
+    import sys
+
+    script = f"""
+import numpy as np, warp as wp
+import kernels
+from kernels import Grid, LinkMeshes, swept_occupancy
+from kernels.occupancy import _cached
+print("cached before", _cached({device!r}))
+dev = kernels.preload({device!r})
+v = np.array([[x, y, z] for x in (-.05, .05) for y in (-.05, .05) for z in (-.05, .05)], np.float32)
+f = np.array([[0,1,3],[0,3,2],[4,6,7],[4,7,5],[0,4,5],[0,5,1],[2,3,7],[2,7,6],[0,2,6],[0,6,4],[1,5,7],[1,7,3]])
+lm = LinkMeshes([(v, f)], device=dev)
+occ = swept_occupancy(lm, np.eye(4, dtype=np.float32).reshape(1, 1, 1, 4, 4), Grid((4, 4, 4), 0.1, (-.2, -.2, -.2)))
+print("voxels", dev, int(occ.numpy().sum()))
+print("cached after", _cached(dev))
+"""
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path), FACTORY_VERBOSE="1")
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stderr
+    loads = [line for line in res.stdout.splitlines() if line.startswith("Module kernels.occupancy")]
+    assert len(loads) == 1 and loads[0].endswith("(cached)"), res.stdout
+    # the 0.1 m cube at the centre of the 4x4x4 grid of 0.1 m cells meets its 2x2x2 centre cells
+    assert f"voxels {device} 8" in res.stdout
+    assert "cached before False" in res.stdout and "cached after True" in res.stdout
+    assert len([p for p in tmp_path.rglob("wp_kernels.occupancy_*") if p.is_dir()]) == 1
+
+
 def test_lookups_are_distances_and_signs_and_agree_across_devices(device, rng):
     """The links' lookups, computed on the meshes' own device (a GPU build compiles nothing for the
     CPU): each cell holds its centre's distance to the surface (trimesh's closest point) and, on
