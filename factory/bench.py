@@ -181,6 +181,31 @@ def end_to_end_rate(name: str, device: str, samples: int) -> tuple[float, float 
         return samples / seconds, mem.peak
 
 
+def cold_start_seconds(name: str, device: str, samples: int) -> tuple[float, float]:
+    """Wall seconds of ``factory build --robot name --samples samples --device device`` run as a
+    user runs it, a new process: over empty kernel caches (a fresh machine's first build, which
+    compiles every kernel it launches) and then over the caches that run filled.
+    Both clocks cover the whole command: imports, robot, compilation or cache load, writes."""
+    import subprocess
+    import sys
+    import tempfile
+
+    root = str(Path(__file__).resolve().parents[1])  # this checkout's factory, from any folder
+    with tempfile.TemporaryDirectory() as tmp:
+        # Warp's kernel cache and the CUDA driver's (its PTX compiled for the card) both empty
+        env = dict(os.environ, WARP_CACHE_PATH=os.path.join(tmp, "warp"), CUDA_CACHE_PATH=os.path.join(tmp, "nv"),
+                   PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+        env.pop("FACTORY_VERBOSE", None)
+        seconds = []
+        for k in range(2):
+            cmd = [sys.executable, "-m", "factory", "build", "--robot", name, "--samples", str(samples),
+                   "--device", device, "--out", os.path.join(tmp, f"s{k}.zarr"), "--no-progress"]
+            t0 = time.perf_counter()
+            subprocess.run(cmd, env=env, cwd=tmp, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            seconds.append(time.perf_counter() - t0)
+    return seconds[0], seconds[1]
+
+
 def _row(name: str, device: str, n: int, rate: float, what: str = "kernel rate", **extra) -> dict:
     return {"figure": f"{what}, {name}, {n:,} samples on {device}", "value": rate,
             "unit": "samples/s", "robot": name, "device": device, "samples": n,
@@ -189,12 +214,14 @@ def _row(name: str, device: str, n: int, rate: float, what: str = "kernel rate",
 
 
 def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str | None = None,
-          workers: int = 1, layout: str = "auto", end_to_end: int = 0,
+          workers: int = 1, layout: str = "auto", end_to_end: int = 0, cold_start: int = 0,
           json_path: str | None = None) -> list[dict]:
     """Kernel rate per robot and device (with the sha256 of the packed result, and whether
     the first samples agree with the first device's), optionally CPU processes at once, the
-    naive reference and ``end_to_end`` samples through ``factory build``. Prints a table;
-    ``out`` appends it, ``json_path`` writes the rows (:mod:`factory.figures`)."""
+    naive reference, ``end_to_end`` samples through ``factory build`` and the wall time of a
+    new ``factory build`` process of ``cold_start`` samples over an empty and a warm kernel
+    cache. Prints a table; ``out`` appends it, ``json_path`` writes the rows
+    (:mod:`factory.figures`)."""
     robots = robots or ["sawyer"]
     if devices is None:
         wp.init()
@@ -228,6 +255,12 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                                  "unit": "MB"})
                 log.info("%-8s %-7s end to end %12.1f samples/s = %.0f %% of the kernel rate, peak host "
                          "memory %s MB", name, gen.device, e2e, 100 * e2e / rate, f"{peak:,.0f}" if peak else "-")
+            if cold_start:
+                for cache, sec in zip(("an empty", "a warm"), cold_start_seconds(name, gen.device, cold_start)):
+                    rows.append({**_row(name, gen.device, cold_start, sec,
+                                        f"factory build wall time over {cache} kernel cache"), "unit": "s"})
+                    log.info("%-8s %-7s factory build of %d samples over %s kernel cache: %.1f s",
+                             name, gen.device, cold_start, cache, sec)
         if naive:
             gen = Generator(BuildSpec(robot=name, samples=1, semantics="center"), "cpu")
             rows.append(_row(name, "cpu", naive, naive_rate(gen, naive), "naive reference (trimesh)"))

@@ -216,7 +216,7 @@ def _cmd_bench(a):
             print(dt_table(names, device, n))
         return
     bench(a.robot, devices=a.device, samples=a.samples, naive=a.naive, out=a.out, workers=a.workers,
-          layout=a.layout, end_to_end=a.end_to_end, json_path=a.json)
+          layout=a.layout, end_to_end=a.end_to_end, cold_start=a.cold_start, json_path=a.json)
 
 
 def _cmd_show(a):
@@ -263,6 +263,10 @@ def _build_parser():
     b.add_argument("--end-to-end", type=int, default=0, metavar="N",
                    help="also build N samples with 'factory build' on each device and print the "
                         "pipeline rate beside the kernel rate (0: skip)")
+    b.add_argument("--cold-start", type=int, default=0, metavar="N",
+                   help="also time 'factory build' of N samples as a new process on each device, over an "
+                        "empty Warp kernel cache (a fresh machine's first build: every kernel compiled) "
+                        "and then a warm one, in wall seconds (0: skip)")
     b.add_argument("--dt-study", action="store_true",
                    help="instead: what the paper's fixed dt misses against a 16x finer sweep, per "
                         "robot (default every preset; --samples default 256)")

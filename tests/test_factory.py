@@ -389,25 +389,31 @@ def test_bench_offers_every_kernel_layout(capsys):
 def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_path):
     """``factory bench --json`` records the sha256 of the packed samples it timed: the same
     bytes as samples 0..k of a store ``factory build`` writes (another code path), and with
-    them the card, the commit and the command; the figures page renders every row."""
+    them the card, the commit and the command; the end-to-end, memory and cold-start rows
+    beside it; the figures page renders every row."""
     import hashlib
 
     from factory.figures import render_docs
 
     fig = tmp_path / "docs" / "figures" / "bench.json"
     r = subprocess.run([sys.executable, "-m", "factory", "bench", "--robot", "kuka10", "--device", "cpu",
-                        "--samples", "3", "--naive", "0", "--end-to-end", "4", "--json", str(fig)],
+                        "--samples", "3", "--naive", "0", "--end-to-end", "4", "--cold-start", "2",
+                        "--json", str(fig)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(fig.read_text())
     assert rec["command"].startswith("factory bench --robot kuka10") and rec["commit"]
-    kernel, e2e, mem = rec["rows"]
+    kernel, e2e, mem, cold, warm = rec["rows"]
     ds = build(BuildSpec(robot="kuka10", samples=4, shard_size=4), str(tmp_path / "k.zarr"),
                device="cpu", progress=False)
     assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
     assert 50 < e2e["peak_host_mb"] == mem["value"] < 24_000 and mem["unit"] == "MB"  # Warp and torch loaded
+    # a new factory build process over an empty kernel cache, then over the one it filled
+    assert [cold["figure"], warm["figure"]] == [f"factory build wall time over {c} kernel cache, kuka10, 2 samples "
+                                                f"on cpu" for c in ("an empty", "a warm")]
+    assert cold["unit"] == warm["unit"] == "s" and cold["value"] > 0 and warm["value"] > 0
     page = render_docs(tmp_path / "docs").read_text()
     figures = [r[0] for r in table_rows(page)]
     for row in rec["rows"]:
