@@ -965,13 +965,15 @@ def _cached(dev: str) -> bool:
     layout differs, answers False and the preload loads what the cache holds."""
     module = wp.get_module(__name__)
     block = 1 if dev == "cpu" else module.options["block_dim"]
-    folder = Path(wp.config.kernel_cache_dir or "", module.get_module_identifier(block))
-    if dev == "cpu":
-        target = ".o"
-    else:  # PTX for an older architecture where the driver is newer than Warp's toolkit
-        d = wp.get_device(dev)
-        target = f".sm{d.get_cuda_compile_arch() if hasattr(d, 'get_cuda_compile_arch') else d.arch}"
-    return folder.is_dir() and any(target in p.name for p in folder.iterdir())
+    try:
+        folder = Path(wp.config.kernel_cache_dir or "", module.get_module_identifier(block))
+        if dev == "cpu":
+            target = ".o"
+        else:  # PTX for an older architecture where the driver is newer than Warp's toolkit
+            target = f".sm{wp.get_device(dev).get_cuda_compile_arch()}"
+        return folder.is_dir() and any(target in p.name for p in folder.iterdir())
+    except (AttributeError, TypeError, OSError):  # another Warp's cache: preload
+        return False
 
 
 def _ready(dev: str) -> None:
