@@ -949,8 +949,10 @@ def preload(device: str = "auto") -> str | None:
     else:
         return None
     if dev not in _PRELOADS and not _cached(dev):
-        if dev != "cpu":  # this process's context first: where a GPU admits one process, the
-            wp.get_device(dev).context  # noqa: B018  (preload then fails and the launch compiles)
+        if dev != "cpu":
+            # this process's CUDA context first: on a GPU that admits one process at a time, the
+            # preload's process is the one refused (and the first launch compiles), not this one
+            _ = wp.get_device(dev).context
         root = str(Path(__file__).resolve().parents[1])  # this package, wherever it is imported from
         code = (f"import sys; sys.path.insert(0, {root!r}); import warp as wp; import {__name__}; "
                 f"wp.load_module({__name__!r}, device={dev!r})")
