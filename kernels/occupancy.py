@@ -925,7 +925,7 @@ def unpack_bits(packed: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return bits.reshape(packed.shape[:-1] + tuple(shape)).astype(bool)
 
 
-_PRELOADS: dict[str, subprocess.Popen] = {}
+_PRELOADS: dict[str, subprocess.Popen | None] = {}  # None: the cache holds it, or it is loaded
 
 
 def preload(device: str = "auto") -> str | None:
@@ -948,7 +948,10 @@ def preload(device: str = "auto") -> str | None:
             return None
     else:
         return None
-    if dev not in _PRELOADS and not _cached(dev):
+    if dev in _PRELOADS:
+        return dev
+    _PRELOADS[dev] = None
+    if not _cached(dev):
         if dev != "cpu":
             # this process's CUDA context first: on a GPU that admits one process at a time, the
             # preload's process is the one refused (and the first launch compiles), not this one
@@ -982,5 +985,6 @@ def _ready(dev: str) -> None:
     """Wait for :func:`preload`'s compile for ``dev``, if one was started (before a launch).
     Should it have failed, the launch compiles the module itself and says why."""
     proc = _PRELOADS.get(dev)
-    if proc is not None and proc.poll() is None:
+    if proc is not None:
         proc.wait()
+        _PRELOADS[dev] = None
