@@ -69,7 +69,7 @@ class Keypoints:
             corners.append([[hi[i] if b else lo[i] for i, b in enumerate(bits)]
                             for bits in itertools.product((0, 1), repeat=3)])
         self._fk = FoldedFK(r, points=np.asarray(corners)).to("cpu", torch.float32)  # (L, 8, 3)
-        g = r.grid
+        g = self.grid = r.grid  # the grid the keypoints' frame maps to [-1, 1]^3
         extent = np.asarray(g.shape, np.float64) * g.voxel
         self._centre = torch.tensor(np.asarray(g.origin) + extent / 2, dtype=torch.float32)
         self._half = torch.tensor(extent / 2, dtype=torch.float32)

@@ -802,7 +802,7 @@ def test_kin_model_trains_evaluates_and_needs_the_spec(tiny_store, tmp_path):
         train(TrainConfig(**again, poses=KIN_POSES))
     train(TrainConfig(**again, poses=5))
     assert len(list(csv.DictReader(open(tmp_path / "kin5" / "log.csv")))) == 2
-    with pytest.raises(ValueError, match="--poses is the kin and box models"):
+    with pytest.raises(ValueError, match="--poses is the kin, box and implicit models"):
         TrainConfig(dataset=tiny_store, model="fc", poses=3)
 
 
@@ -839,6 +839,90 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     p = probabilities(model, out)
     assert not (truth & ~inside).any() and (~inside).any()
     assert (out[~inside] == OUTSIDE).all() and (p[~inside] == 0).all() and (p[inside] > 0).all()
+
+
+def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store):
+    """implicit: all voxels equal every voxel queried, a query set equals those columns, and a
+    grid that is a block of the training grid (same voxel, origin whole voxels in) answers what
+    the training grid answers at that block's voxels (the frame and the C order of at_grid)."""
+    ds = open_dataset(tiny_store)
+    torch.manual_seed(0)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=3).eval()
+    x = torch.rand(5, 2 * ds.robot.dof) * 2 - 1
+    g = ds.robot.grid
+    X, Y, Z = g["shape"]
+    with torch.no_grad():
+        full = model(x)
+        idx = torch.tensor([0, 7, 7, X * Y * Z - 1, 123])
+        torch.testing.assert_close(model(x, idx), full[:, idx])
+        torch.testing.assert_close(model(x, torch.arange(X * Y * Z)), full)
+        lo, shape = (2, 3, 1), (4, 5, 3)
+        block = {"shape": list(shape), "voxel": g["voxel"],
+                 "origin": [o + i * g["voxel"] for o, i in zip(g["origin"], lo)]}
+        part = model.at_grid(block)(x)
+        want = full.reshape(5, X, Y, Z)[:, 2:6, 3:8, 1:4].reshape(5, -1)
+        assert model.voxels == part.shape[1] == 60
+        torch.testing.assert_close(part, want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(model.at_grid(g)(x), full, rtol=0, atol=0)
+
+
+def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_path):
+    """implicit under its recipe, its voxels a step drawn from (seed, step): a resumed run ends
+    where an uninterrupted one does. Scored on a center store whose grid is a block of the
+    training grid, it gets the score of its own answers at that block on the training grid
+    (whose truth there is the block's truth); an overlap store or another robot is refused."""
+    from conftest import TINY_URDF, tiny_spec
+
+    from evaluation import ThresholdCounts
+    from factory.build import build
+    from training import CheckpointError
+    from training.compare import VARIANTS
+    from training.data import DeviceSplit
+    from training.evaluate import evaluate, load_model
+    from training.models import IMPLICIT_QUERIES, probabilities
+
+    urdf = tmp_path / "tiny.urdf"
+    urdf.write_text(TINY_URDF)
+    spec = tiny_spec(urdf, semantics="center")
+    store = build(spec, str(tmp_path / "c.zarr"), device="cpu", progress=False).path
+    g = spec.urdf
+    block = {**g, "shape": [4, 5, 3], "origin": [o + i * g["voxel"] for o, i in zip(g["origin"], (2, 3, 1))]}
+    small = build(tiny_spec(urdf, semantics="center", urdf=block), str(tmp_path / "b.zarr"), device="cpu",
+                  progress=False).path
+    recipe = dict(dataset=store, hidden=(16, 16), device="cpu", progress=False, poses=3, queries=256,
+                  **{**VARIANTS["implicit"], "batch": 8, "warmup": 2})
+    flat = {**recipe, "schedule": "constant"}  # a cosine's horizon is the run's epochs
+    train(TrainConfig(out=str(tmp_path / "full"), epochs=3, **flat))
+    train(TrainConfig(out=str(tmp_path / "part"), epochs=2, **flat))
+    train(TrainConfig(out=str(tmp_path / "part"), epochs=3, resume=True, **flat))
+    a, b = (load_checkpoint(tmp_path / r / "last.pt")["model_state"] for r in ("full", "part"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    model, ck = load_model(tmp_path / "full")
+    assert ck["config"]["queries"] == 256 and TrainConfig(dataset=store, model="implicit").queries == IMPLICIT_QUERIES
+    with pytest.raises(ValueError, match="--queries is the implicit model's"):
+        TrainConfig(dataset=store, model="kin", queries=256)
+    counts = ThresholdCounts()
+    big = DeviceSplit(store, "eval", "cpu").batches(64)
+    for (x, y, _), (xs, ys, _) in zip(big, DeviceSplit(small, "eval", "cpu").batches(64)):
+        assert torch.equal(x, xs)
+        cut = (slice(None), slice(2, 6), slice(3, 8), slice(1, 4))
+        torch.testing.assert_close(y.reshape(-1, 12, 12, 8)[cut].reshape(len(y), -1), ys, rtol=0, atol=0)
+        with torch.no_grad():
+            counts.update(probabilities(model, model(x)).reshape(-1, 12, 12, 8)[cut].reshape(len(x), -1), ys)
+    row = evaluate(str(tmp_path / "full"), small, out=str(tmp_path / "e"), device="cpu", progress=False,
+                   timing=False, obstacles=0)
+    assert row["best_f1_pct"] == pytest.approx(100 * float(counts.metrics()["f1"].max()), abs=1e-6)
+    assert "trained on grid 12x12x8" in (tmp_path / "e" / "report.md").read_text()
+    overlap = build(tiny_spec(urdf, urdf=block), str(tmp_path / "o.zarr"), device="cpu", progress=False).path
+    with pytest.raises(CheckpointError, match="only between center stores"):
+        evaluate(str(tmp_path / "full"), overlap, out=str(tmp_path / "e2"), device="cpu", progress=False)
+    other = tmp_path / "other.urdf"
+    other.write_text(TINY_URDF.replace('upper="3.0"', 'upper="2.0"'))  # j1's limits differ
+    wrong = build(tiny_spec(other, semantics="center", urdf={**block, "path": str(other)}),
+                  str(tmp_path / "w.zarr"), device="cpu", progress=False).path
+    with pytest.raises(CheckpointError, match="another robot"):
+        evaluate(str(tmp_path / "full"), wrong, out=str(tmp_path / "e3"), device="cpu", progress=False)
 
 
 def test_box_sweeps_kept_per_row_are_the_sweep(tiny_store, device):

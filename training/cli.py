@@ -15,7 +15,7 @@ def _cmd_train(a):
 
     recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
-                                        "warmup", "decay_epochs", "amp", "poses", "boxes_per_link")
+                                        "warmup", "decay_epochs", "amp", "poses", "boxes_per_link", "queries")
              if getattr(a, k) is not None}
     model = a.model or recipe.get("model", "paper")
     cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
@@ -172,7 +172,10 @@ def _add_train(sub) -> None:
                         "decoder for 80^3); fc: the same widths with logits (ours; train it with "
                         "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
                         "(--recipe kin); box: kin carving the links' bounding-box sweep, which holds the "
-                        "true volume (--recipe box); conv: a 3D transposed-convolution decoder")
+                        "true volume (--recipe box); implicit: kin's inputs as a code and a small MLP "
+                        "per voxel centre, asked for any grid of the workspace (--recipe implicit; "
+                        "'factory evaluate RUN OTHER_GRID_STORE' on center stores); conv: a 3D "
+                        "transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
                    help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
                         "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
@@ -220,10 +223,12 @@ def _add_model_shape(t) -> None:
     """The options that shape the model itself (recorded in its checkpoint)."""
     t.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the model's)")
     t.add_argument("--poses", type=int, default=None,
-                   help="kin, box: poses per motion whose link keypoints it takes (default: 17)")
+                   help="kin, box, implicit: poses per motion whose link keypoints it takes (default: 17)")
     t.add_argument("--boxes-per-link", type=int, default=None,
                    help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
                         "(default: 4; more: a tighter sweep, computed more slowly; 1: the links' boxes)")
+    t.add_argument("--queries", type=int, default=None,
+                   help="implicit: voxels a training step asks for, the same for the batch (default: 4096)")
 
 
 def _add_evaluate(sub) -> None:

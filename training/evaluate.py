@@ -215,6 +215,8 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
     path, ds = _matching_store(checkpoint, ck, dataset)
+    if ds.robot.grid != ck["dataset"]["robot"]["grid"]:
+        model.at_grid(ds.robot.grid)  # implicit, on another grid of the workspace (_matching_store)
     out = Path(out) if out else run_folder(checkpoint) / "eval"
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
@@ -235,24 +237,47 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     return row
 
 
+# what makes two stores' robots the same robot whatever their grids (kuka20 and kuka80)
+SAME_ROBOT = ("dof", "joint_names", "joint_types", "lower", "upper", "links", "geometry", "kind", "source")
+
+
 def _matching_store(checkpoint, ck: dict, dataset):
     """(path, open store) of the evaluation; refuses a store of another robot, grid or joint
-    count, and an eval split too small to score."""
+    count, and an eval split too small to score. An implicit model may answer on another grid
+    of the same robot where both stores are ``center`` ones (the same function of a point)."""
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
     c, trained, robot = ck["config"], ck["dataset"], ds.robot
-    if list(robot.shape) != list(c["grid_shape"]) or robot.dof != c["dof"]:
-        raise CheckpointError(f"{checkpoint}: trained for {c['dof']} joints and grid "
-                              f"{c['grid_shape']}; {path} has {robot.dof} and {list(robot.shape)}")
-    if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != robot.grid:
-        raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r} on grid "
-                              f"{trained['robot']['grid']}; {path} holds {ds.spec.robot!r} on "
-                              f"{robot.grid}")
+    if c["model"] == "implicit" and robot.grid != trained["robot"]["grid"]:
+        _check_regrid(checkpoint, trained, path, ds)
+    else:
+        if list(robot.shape) != list(c["grid_shape"]) or robot.dof != c["dof"]:
+            raise CheckpointError(f"{checkpoint}: trained for {c['dof']} joints and grid "
+                                  f"{c['grid_shape']}; {path} has {robot.dof} and {list(robot.shape)}")
+        if trained["spec"]["robot"] != ds.spec.robot or trained["robot"]["grid"] != robot.grid:
+            raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r} on grid "
+                                  f"{trained['robot']['grid']}; {path} holds {ds.spec.robot!r} on "
+                                  f"{robot.grid}")
     n_eval = len(ds.split()[1])
     if n_eval < MIN_EVAL:
         raise CheckpointError(f"{path}: its eval split holds {n_eval} samples; scores need at least "
                               f"{MIN_EVAL} (build it with --eval-fraction > 0)")
     return path, ds
+
+
+def _check_regrid(checkpoint, trained: dict, path, ds) -> None:
+    """Refuses another grid for an implicit model unless the robot is the same and both stores
+    hold voxel centres (``center``)."""
+    attrs = ds.robot.to_attrs()
+    other = [k for k in SAME_ROBOT if attrs.get(k) != trained["robot"].get(k)]
+    if other:
+        raise CheckpointError(f"{checkpoint}: trained for robot {trained['spec']['robot']!r}; {path} holds "
+                              f"{ds.spec.robot!r}, another robot ({', '.join(other)} differ)")
+    semantics = (trained["spec"].get("semantics", "overlap"), ds.spec.semantics)
+    if semantics != ("center", "center"):
+        raise CheckpointError(f"{checkpoint}: an implicit model answers on another grid only between center "
+                              f"stores (a voxel centre inside the robot); trained on {semantics[0]}, {path} "
+                              f"is {semantics[1]}")
 
 
 def _score(model, path, ds, device, cfg: EvalConfig):
@@ -294,7 +319,7 @@ def _score(model, path, ds, device, cfg: EvalConfig):
 
 def _timings(model, ck: dict, device) -> dict:
     """Prediction time of one pair and batched on ``device``, and on the CPU beside it."""
-    dof, voxels = int(ck["config"]["dof"]), math.prod(ck["config"]["grid_shape"])
+    dof, voxels = int(ck["config"]["dof"]), getattr(model, "voxels", math.prod(ck["config"]["grid_shape"]))
     timings = prediction_timing(model, dof, voxels, device)
     if torch.device(device).type != "cpu":
         timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))
@@ -306,7 +331,10 @@ def _header(ck: dict, checkpoint, path, ds, device) -> str:
     spec = ds.spec
     return (f"Checkpoint `{checkpoint}` ({ck['config']['model']}, loss {ck['config']['loss']}, "
             f"best epoch {ck.get('best_epoch')}); store `{path}` ({spec.robot}, {spec.samples} "
-            f"samples, {len(ds.split()[1])} evaluated, {spec.semantics}); device {device_name(device)}"
+            f"samples, {len(ds.split()[1])} evaluated, {spec.semantics}"
+            + (f"; trained on grid {'x'.join(map(str, ck['config']['grid_shape']))}"
+               if list(ds.grid_shape) != list(ck["config"]["grid_shape"]) else "")
+            + f"); device {device_name(device)}"
             + (f", TF32 {'on' if torch.backends.cuda.matmul.allow_tf32 else 'off'}."
                if torch.device(device).type == "cuda" else "."))
 

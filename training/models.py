@@ -22,6 +22,13 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   sweep the meshes leave empty and misses nothing the boxes hold. The sweep runs inside
   ``forward`` (the store's kernels, the boxes' test); in training, once per store row
   (:class:`SweepCache`).
+- ``implicit``: ours, an occupancy function of a point: ``kin``'s inputs encoded once per motion
+  into a code, and a small MLP of (code, Fourier features of a voxel centre) per voxel, the
+  centre in the keypoints' frame (the training grid's box mapped to [-1, 1]^3). Trained on
+  :data:`IMPLICIT_QUERIES` voxels a step (the trainer draws them, ``--queries``); asked for any
+  grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
+  at kuka80. Across resolutions only ``center`` stores hold the same function (a voxel centre
+  inside the robot); an ``overlap`` voxel's answer depends on its width.
 - ``conv``: ours. FC [500, 1000] to a coarse 3D latent of 32 channels at grid/4, then three
   3x3x3 transposed convolutions (x2, x2, x1) with ReLU, cropped to the grid; outputs logits.
   It shares weights across space, which a 4000-wide FC layer cannot.
@@ -41,10 +48,10 @@ from torch import nn
 from .data import pack_bits_torch, unpack_bits_torch
 from .options import MODELS
 
-__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "PaperDeconv", "ConvDecoder", "build_model",
-           "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK"]
+__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "Implicit", "PaperDeconv", "ConvDecoder",
+           "build_model", "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK", "IMPLICIT_QUERIES"]
 
-KEYPOINT_MODELS = ("kin", "box")  # the models fed keypoints of ``poses`` poses (and built from the spec)
+KEYPOINT_MODELS = ("kin", "box", "implicit")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
 KIN_POSES = 17  # poses per motion whose keypoints ``kin`` takes (F1 rose ~2 points a doubling up to 33 on ur3)
 KIN_LEGACY_POSES = 5  # what a kin checkpoint from before the poses field took
@@ -52,6 +59,9 @@ BOX_PER_LINK = 4  # boxes per link in ``box``'s sweep (factory.kinematics.link_b
 BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link field took
 CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take (SweepCache)
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
+IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
+IMPLICIT_FREQUENCIES = 6  # octaves of the Fourier features of a voxel centre (pi .. 32 pi over [-1, 1])
+IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold
 
 
 def _mlp(sizes, final_relu=True):
@@ -174,6 +184,61 @@ class SweepCache:
         return unpack_bits_torch(self.packed[index], self.voxels, torch.bool)
 
 
+class Implicit(nn.Module):
+    """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
+    code (once per sample); each centre's Fourier features and the code meet in one layer of
+    ``width`` units, then ``depth`` more layers and one logit. ``grid`` (shape, voxel, origin) is
+    the grid it is trained on; its box, mapped to [-1, 1]^3 as the keypoints are, is the frame of
+    every grid :meth:`at_grid` asks for. ``forward(x, queries)`` predicts the voxels ``queries``
+    (flat indices) of the current grid, all of them without."""
+
+    logits = True
+
+    def __init__(self, in_dim: int, keypoints, grid, hidden=(500, 1000), *, width=128, depth=2):
+        super().__init__()
+        self.keypoints = keypoints
+        self.encoder = _mlp([in_dim + keypoints.features, *hidden, width], final_relu=False)
+        self.register_buffer("octaves", (2.0 ** torch.arange(IMPLICIT_FREQUENCIES)) * math.pi, persistent=False)
+        self.point_in = nn.Linear(3 * (1 + 2 * IMPLICIT_FREQUENCIES), width)
+        layers = [nn.ReLU()]
+        for _ in range(depth):
+            layers += [nn.Linear(width, width), nn.ReLU()]
+        self.decoder = nn.Sequential(*layers, nn.Linear(width, 1))
+        shape, voxel, origin = _grid_fields(grid)
+        extent = np.asarray(shape, np.float64) * voxel
+        self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
+        self.register_buffer("points", torch.zeros(0, 3), persistent=False)
+        self.at_grid(grid)
+
+    def at_grid(self, grid) -> Implicit:
+        """Answer for ``grid`` (a dict or object with shape, voxel, origin) from now on: its voxel
+        centres in the training grid's frame, C order (as the stores flatten a grid)."""
+        shape, voxel, origin = _grid_fields(grid)
+        axes = [origin[d] + (np.arange(shape[d]) + 0.5) * voxel for d in range(3)]
+        centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        u = (centres - self._centre) / self._half
+        self.points = torch.tensor(u, dtype=torch.float32, device=self.points.device)
+        self.grid_shape, self.voxels = shape, math.prod(shape)
+        return self
+
+    def _features(self, u: torch.Tensor) -> torch.Tensor:
+        a = u[:, :, None] * self.octaves  # (Q, 3, F)
+        return torch.cat([u, a.sin().flatten(1), a.cos().flatten(1)], dim=1)
+
+    def forward(self, x, queries=None):
+        code = self.encoder(torch.cat([x, self.keypoints(x).to(x.dtype)], dim=1))  # (B, width)
+        points = self.points if queries is None else self.points[queries]
+        step = max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
+        out = [self.decoder(code[:, None, :] + self.point_in(self._features(p))[None]).squeeze(-1)
+               for p in points.split(step)]
+        return torch.cat(out, dim=1)
+
+
+def _grid_fields(grid) -> tuple[tuple[int, int, int], float, tuple[float, float, float]]:
+    get = grid.get if isinstance(grid, dict) else lambda k: getattr(grid, k)
+    return tuple(int(s) for s in get("shape")), float(get("voxel")), tuple(float(o) for o in get("origin"))
+
+
 class PaperDeconv(nn.Module):
     """The paper's kuka80 decoder; the output is cropped to the grid if it is not 80^3."""
 
@@ -242,6 +307,8 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         kp = Keypoints(spec, poses or KIN_POSES)
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
+        if name == "implicit":
+            return Implicit(2 * dof, kp, kp.grid, **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":

@@ -12,7 +12,7 @@ from evaluation import paper
 
 __all__ = ["MODELS", "LOSSES", "OPTIMIZERS", "SCHEDULES", "AMPS", "VARIANTS", "STUDIES"]
 
-MODELS = ("paper", "fc", "kin", "box", "conv")
+MODELS = ("paper", "fc", "kin", "box", "implicit", "conv")
 LOSSES = ("mse", "bce", "bce_dice", "conservative")
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("constant", "cosine")
@@ -28,6 +28,7 @@ VARIANTS = {"paper": dict(model="paper"),
             "fc": dict(model="fc", **_LARGE_BATCH),
             "kin": dict(model="kin", **_LARGE_BATCH),
             "box": dict(model="box", **_LARGE_BATCH),
+            "implicit": dict(model="implicit", **_LARGE_BATCH),
             "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 

@@ -39,7 +39,15 @@ from factory.distributed import join
 from factory.files import atomic_file, atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import BOX_LEGACY_PER_LINK, BOX_PER_LINK, KEYPOINT_MODELS, KIN_LEGACY_POSES, KIN_POSES, build_model
+from .models import (
+    BOX_LEGACY_PER_LINK,
+    BOX_PER_LINK,
+    IMPLICIT_QUERIES,
+    KEYPOINT_MODELS,
+    KIN_LEGACY_POSES,
+    KIN_POSES,
+    build_model,
+)
 from .options import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp"]
@@ -50,7 +58,7 @@ log = logging.getLogger(__name__)
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
                "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None,
-               "boxes_per_link": None}
+               "boxes_per_link": None, "queries": None}
 
 
 def _stored_key(key: dict) -> dict:
@@ -87,6 +95,7 @@ class TrainConfig:
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
     boxes_per_link: int | None = None  # box: boxes per link in its sweep (None: BOX_PER_LINK)
+    queries: int | None = None      # implicit: voxels a training step asks for (None: IMPLICIT_QUERIES)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
@@ -106,12 +115,18 @@ class TrainConfig:
         if self.model in KEYPOINT_MODELS and self.poses is None:  # recorded: a checkpoint rebuilds its inputs
             object.__setattr__(self, "poses", KIN_POSES)
         if self.model not in KEYPOINT_MODELS and self.poses is not None:
-            raise ValueError(f"--poses is the kin and box models' (keypoints of that many poses); --model is "
+            raise ValueError(f"--poses is the kin, box and implicit models' (keypoints of that many poses); --model is "
                              f"{self.model!r}")
         if self.model == "box" and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds its sweep
             object.__setattr__(self, "boxes_per_link", BOX_PER_LINK)
         if self.model != "box" and self.boxes_per_link is not None:
             raise ValueError(f"--boxes-per-link is the box model's; --model is {self.model!r}")
+        if self.model == "implicit" and self.queries is None:  # recorded: a resume draws the same voxels
+            object.__setattr__(self, "queries", IMPLICIT_QUERIES)
+        if self.model != "implicit" and self.queries is not None:
+            raise ValueError(f"--queries is the implicit model's; --model is {self.model!r}")
+        if self.queries is not None and self.queries < 1:
+            raise ValueError(f"Expected --queries >= 1. Got {self.queries}")
         if self.boxes_per_link is not None and self.boxes_per_link < 1:
             raise ValueError(f"Expected --boxes-per-link >= 1. Got {self.boxes_per_link}")
         if self.loss is None:
@@ -399,6 +414,17 @@ def _forward(net, x, rows):
     return net(x, rows) if getattr(getattr(net, "module", net), "takes_rows", False) else net(x)
 
 
+def _train_pair(cfg: TrainConfig, net, x, y, rows, step: int):
+    """(output, target) of a training step. implicit learns from ``cfg.queries`` voxels a step,
+    the same for the batch, drawn from (seed, step) alone, so a resumed run draws the same ones;
+    the other models answer every voxel."""
+    if not cfg.queries:
+        return _forward(net, x, rows), y
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+    index = torch.randint(y.shape[1], (cfg.queries,), generator=g).to(y.device)
+    return net(x, index), y[:, index]
+
+
 def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0,
                 deadline: float | None = None) -> tuple[float, int, int]:
     """One pass over the training batches: ``(mean loss over ranks, steps taken, samples seen
@@ -416,7 +442,7 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
                 for group in opt.param_groups:
                     group["lr"] = lr(step + steps)
             with _autocast(cfg, device):
-                loss = _loss(cfg, _forward(net, x, rows), y)
+                loss = _loss(cfg, *_train_pair(cfg, net, x, y, rows, step + steps))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
