@@ -870,7 +870,8 @@ def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_pa
     """implicit under its recipe, its voxels a step drawn from (seed, step): a resumed run ends
     where an uninterrupted one does. Scored on a center store whose grid is a block of the
     training grid, it gets the score of its own answers at that block on the training grid
-    (whose truth there is the block's truth); an overlap store or another robot is refused."""
+    (whose truth there is the block's truth); a grid-locked model on a grid twice as fine gets
+    the score of its answers repeated; an overlap store or another robot is refused."""
     from conftest import TINY_URDF, tiny_spec
 
     from evaluation import ThresholdCounts
@@ -914,8 +915,27 @@ def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_pa
                    timing=False, obstacles=0)
     assert row["best_f1_pct"] == pytest.approx(100 * float(counts.metrics()["f1"].max()), abs=1e-6)
     assert "trained on grid 12x12x8" in (tmp_path / "e" / "report.md").read_text()
+    # a grid-locked model on a grid cutting each voxel in 2^3: its own answers repeated (nearest)
+    fine = build(tiny_spec(urdf, semantics="center", urdf={**g, "shape": [24, 24, 16], "voxel": 0.03}),
+                 str(tmp_path / "f.zarr"), device="cpu", progress=False).path
+    train(TrainConfig(dataset=store, out=str(tmp_path / "paper"), epochs=1, **SMALL))
+    paper, _ = load_model(tmp_path / "paper")
+    counts = ThresholdCounts()
+    for (x, _, _), (xf, yf, _) in zip(DeviceSplit(store, "eval", "cpu").batches(64),
+                                      DeviceSplit(fine, "eval", "cpu").batches(64)):
+        assert torch.equal(x, xf)
+        with torch.no_grad():
+            p = probabilities(paper, paper(x)).reshape(-1, 12, 12, 8).numpy()
+        counts.update(torch.from_numpy(p.repeat(2, 1).repeat(2, 2).repeat(2, 3).reshape(len(x), -1)), yf)
+    row = evaluate(str(tmp_path / "paper"), fine, out=str(tmp_path / "pf"), device="cpu", progress=False,
+                   timing=False, obstacles=0)
+    assert row["best_f1_pct"] == pytest.approx(100 * float(counts.metrics()["f1"].max()), abs=1e-6)
+    assert 0 <= evaluate(str(tmp_path / "full"), fine, out=str(tmp_path / "if"), device="cpu", progress=False,
+                         timing=False, obstacles=0)["best_f1_pct"] <= 100
+    with pytest.raises(CheckpointError, match="trained for 2 joints and grid"):  # a block: no refinement
+        evaluate(str(tmp_path / "paper"), small, out=str(tmp_path / "pb"), device="cpu", progress=False)
     overlap = build(tiny_spec(urdf, urdf=block), str(tmp_path / "o.zarr"), device="cpu", progress=False).path
-    with pytest.raises(CheckpointError, match="only between center stores"):
+    with pytest.raises(CheckpointError, match="on another grid only between center stores"):
         evaluate(str(tmp_path / "full"), overlap, out=str(tmp_path / "e2"), device="cpu", progress=False)
     other = tmp_path / "other.urdf"
     other.write_text(TINY_URDF.replace('upper="3.0"', 'upper="2.0"'))  # j1's limits differ

@@ -25,7 +25,7 @@ from factory.devices import card, resolve_device
 from factory.files import atomic_write_text
 
 from .data import DeviceSplit, StoreStream, open_for_training
-from .models import build_model, probabilities
+from .models import Refined, build_model, probabilities, refinement
 from .trainer import CheckpointError, _stored_key, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
@@ -215,8 +215,7 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
     path, ds = _matching_store(checkpoint, ck, dataset)
-    if ds.robot.grid != ck["dataset"]["robot"]["grid"]:
-        model.at_grid(ds.robot.grid)  # implicit, on another grid of the workspace (_matching_store)
+    model = _on_grid(model, ck, ds.robot.grid)
     out = Path(out) if out else run_folder(checkpoint) / "eval"
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
@@ -243,12 +242,14 @@ SAME_ROBOT = ("dof", "joint_names", "joint_types", "lower", "upper", "links", "g
 
 def _matching_store(checkpoint, ck: dict, dataset):
     """(path, open store) of the evaluation; refuses a store of another robot, grid or joint
-    count, and an eval split too small to score. An implicit model may answer on another grid
-    of the same robot where both stores are ``center`` ones (the same function of a point)."""
+    count, and an eval split too small to score. Where both stores are ``center`` ones of the
+    same robot (the same function of a point), an implicit model may answer on any other grid,
+    and any model on one that cuts each of its voxels into r^3 (:func:`_on_grid`)."""
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
     c, trained, robot = ck["config"], ck["dataset"], ds.robot
-    if c["model"] == "implicit" and robot.grid != trained["robot"]["grid"]:
+    if robot.grid != trained["robot"]["grid"] and (c["model"] == "implicit" or refinement(trained["robot"]["grid"],
+                                                                                           robot.grid)):
         _check_regrid(checkpoint, trained, path, ds)
     else:
         if list(robot.shape) != list(c["grid_shape"]) or robot.dof != c["dof"]:
@@ -265,9 +266,21 @@ def _matching_store(checkpoint, ck: dict, dataset):
     return path, ds
 
 
+def _on_grid(model, ck: dict, grid: dict):
+    """``model`` answering on ``grid`` (which :func:`_matching_store` allowed): itself on its
+    training grid; an implicit model asked for ``grid``'s voxels; any other model's answers
+    repeated onto a grid r times finer (:class:`Refined`, nearest)."""
+    trained = ck["dataset"]["robot"]["grid"]
+    if grid == trained:
+        return model
+    if hasattr(model, "at_grid"):
+        return model.at_grid(grid)
+    return Refined(model, trained["shape"], refinement(trained, grid)).eval()
+
+
 def _check_regrid(checkpoint, trained: dict, path, ds) -> None:
-    """Refuses another grid for an implicit model unless the robot is the same and both stores
-    hold voxel centres (``center``)."""
+    """Refuses another grid unless the robot is the same and both stores hold voxel centres
+    (``center``)."""
     attrs = ds.robot.to_attrs()
     other = [k for k in SAME_ROBOT if attrs.get(k) != trained["robot"].get(k)]
     if other:
@@ -275,7 +288,7 @@ def _check_regrid(checkpoint, trained: dict, path, ds) -> None:
                               f"{ds.spec.robot!r}, another robot ({', '.join(other)} differ)")
     semantics = (trained["spec"].get("semantics", "overlap"), ds.spec.semantics)
     if semantics != ("center", "center"):
-        raise CheckpointError(f"{checkpoint}: an implicit model answers on another grid only between center "
+        raise CheckpointError(f"{checkpoint}: a model answers on another grid only between center "
                               f"stores (a voxel centre inside the robot); trained on {semantics[0]}, {path} "
                               f"is {semantics[1]}")
 

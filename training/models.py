@@ -48,8 +48,9 @@ from torch import nn
 from .data import pack_bits_torch, unpack_bits_torch
 from .options import MODELS
 
-__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "Implicit", "PaperDeconv", "ConvDecoder",
-           "build_model", "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK", "IMPLICIT_QUERIES"]
+__all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "Implicit", "Refined", "refinement",
+           "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK",
+           "IMPLICIT_QUERIES"]
 
 KEYPOINT_MODELS = ("kin", "box", "implicit")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
@@ -232,6 +233,34 @@ class Implicit(nn.Module):
         out = [self.decoder(code[:, None, :] + self.point_in(self._features(p))[None]).squeeze(-1)
                for p in points.split(step)]
         return torch.cat(out, dim=1)
+
+
+class Refined(nn.Module):
+    """A grid-locked ``model``'s answers on a grid ``factor`` times finer over the same box: each
+    voxel takes the answer of the training voxel that holds it (nearest), the baseline an
+    :class:`Implicit` model's own answers on that grid are measured against."""
+
+    def __init__(self, model: nn.Module, grid_shape, factor: int):
+        super().__init__()
+        self.model, self.grid_shape, self.factor = model, tuple(int(s) for s in grid_shape), int(factor)
+        self.logits = getattr(model, "logits", False)
+        self.not_graphable = getattr(model, "not_graphable", None)
+        self.voxels = math.prod(self.grid_shape) * self.factor ** 3
+
+    def forward(self, x):
+        v = self.model(x).reshape(len(x), *self.grid_shape)
+        for axis in (1, 2, 3):
+            v = v.repeat_interleave(self.factor, dim=axis)
+        return v.reshape(len(x), -1)
+
+
+def refinement(trained, grid) -> int | None:
+    """``r`` where ``grid`` is ``trained`` (both dicts or objects with shape, voxel, origin) with
+    each voxel cut into r^3, over the same box; else None."""
+    (s0, v0, o0), (s1, v1, o1) = _grid_fields(trained), _grid_fields(grid)
+    r = round(v0 / v1)
+    same = r >= 1 and math.isclose(v0, r * v1, rel_tol=1e-9) and all(b == r * a for a, b in zip(s0, s1))
+    return r if same and all(math.isclose(a, b, abs_tol=1e-9 * v0) for a, b in zip(o0, o1)) else None
 
 
 def _grid_fields(grid) -> tuple[tuple[int, int, int], float, tuple[float, float, float]]:
