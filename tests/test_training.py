@@ -196,7 +196,8 @@ def test_device_split_same_batches_on_each_device(tiny_store, device):
         np.testing.assert_array_equal(yb.cpu().numpy().astype(bool), want)
 
 
-@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no"), ("kin", "no"), ("box", "yes")])
+@pytest.mark.parametrize("model, in_memory", [("paper", "yes"), ("conv", "no"), ("kin", "no"), ("box", "yes"),
+                                              ("implicit", "no")])
 def test_loss_falls(tiny_store, tmp_path, model, in_memory, device):
     """The trainer learns the tiny store on each device (fused Adam and TF32 on CUDA)."""
     s = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / model), model=model, epochs=8,
@@ -1032,7 +1033,7 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
                        "points."]
 
 
-@pytest.mark.parametrize("name", ["fc", "kin"])
+@pytest.mark.parametrize("name", ["fc", "kin", "implicit"])
 def test_graphed_prediction_equals_eager(tiny_store, name):
     """One pair replayed from a CUDA graph (the latency figure's path) gives the eager outputs,
     pair after pair (the graph reads its input buffer anew each replay)."""
