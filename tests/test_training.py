@@ -944,6 +944,24 @@ def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_pa
                   str(tmp_path / "w.zarr"), device="cpu", progress=False).path
     with pytest.raises(CheckpointError, match="another robot"):
         evaluate(str(tmp_path / "full"), wrong, out=str(tmp_path / "e3"), device="cpu", progress=False)
+    # factory compare --also: a column per other store, "-" where a model cannot answer there
+    from training.compare import compare, compare_report
+
+    cmp = tmp_path / "cmp"
+    page = compare(store, 0.01, str(cmp), "cpu", variants=("paper", "implicit"), hidden=(16,), progress=False,
+                   also=(fine, small))
+    text = page.read_text()
+    header, *body = table_rows(text)
+    rows = {r[0]: r for r in body}
+    assert header[-2:] == ["best F1 % on f", "best F1 % on b"]
+    for v in ("paper", "implicit"):
+        m = json.loads((cmp / f"{v}-on-f" / "summary.json").read_text())
+        cell = f"[{m['best_f1_pct']:.2f} ({m['tau_best_f1']:.2f})]({v}-on-f/report.md)"
+        assert rows[f"[{v}]({v}/report.md)"][-2] == cell
+    assert rows["[paper](paper/report.md)"][-1] == "-" and not (cmp / "paper-on-b").exists()
+    assert (cmp / "implicit-on-b" / "summary.json").exists()
+    page.unlink()
+    assert compare_report(cmp).read_text() == text
 
 
 def test_box_sweeps_kept_per_row_are_the_sweep(tiny_store, device):

@@ -272,6 +272,10 @@ def _add_compare(sub) -> None:
     c.add_argument("--patience", type=int, default=100, help="early stop (default: 100, the paper's)")
     c.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto)")
     c.add_argument("--hidden", type=int, nargs="+", default=None, help="FC widths (default: the models')")
+    c.add_argument("--also", action="append", default=[], metavar="STORE",
+                   help="repeat; score every model also on this store's eval split: another grid of the robot's "
+                        "workspace (center stores; implicit asked for its voxels, the others' voxels repeated "
+                        "onto a grid r times finer), a column of comparison.md")
     c.add_argument("--no-progress", action="store_true", help="no progress bars")
     c.set_defaults(func=_cmd_compare)
 
@@ -281,7 +285,8 @@ def _cmd_compare(a):
     from .options import VARIANTS
 
     print(compare(a.store, a.minutes, a.out, a.device, patience=a.patience,
-                  variants=tuple(a.variant or VARIANTS), hidden=a.hidden, progress=not a.no_progress))
+                  variants=tuple(a.variant or VARIANTS), hidden=a.hidden, progress=not a.no_progress,
+                  also=tuple(a.also)))
 
 
 def _add_study(sub) -> None:

@@ -26,8 +26,10 @@ from .trainer import TrainConfig, train
 __all__ = ["VARIANTS", "compare", "compare_report"]
 
 def compare(store: str, minutes: float, out: str, device: str = "auto", *, patience: int = 100,
-            variants=tuple(VARIANTS), hidden=None, progress: bool = True, command: str | None = None) -> Path:
-    """Train and evaluate ``variants`` (finished ones are kept), then :func:`compare_report`."""
+            variants=tuple(VARIANTS), hidden=None, progress: bool = True, command: str | None = None,
+            also=()) -> Path:
+    """Train and evaluate ``variants`` (finished ones are kept), score each also on the stores
+    ``also`` (:func:`score_also`), then :func:`compare_report`."""
     from factory.devices import command_line
 
     from .study import held_settings, write_run_record
@@ -36,8 +38,9 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
     ds = open_for_training(store)
     settings = {"store": store, "store_spec": ds.spec.content_key(), "minutes": minutes, "patience": patience,
                 "hidden": None if hidden is None else list(hidden)}
-    held_settings(root / "compare.json", settings, "a comparison",
-                  accumulated=("variants", "train_samples", "eval_samples"))
+    have = held_settings(root / "compare.json", settings, "a comparison",
+                         accumulated=("variants", "train_samples", "eval_samples", "also"))
+    also = list(dict.fromkeys([*have.get("also", []), *also]))
     for name in variants:
         run = root / "runs" / name
         if not (run / "summary.json").exists():
@@ -47,12 +50,43 @@ def compare(store: str, minutes: float, out: str, device: str = "auto", *, patie
         if not (root / name / "summary.json").exists():
             evaluate(str(run), store, out=str(root / name), device=device, progress=progress)
             write_run_record(root / name, device, command or command_line())
+        score_also(root, name, also, device, progress)
     done = [v for v in VARIANTS if (root / v / "summary.json").exists()]
     train_rows, eval_rows = ds.split()
     atomic_write_text(root / "compare.json", json.dumps(
-        {**settings, "train_samples": len(train_rows), "eval_samples": len(eval_rows), "variants": done},
+        {**settings, "train_samples": len(train_rows), "eval_samples": len(eval_rows), "variants": done,
+         **({"also": also} if also else {})},
         indent=1) + "\n")
     return compare_report(root)
+
+
+def also_folder(root: Path, name: str, store: str) -> Path:
+    """Where variant ``name``'s scores on the other store ``store`` go: ``<name>-on-<store's stem>``."""
+    return root / f"{name}-on-{_stem(store)}"
+
+
+def _stem(store: str) -> str:
+    return Path(store.rstrip("/")).name.removesuffix(".zarr")
+
+
+def score_also(root: Path, name: str, also, device: str, progress: bool) -> None:
+    """Variant ``name``'s run scored on each store of ``also`` (another grid of the robot's
+    workspace: an implicit model asked for its voxels, the others' voxels repeated onto a finer
+    one, center stores alone; see ``factory evaluate``), untimed; one a model cannot answer on
+    is noted in a log line and left out."""
+    import logging
+
+    from .trainer import CheckpointError
+
+    for other in also:
+        folder = also_folder(root, name, other)
+        if (folder / "summary.json").exists():
+            continue
+        try:
+            evaluate(str(root / "runs" / name), other, out=str(folder), device=device, progress=progress,
+                     timing=False)  # the column is the score; the variant's own row has its timing
+        except CheckpointError as e:
+            logging.getLogger(__name__).warning("%s: not scored on %s: %s", name, other, e)
 
 
 def compare_report(root) -> Path:
@@ -78,17 +112,32 @@ def compare_report(root) -> Path:
                      f"{m['best_f1_pct']:.2f} ({m['tau_best_f1']:.2f})", f"{m['f1_at_0.5_pct']:.2f}",
                      f"{m['tau_c']:.3f}", f"{fn05:.2f}", "-" if ct is None else f"{ct:.2f}",
                      "-" if cp is None else f"{cp:.1f}", latency_text(m),
-                     f"{m[f'pairs_per_s_{dev}']:,.0f}"])
+                     f"{m[f'pairs_per_s_{dev}']:,.0f}", *_also_cells(root, name, s.get("also", []))])
     for name, rec in runs.items():
         if rec:
             lines.append(f"- {name}: `{rec['command']}`, card {rec['card']}, commit `{rec['commit'][:12]}`")
     lines += ["", markdown_table(body, ["model", "epochs", "stopped", "training s", "best F1 % (tau)", "F1 at 0.5 %",
                                         "tau_c", "FN % at tau 0.5", "conservative tau (FN <= 0.1 %)",
-                                        "precision there %", "1 pair ms", "pairs/s"], "lrlrlrrrrrrr"),
+                                        "precision there %", "1 pair ms", "pairs/s",
+                                        *[f"best F1 % on {_stem(a)}" for a in s.get("also", [])]],
+                                        "lrlrlrrrrrrr" + "r" * len(s.get("also", []))),
               "", "Learning curves: `runs/<model>/curve.png`.", ""]
     path = root / "comparison.md"
     atomic_write_text(path, "\n".join(lines))
     return path
+
+
+def _also_cells(root: Path, name: str, also) -> list[str]:
+    """Variant ``name``'s best F1 (tau) on each other store, ``-`` where it was not scored."""
+    cells = []
+    for other in also:
+        f = also_folder(root, name, other) / "summary.json"
+        if f.exists():
+            m = json.loads(f.read_text())
+            cells.append(f"[{m['best_f1_pct']:.2f} ({m['tau_best_f1']:.2f})]({f.parent.name}/report.md)")
+        else:
+            cells.append("-")
+    return cells
 
 
 def _spec_line(spec: dict) -> str:
