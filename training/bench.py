@@ -21,7 +21,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .options import VARIANTS
-from .trainer import TrainConfig, _autocast, _loss, make_optimizer
+from .trainer import TrainConfig, _autocast, _loss, _train_pair, make_optimizer
 
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
@@ -55,7 +55,7 @@ def step_rate(net, cfg: TrainConfig, *, dof: int, voxels: int, device: str, step
             _sync(device)
             t0 = time.perf_counter()
         with _autocast(cfg, device):
-            loss = _loss(cfg, net(x), y)
+            loss = _loss(cfg, *_train_pair(cfg, net, x, y, None, i))  # implicit: its queries, as trained
         opt.zero_grad()
         loss.backward()
         opt.step()
