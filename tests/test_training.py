@@ -3,6 +3,7 @@ sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the 
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -865,6 +866,13 @@ def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store)
         assert model.voxels == part.shape[1] == 60
         torch.testing.assert_close(part, want, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(model.at_grid(g)(x), full, rtol=0, atol=0)
+    # its Fourier features: pi, 2 pi, ... over the box, each (but pi) with >= 4 training voxels a period
+    per_period = torch.tensor([X, Y, Z], dtype=torch.float32)[:, None] * math.pi / model.octaves
+    assert torch.equal(model.octaves[:, 0], torch.full((3,), math.pi)) and (per_period[:, 1:] >= 4).all()
+    from training.models import _octaves
+
+    flat = _octaves((1, 100, 100))  # planar's grid: one voxel across x, pi .. 16 pi along y and z
+    assert torch.equal(flat > 0, torch.tensor([[True] + [False] * 4, [True] * 5, [True] * 5]))
 
 
 def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_path):

@@ -24,7 +24,8 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   (:class:`SweepCache`).
 - ``implicit``: ours, an occupancy function of a point: ``kin``'s inputs encoded once per motion
   into a code, and a small MLP of (code, Fourier features of a voxel centre) per voxel, the
-  centre in the keypoints' frame (the training grid's box mapped to [-1, 1]^3). Trained on
+  centre in the keypoints' frame (the training grid's box mapped to [-1, 1]^3), the features'
+  frequencies those the training grid samples (:func:`_octaves`). Trained on
   :data:`IMPLICIT_QUERIES` voxels a step (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
   at kuka80. Across resolutions only ``center`` stores hold the same function (a voxel centre
@@ -61,7 +62,7 @@ BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link 
 CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take (SweepCache)
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
-IMPLICIT_FREQUENCIES = 6  # octaves of the Fourier features of a voxel centre (pi .. 32 pi over [-1, 1])
+IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold
 
 
@@ -199,13 +200,13 @@ class Implicit(nn.Module):
         super().__init__()
         self.keypoints = keypoints
         self.encoder = _mlp([in_dim + keypoints.features, *hidden, width], final_relu=False)
-        self.register_buffer("octaves", (2.0 ** torch.arange(IMPLICIT_FREQUENCIES)) * math.pi, persistent=False)
-        self.point_in = nn.Linear(3 * (1 + 2 * IMPLICIT_FREQUENCIES), width)
+        shape, voxel, origin = _grid_fields(grid)
+        self.register_buffer("octaves", _octaves(shape), persistent=False)
+        self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
         layers = [nn.ReLU()]
         for _ in range(depth):
             layers += [nn.Linear(width, width), nn.ReLU()]
         self.decoder = nn.Sequential(*layers, nn.Linear(width, 1))
-        shape, voxel, origin = _grid_fields(grid)
         extent = np.asarray(shape, np.float64) * voxel
         self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
         self.register_buffer("points", torch.zeros(0, 3), persistent=False)
@@ -223,7 +224,7 @@ class Implicit(nn.Module):
         return self
 
     def _features(self, u: torch.Tensor) -> torch.Tensor:
-        a = u[:, :, None] * self.octaves  # (Q, 3, F)
+        a = u[:, :, None] * self.octaves  # (Q, 3, octaves)
         return torch.cat([u, a.sin().flatten(1), a.cos().flatten(1)], dim=1)
 
     def forward(self, x, queries=None):
@@ -261,6 +262,17 @@ def refinement(trained, grid) -> int | None:
     r = round(v0 / v1)
     same = r >= 1 and math.isclose(v0, r * v1, rel_tol=1e-9) and all(b == r * a for a, b in zip(s0, s1))
     return r if same and all(math.isclose(a, b, abs_tol=1e-9 * v0) for a, b in zip(o0, o1)) else None
+
+
+def _octaves(shape) -> torch.Tensor:
+    """``(3, K)``: the frequencies of :class:`Implicit`'s Fourier features per axis over [-1, 1]:
+    pi, 2 pi, 4 pi, ..., each axis only those with at least :data:`IMPLICIT_SAMPLES_PER_PERIOD`
+    training voxels a period (0 above: a constant feature). A finer one is not pinned between
+    the training centres, so it would answer noise on a finer grid."""
+    k = torch.arange(1 + max(0, int(math.log2(max(shape) / IMPLICIT_SAMPLES_PER_PERIOD))))
+    keep = (2.0 ** k)[None, :] * IMPLICIT_SAMPLES_PER_PERIOD <= torch.tensor(shape, dtype=torch.float32)[:, None]
+    keep[:, 0] = True
+    return (2.0 ** k * math.pi)[None, :] * keep
 
 
 def _grid_fields(grid) -> tuple[tuple[int, int, int], float, tuple[float, float, float]]:
