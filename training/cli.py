@@ -172,10 +172,9 @@ def _add_train(sub) -> None:
                         "decoder for 80^3); fc: the same widths with logits (ours; train it with "
                         "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
                         "(--recipe kin); box: kin carving the links' bounding-box sweep, which holds the "
-                        "true volume (--recipe box); implicit: kin's inputs as a code and a small MLP "
-                        "per voxel centre, asked for any grid of the workspace (--recipe implicit; "
-                        "'factory evaluate RUN OTHER_GRID_STORE' on center stores); conv: a 3D "
-                        "transposed-convolution decoder")
+                        "true volume (--recipe box); implicit: kin's inputs as a code and an MLP per voxel "
+                        "centre, for any grid of the workspace (--recipe implicit; center stores); conv: "
+                        "a 3D transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
                    help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
                         "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
