@@ -189,18 +189,18 @@ class SweepCache:
 class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
     code (once per sample); each centre's Fourier features and the code meet in one layer of
-    ``width`` units, then ``depth`` more layers and one logit. ``grid`` (shape, voxel, origin) is
+    ``width`` units, then ``depth`` more layers and one logit. The keypoints' grid (the store's) is
     the grid it is trained on; its box, mapped to [-1, 1]^3 as the keypoints are, is the frame of
     every grid :meth:`at_grid` asks for. ``forward(x, queries)`` predicts the voxels ``queries``
     (flat indices) of the current grid, all of them without."""
 
     logits = True
 
-    def __init__(self, in_dim: int, keypoints, grid, hidden=(500, 1000), *, width=128, depth=2):
+    def __init__(self, in_dim: int, keypoints, hidden=(500, 1000), *, width=128, depth=2):
         super().__init__()
         self.keypoints = keypoints
         self.encoder = _mlp([in_dim + keypoints.features, *hidden, width], final_relu=False)
-        shape, voxel, origin = _grid_fields(grid)
+        shape, voxel, origin = _grid_fields(keypoints.grid)
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
         layers = [nn.ReLU()]
@@ -210,7 +210,7 @@ class Implicit(nn.Module):
         extent = np.asarray(shape, np.float64) * voxel
         self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
         self.register_buffer("points", torch.zeros(0, 3), persistent=False)
-        self.at_grid(grid)
+        self.at_grid(keypoints.grid)
 
     def at_grid(self, grid) -> Implicit:
         """Answer for ``grid`` (a dict or object with shape, voxel, origin) from now on: its voxel
@@ -349,7 +349,7 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
-            return Implicit(2 * dof, kp, kp.grid, **kw)
+            return Implicit(2 * dof, kp, **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":
