@@ -63,7 +63,7 @@ CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take 
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
-IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold
+IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
 
 
 def _mlp(sizes, final_relu=True):
@@ -230,7 +230,8 @@ class Implicit(nn.Module):
     def forward(self, x, queries=None):
         code = self.encoder(torch.cat([x, self.keypoints(x).to(x.dtype)], dim=1))  # (B, width)
         points = self.points if queries is None else self.points[queries]
-        step = max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
+        # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
+        step = len(points) if torch.is_grad_enabled() else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
         out = [self.decoder(code[:, None, :] + self.point_in(self._features(p))[None]).squeeze(-1)
                for p in points.split(step)]
         return torch.cat(out, dim=1)
