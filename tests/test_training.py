@@ -875,6 +875,40 @@ def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store)
     assert torch.equal(flat > 0, torch.tensor([[True] + [False] * 4, [True] * 5, [True] * 5]))
 
 
+def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_store):
+    """implicit's per-voxel geometry: each link's least signed distance (training voxels) from a
+    voxel centre to the link's bounding box over the motion's poses, from the box corners of its
+    keypoints; the reference puts each centre in the link frames of the robot's own FK (float64,
+    ``link_poses``) and measures against the mesh bounds there."""
+    import copy
+
+    from factory.pipeline import robot_for
+    from robots.model import link_poses
+
+    ds = open_dataset(tiny_store)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
+    x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # as trained: the geometry stays float32
+        got = model._reach(model._boxes(model.keypoints(x)), model.points).double()  # (B, V, L)
+    r = copy.copy(robot_for(ds.spec, "cpu")).to("cpu", torch.float64)
+    lo, span = torch.tensor(r.lower), torch.tensor(r.upper - r.lower)
+    q = lo + (x.double().view(3, 2, -1) + 1) / 2 * span
+    T = link_poses(r, r.interpolate(q[:, 0], q[:, 1], 4))  # (B, K, L, 4, 4)
+    g = ds.robot.grid
+    axes = [g["origin"][d] + (np.arange(g["shape"][d]) + 0.5) * g["voxel"] for d in range(3)]
+    centres = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+    local = torch.einsum("bklji,bkljv->bvkli", T[..., :3, :3],
+                         (centres.T[None, None, None] - T[..., :3, 3:]))  # R^T (p - t): (B, V, K, L, 3)
+    bounds = torch.tensor(np.array([m.bounds for m in r.meshes]))  # (L, 2, 3)
+    below, above = bounds[:, 0] - local, local - bounds[:, 1]
+    outside = torch.maximum(below, above).clamp_min(0).norm(dim=-1)
+    inside = torch.maximum(below, above).amax(-1).clamp_max(0)
+    want = ((outside + inside) / g["voxel"]).amin(2)  # least over the poses: (B, V, L)
+    assert got.shape == want.shape == (3, math.prod(g["shape"]), len(r.meshes))
+    assert (want <= 0).any() and (want > 0).any()
+    torch.testing.assert_close(got, want, rtol=0, atol=2e-3)
+
+
 def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_path):
     """implicit under its recipe, its voxels a step drawn from (seed, step): a resumed run ends
     where an uninterrupted one does. Scored on a center store whose grid is a block of the

@@ -172,8 +172,8 @@ def _add_train(sub) -> None:
                         "decoder for 80^3); fc: the same widths with logits (ours; train it with "
                         "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
                         "(--recipe kin); box: kin carving the links' bounding-box sweep, which holds the "
-                        "true volume (--recipe box); implicit: kin's inputs as a code and an MLP per voxel "
-                        "centre, for any grid of the workspace (--recipe implicit; center stores); conv: "
+                        "true volume (--recipe box); implicit: an MLP per voxel centre of kin's code "
+                        "and the centre's link-box distances, any grid (--recipe implicit); conv: "
                         "a 3D transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
                    help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "

@@ -23,9 +23,11 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   ``forward`` (the store's kernels, the boxes' test); in training, once per store row
   (:class:`SweepCache`).
 - ``implicit``: ours, an occupancy function of a point: ``kin``'s inputs encoded once per motion
-  into a code, and a small MLP of (code, Fourier features of a voxel centre) per voxel, the
-  centre in the keypoints' frame (the training grid's box mapped to [-1, 1]^3), the features'
-  frequencies those the training grid samples (:func:`_octaves`). Trained on
+  into a code, and a small MLP per voxel of the code, the Fourier features of the voxel centre
+  (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
+  training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
+  distance to its bounding box over the keypoints' poses (:meth:`Implicit._reach`), so that
+  each voxel starts from how near the links pass it. Trained on
   :data:`IMPLICIT_QUERIES` voxels a step (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
   at kuka80. Across resolutions only ``center`` stores hold the same function (a voxel centre
@@ -63,6 +65,7 @@ CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take 
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
+REACH_SCALE = 4.0  # training voxels: implicit's box distances enter as d / this, clamped to [-1, 2]
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
 
 
@@ -188,8 +191,10 @@ class SweepCache:
 
 class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
-    code (once per sample); each centre's Fourier features and the code meet in one layer of
-    ``width`` units, then ``depth`` more layers and one logit. The keypoints' grid (the store's) is
+    code (once per sample); each centre's Fourier features, its reach (each link's least box
+    distance over the poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to
+    [-1, 2]) and the code meet in one layer of ``width`` units, then ``depth`` more layers and
+    one logit. The keypoints' grid (the store's) is
     the grid it is trained on; its box, mapped to [-1, 1]^3 as the keypoints are, is the frame of
     every grid :meth:`at_grid` asks for. ``forward(x, queries)`` predicts the voxels ``queries``
     (flat indices) of the current grid, all of them without."""
@@ -203,12 +208,16 @@ class Implicit(nn.Module):
         shape, voxel, origin = _grid_fields(keypoints.grid)
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
+        self.links = keypoints.features // (keypoints.poses * 8 * 3)
+        self.reach_in = nn.Linear(self.links, width)
         layers = [nn.ReLU()]
         for _ in range(depth):
             layers += [nn.Linear(width, width), nn.ReLU()]
         self.decoder = nn.Sequential(*layers, nn.Linear(width, 1))
         extent = np.asarray(shape, np.float64) * voxel
         self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
+        # [-1, 1]^3 to training voxels about the box's centre: distances in voxels, angles kept
+        self.register_buffer("to_voxels", torch.tensor(self._half / voxel, dtype=torch.float32), persistent=False)
         self.register_buffer("points", torch.zeros(0, 3), persistent=False)
         self.at_grid(keypoints.grid)
 
@@ -227,13 +236,42 @@ class Implicit(nn.Module):
         a = u[:, :, None] * self.octaves  # (Q, 3, octaves)
         return torch.cat([u, a.sin().flatten(1), a.cos().flatten(1)], dim=1)
 
+    @torch.no_grad()
+    def _boxes(self, kp: torch.Tensor):
+        """Each pose's link boxes from their corners ``kp`` (the keypoints): centres ``(B, K, L, 3)``,
+        unit axes ``(B, K, L, 3, 3)`` and half sizes ``(B, K, L, 3)``, in training voxels."""
+        c = kp.float().view(len(kp), self.keypoints.poses, self.links, 8, 3) * self.to_voxels
+        edges = c[..., (4, 2, 1), :] - c[..., :1, :]  # corner order (x, y, z bits): x, y, z edges from corner 0
+        size = edges.norm(dim=-1)
+        return c[..., 0, :] + edges.sum(-2) / 2, edges / size.clamp_min(1e-6)[..., None], size / 2
+
+    @torch.no_grad()
+    def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
+        """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
+        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its bounding box."""
+        centre, axes, half = boxes
+        p = u.float() * self.to_voxels
+        best = None
+        with torch.autocast(u.device.type, enabled=False):  # float32: bf16 would blur a voxel at 40 voxels
+            for k in range(centre.shape[1]):
+                rel = p[None, :, None, :] - centre[:, None, k]  # (B, Q, L, 3)
+                q = torch.einsum("bqld,blad->bqla", rel, axes[:, k]).abs() - half[:, None, k]
+                d = q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
+                best = d if best is None else torch.minimum(best, d)
+        return best
+
     def forward(self, x, queries=None):
-        code = self.encoder(torch.cat([x, self.keypoints(x).to(x.dtype)], dim=1))  # (B, width)
+        kp = self.keypoints(x)
+        code = self.encoder(torch.cat([x, kp.to(x.dtype)], dim=1))  # (B, width)
+        boxes = self._boxes(kp)
         points = self.points if queries is None else self.points[queries]
         # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
         step = len(points) if torch.is_grad_enabled() else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
-        out = [self.decoder(code[:, None, :] + self.point_in(self._features(p))[None]).squeeze(-1)
-               for p in points.split(step)]
+        out = []
+        for p in points.split(step):
+            reach = (self._reach(boxes, p) / REACH_SCALE).clamp(-1, 2).to(code.dtype)
+            h = code[:, None, :] + self.point_in(self._features(p))[None] + self.reach_in(reach)
+            out.append(self.decoder(h).squeeze(-1))
         return torch.cat(out, dim=1)
 
 
