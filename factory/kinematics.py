@@ -35,12 +35,13 @@ import torch
 import trimesh
 import warp as wp
 
+from kernels import box_reach as _box_reach
 from robots.fk import FoldedFK
 
 from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints", "BoxSweep", "link_boxes"]
+__all__ = ["Keypoints", "BoxSweep", "link_boxes", "box_reach"]
 
 
 def _joint_values(x: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
@@ -96,6 +97,23 @@ class Keypoints:
             path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
             pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
+
+
+@torch.no_grad()
+def box_reach(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``(B, Q, L)`` float32: each box's least signed distance over the poses from each point
+    (:func:`kernels.box_reach`), for boxes of B motions of K poses and L links (``centre``,
+    ``half``: ``(B, K, L, 3)``, ``axes``: ``(B, K, L, 3, 3)``, unit axes as rows) and ``points``
+    ``(Q, 3)``, in the same units, all on one device (on CUDA, in its current stream)."""
+    B, K, L = centre.shape[:3]
+    c, a, h, p = (t.detach().float().contiguous() for t in (centre, axes, half, points))
+    out = torch.empty(B, p.shape[0], L, dtype=torch.float32, device=c.device)
+    if out.numel():
+        stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
+        _box_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
+                   wp.from_torch(h.view(-1, 3), dtype=wp.vec3), wp.from_torch(p, dtype=wp.vec3),
+                   wp.from_torch(out.view(-1)), poses=K, links=L, stream=stream)
+    return out
 
 
 def _crossings(v: np.ndarray, f: np.ndarray, axis: int, z: float) -> np.ndarray:

@@ -8,6 +8,7 @@ Imports only Warp and numpy: it knows no other project package.
 
 from .grid import Grid
 from .occupancy import LAYOUTS, SEMANTICS, LinkMeshes, pack_bits, preload, swept_occupancy, unpack_bits
+from .reach import box_reach
 
-__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "pack_bits", "preload", "swept_occupancy",
+__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "box_reach", "pack_bits", "preload", "swept_occupancy",
            "unpack_bits"]

@@ -245,20 +245,13 @@ class Implicit(nn.Module):
         size = edges.norm(dim=-1)
         return c[..., 0, :] + edges.sum(-2) / 2, edges / size.clamp_min(1e-6)[..., None], size / 2
 
-    @torch.no_grad()
     def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
         """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
-        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its bounding box."""
-        centre, axes, half = boxes
-        p = u.float() * self.to_voxels
-        best = None
-        with torch.autocast(u.device.type, enabled=False):  # float32: bf16 would blur a voxel at 40 voxels
-            for k in range(centre.shape[1]):
-                rel = p[None, :, None, :] - centre[:, None, k]  # (B, Q, L, 3)
-                q = torch.einsum("bqld,blad->bqla", rel, axes[:, k]).abs() - half[:, None, k]
-                d = q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
-                best = d if best is None else torch.minimum(best, d)
-        return best
+        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its bounding box
+        (:func:`factory.kinematics.box_reach`, a Warp kernel, float32)."""
+        from factory.kinematics import box_reach
+
+        return box_reach(*boxes, u.float() * self.to_voxels)
 
     def forward(self, x, queries=None):
         kp = self.keypoints(x)
