@@ -41,7 +41,7 @@ from robots.fk import FoldedFK
 from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints", "BoxSweep", "link_boxes", "box_reach"]
+__all__ = ["Keypoints", "BoxPoses", "BoxSweep", "link_boxes", "box_reach"]
 
 
 def _joint_values(x: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
@@ -97,6 +97,62 @@ class Keypoints:
             path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
             pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
+
+
+def _surface(mesh: trimesh.Trimesh, per_link: int) -> trimesh.Trimesh:
+    """What a link's boxes are cut from: its mesh, or for an open mesh cut into several boxes
+    its convex hull (an open mesh's inside, winding number >= 1/2, lies in its hull)."""
+    closed = mesh.is_watertight and mesh.is_winding_consistent
+    return mesh if closed or per_link == 1 else mesh.convex_hull
+
+
+class BoxPoses:
+    """Each link's ``per_link`` boxes (:func:`link_boxes`; one: its bounding box) at ``poses``
+    poses of each motion, by FK in float32 on ``x``'s device: ``(centre, axes, half)``, the
+    boxes' centres ``(B, poses, L * per_link, 3)`` (a link's boxes in a row; a link with fewer
+    repeats its last), unit axes as rows ``(..., 3, 3)`` and half sizes ``(..., 3)``, in voxels
+    of the store's grid about its box's centre (the frame :class:`Keypoints` scales to [-1, 1])."""
+
+    def __init__(self, spec: BuildSpec | dict, poses: int = 5, per_link: int = 1):
+        spec = BuildSpec.from_dict(spec) if isinstance(spec, dict) else spec
+        if poses < 2 or per_link < 1:
+            raise ValueError(f"Expected at least 2 poses and 1 box a link. Got {poses} poses, {per_link} boxes")
+        self.poses, self.per_link = int(poses), int(per_link)
+        r = self._cpu = robot_for(spec, "cpu")
+        centre, half = np.zeros((len(r.meshes), per_link, 3)), np.zeros((len(r.meshes), per_link, 3))
+        for n, m in enumerate(r.meshes):
+            surface = _surface(m, per_link)
+            boxes = link_boxes(surface.vertices, surface.faces, per_link)
+            boxes += boxes[-1:] * (per_link - len(boxes))
+            centre[n] = [(lo + hi) / 2 for lo, hi in boxes]
+            half[n] = [(hi - lo) / 2 for lo, hi in boxes]
+        self._fk = FoldedFK(r, points=centre).to("cpu", torch.float32)
+        g = r.grid
+        self._origin = np.asarray(g.origin, np.float64) + np.asarray(g.shape, np.float64) * g.voxel / 2
+        self._voxel, self.dof, self.boxes = float(g.voxel), r.dof, len(r.meshes) * per_link
+        self._half = torch.tensor(half.reshape(-1, 3) / g.voxel, dtype=torch.float32)
+        self._on = {}
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor):
+        if x.device not in self._on:
+            import copy
+
+            robot = copy.copy(self._cpu).to(x.device, torch.float32)
+            fk = copy.copy(self._fk).to(x.device, torch.float32)
+            lo = torch.tensor(robot.lower, dtype=torch.float32, device=x.device)
+            span = torch.tensor(robot.upper - robot.lower, dtype=torch.float32, device=x.device)
+            origin = torch.tensor(self._origin, dtype=torch.float32, device=x.device)
+            self._on[x.device] = robot, fk, lo, span, origin, self._half.to(x.device)
+        robot, fk, lo, span, origin, half = self._on[x.device]
+        with torch.autocast(x.device.type, enabled=False):
+            q = _joint_values(x, lo, span)
+            path = robot.interpolate(q[:, 0], q[:, 1], self.poses).reshape(-1, self.dof)
+            centre = fk.points(path) - origin  # (N, L, per_link, 3)
+            axes = fk(path)[..., None, :3, :3].transpose(-1, -2).expand(-1, -1, self.per_link, 3, 3)
+            shape = (len(x), self.poses, self.boxes)
+            return (centre.reshape(*shape, 3) / self._voxel, axes.reshape(*shape, 3, 3),
+                    half.expand(*shape, 3))
 
 
 @torch.no_grad()
@@ -210,8 +266,7 @@ class BoxSweep(Generator):
     def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:
         boxes, self._owner = [], []
         for n, m in enumerate(self.robot.meshes):
-            # an open mesh's inside (winding number >= 1/2) lies in its convex hull: cut that
-            surface = m if (m.is_watertight and m.is_winding_consistent) or self.per_link == 1 else m.convex_hull
+            surface = _surface(m, self.per_link)
             for lo, hi in link_boxes(surface.vertices, surface.faces, self.per_link):
                 b = trimesh.creation.box(bounds=np.stack([lo - self.pad, hi + self.pad]))
                 boxes.append((b.vertices, b.faces))

@@ -886,10 +886,10 @@ def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_st
     from robots.model import link_poses
 
     ds = open_dataset(tiny_store)
-    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4, boxes_per_link=1)
     x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(2)) * 2 - 1
     with torch.autocast("cpu", dtype=torch.bfloat16):  # as trained: the geometry stays float32
-        got = model._reach(model._boxes(model.keypoints(x)), model.points).double()  # (B, V, L)
+        got = model._reach(model.boxes(x), model.points).double()  # (B, V, L)
     r = copy.copy(robot_for(ds.spec, "cpu")).to("cpu", torch.float64)
     lo, span = torch.tensor(r.lower), torch.tensor(r.upper - r.lower)
     q = lo + (x.double().view(3, 2, -1) + 1) / 2 * span
@@ -907,6 +907,10 @@ def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_st
     assert got.shape == want.shape == (3, math.prod(g["shape"]), len(r.meshes))
     assert (want <= 0).any() and (want > 0).any()
     torch.testing.assert_close(got, want, rtol=0, atol=2e-3)
+    # a box link cut into up to 4 slabs stays one box (link_boxes), repeated: the same reach
+    four = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4, boxes_per_link=4)
+    assert four.boxes.boxes == 4 * len(r.meshes)
+    torch.testing.assert_close(four._reach(four.boxes(x), four.points).double(), got, rtol=0, atol=1e-5)
 
 
 def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_path):

@@ -26,7 +26,8 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   into a code, and a small MLP per voxel of the code, the Fourier features of the voxel centre
   (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
   training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
-  distance to its bounding box over the keypoints' poses (:meth:`Implicit._reach`), so that
+  distance over the keypoints' poses to its bounding box (``--boxes-per-link``: to the union of
+  ``box``'s boxes; :class:`factory.kinematics.BoxPoses`, :meth:`Implicit._reach`), so that
   each voxel starts from how near the links pass it. Trained on
   :data:`IMPLICIT_QUERIES` voxels a step (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
@@ -65,6 +66,7 @@ CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take 
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
+IMPLICIT_BOXES_PER_LINK = 1  # boxes per link (factory.kinematics.link_boxes) that implicit's reach measures to
 REACH_SCALE = 4.0  # training voxels: implicit's box distances enter as d / this, clamped to [-1, 2]
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
 
@@ -191,24 +193,25 @@ class SweepCache:
 
 class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
-    code (once per sample); each centre's Fourier features, its reach (each link's least box
-    distance over the poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to
-    [-1, 2]) and the code meet in one layer of ``width`` units, then ``depth`` more layers and
-    one logit. The keypoints' grid (the store's) is
-    the grid it is trained on; its box, mapped to [-1, 1]^3 as the keypoints are, is the frame of
-    every grid :meth:`at_grid` asks for. ``forward(x, queries)`` predicts the voxels ``queries``
-    (flat indices) of the current grid, all of them without."""
+    code (once per sample); each centre's Fourier features, its reach (each link's least
+    distance over the poses to its ``boxes``, a :class:`factory.kinematics.BoxPoses` of the
+    keypoints' poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to [-1, 2])
+    and the code meet in one layer of ``width`` units, then ``depth`` more layers and one
+    logit. The keypoints' grid (the store's) is the grid it is trained on; its box, mapped to
+    [-1, 1]^3 as the keypoints are, is the frame of every grid :meth:`at_grid` asks for.
+    ``forward(x, queries)`` predicts the voxels ``queries`` (flat indices) of the current grid,
+    all of them without."""
 
     logits = True
 
-    def __init__(self, in_dim: int, keypoints, hidden=(500, 1000), *, width=128, depth=2):
+    def __init__(self, in_dim: int, keypoints, boxes, hidden=(500, 1000), *, width=128, depth=2):
         super().__init__()
-        self.keypoints = keypoints
+        self.keypoints, self.boxes = keypoints, boxes
         self.encoder = _mlp([in_dim + keypoints.features, *hidden, width], final_relu=False)
         shape, voxel, origin = _grid_fields(keypoints.grid)
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
-        self.links = keypoints.features // (keypoints.poses * 8 * 3)
+        self.links = boxes.boxes // boxes.per_link
         self.reach_in = nn.Linear(self.links, width)
         layers = [nn.ReLU()]
         for _ in range(depth):
@@ -216,7 +219,7 @@ class Implicit(nn.Module):
         self.decoder = nn.Sequential(*layers, nn.Linear(width, 1))
         extent = np.asarray(shape, np.float64) * voxel
         self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
-        # [-1, 1]^3 to training voxels about the box's centre: distances in voxels, angles kept
+        # [-1, 1]^3 to training voxels about the box's centre (the frame of ``boxes``)
         self.register_buffer("to_voxels", torch.tensor(self._half / voxel, dtype=torch.float32), persistent=False)
         self.register_buffer("points", torch.zeros(0, 3), persistent=False)
         self.at_grid(keypoints.grid)
@@ -236,27 +239,20 @@ class Implicit(nn.Module):
         a = u[:, :, None] * self.octaves  # (Q, 3, octaves)
         return torch.cat([u, a.sin().flatten(1), a.cos().flatten(1)], dim=1)
 
-    @torch.no_grad()
-    def _boxes(self, kp: torch.Tensor):
-        """Each pose's link boxes from their corners ``kp`` (the keypoints): centres ``(B, K, L, 3)``,
-        unit axes ``(B, K, L, 3, 3)`` and half sizes ``(B, K, L, 3)``, in training voxels."""
-        c = kp.float().view(len(kp), self.keypoints.poses, self.links, 8, 3) * self.to_voxels
-        edges = c[..., (4, 2, 1), :] - c[..., :1, :]  # corner order (x, y, z bits): x, y, z edges from corner 0
-        size = edges.norm(dim=-1)
-        return c[..., 0, :] + edges.sum(-2) / 2, edges / size.clamp_min(1e-6)[..., None], size / 2
-
     def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
         """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
-        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its bounding box
-        (:func:`factory.kinematics.box_reach`, a Warp kernel, float32)."""
+        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its boxes ``boxes``
+        (:class:`factory.kinematics.BoxPoses` of the motions; :func:`factory.kinematics.box_reach`,
+        a Warp kernel, float32)."""
         from factory.kinematics import box_reach
 
-        return box_reach(*boxes, u.float() * self.to_voxels)
+        d = box_reach(*boxes, u.float() * self.to_voxels)
+        return d.view(*d.shape[:2], self.links, self.boxes.per_link).amin(-1)
 
     def forward(self, x, queries=None):
         kp = self.keypoints(x)
         code = self.encoder(torch.cat([x, kp.to(x.dtype)], dim=1))  # (B, width)
-        boxes = self._boxes(kp)
+        boxes = self.boxes(x)
         points = self.points if queries is None else self.points[queries]
         # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
         step = len(points) if torch.is_grad_enabled() else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
@@ -375,13 +371,13 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
     if name in KEYPOINT_MODELS:
         if spec is None:
             raise ValueError(f"The {name} model needs the store's build spec (its robot's FK)")
-        from factory.kinematics import BoxSweep, Keypoints
+        from factory.kinematics import BoxPoses, BoxSweep, Keypoints
 
         kp = Keypoints(spec, poses or KIN_POSES)
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
-            return Implicit(2 * dof, kp, **kw)
+            return Implicit(2 * dof, kp, BoxPoses(spec, kp.poses, boxes_per_link or IMPLICIT_BOXES_PER_LINK), **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":
