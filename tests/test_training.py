@@ -828,7 +828,7 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     del old["config"]["boxes_per_link"], old["config"]["model_key"]["boxes_per_link"]
     torch.save(old, tmp_path / "old.pt")
     assert load_model(tmp_path / "old.pt")[0]._boxes("cpu").per_link == 1
-    with pytest.raises(ValueError, match="--boxes-per-link is the box model's"):
+    with pytest.raises(ValueError, match="--boxes-per-link is the box and implicit models'"):
         TrainConfig(dataset=tiny_store, model="kin", boxes_per_link=2)
     ds = open_dataset(tiny_store)
     off, scale = normalizer(ds)
