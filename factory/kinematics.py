@@ -5,6 +5,7 @@ network inputs.
     feats = kp(x)                                  # x: (B, 2*dof) normalized (c0, c1)
     boxes = BoxSweep(spec)
     inside = boxes(x)                              # (B, voxels) bool: holds the store's volume
+    d = box_reach(*BoxPoses(spec, poses=17)(x), points)  # (B, Q, links): least box distances
 
 For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
 store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
@@ -14,6 +15,11 @@ expressed in grid coordinates scaled to [-1, 1] over the grid's extent. FK is
 dozen tensor operations per call, so a forward stays cheap on a GPU. ``feats`` is
 ``(B, poses * links * 8 * 3)`` float32. The inputs ``x`` are the training inputs: each joint
 mapped linearly from its limits to [-1, 1] (``training.data``).
+
+:class:`BoxPoses` places each link's boxes (its bounding box, or :func:`link_boxes`' slabs) at
+the poses of each motion, in voxels about the grid's centre; :func:`box_reach` (a Warp kernel)
+gives each box's least signed distance over the poses from query points (``implicit``'s input
+per voxel).
 
 :class:`BoxSweep` is the store's own sweep (its poses, grid, semantics and kernels) with every
 link's mesh replaced by ``per_link`` boxes in the link frame (:func:`link_boxes`; one: the
