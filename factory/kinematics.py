@@ -5,7 +5,7 @@ network inputs.
     feats = kp(x)                                  # x: (B, 2*dof) normalized (c0, c1)
     boxes = BoxSweep(spec)
     inside = boxes(x)                              # (B, voxels) bool: holds the store's volume
-    d = box_reach(*BoxPoses(spec, poses=17)(x), points)  # (B, Q, links): least box distances
+    d = box_reach(*BoxPoses(kp)(x), points)        # (B, Q, links): least box distances
 
 For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
 store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
@@ -97,12 +97,16 @@ class Keypoints:
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        robot, fk, centre, half, lo, span = self._on(x.device)
+        _, fk, centre, half, _, _ = self._on(x.device)
         with torch.autocast(x.device.type, enabled=False):
-            q = _joint_values(x, lo, span)  # (B, 2, dof)
-            path = robot.interpolate(q[:, 0], q[:, 1], self.poses)  # (B, K, dof)
-            pts = fk.points(path.reshape(-1, self.dof))  # (B * K, L, 8, 3)
+            pts = fk.points(self.path(x))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
+
+    def path(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B * poses, dof)`` float32: the ``poses`` poses of each motion, on ``x``'s device."""
+        robot, _, _, _, lo, span = self._on(x.device)
+        q = _joint_values(x, lo, span)  # (B, 2, dof)
+        return robot.interpolate(q[:, 0], q[:, 1], self.poses).reshape(-1, self.dof)  # (B, K, dof) flat
 
 
 def _surface(mesh: trimesh.Trimesh, per_link: int) -> trimesh.Trimesh:
@@ -113,51 +117,44 @@ def _surface(mesh: trimesh.Trimesh, per_link: int) -> trimesh.Trimesh:
 
 
 class BoxPoses:
-    """Each link's ``per_link`` boxes (:func:`link_boxes`; one: its bounding box) at ``poses``
-    poses of each motion, by FK in float32 on ``x``'s device: ``(centre, axes, half)``, the
-    boxes' centres ``(B, poses, L * per_link, 3)`` (a link's boxes in a row; a link with fewer
-    repeats its last), unit axes as rows ``(..., 3, 3)`` and half sizes ``(..., 3)``, in voxels
-    of the store's grid about its box's centre (the frame :class:`Keypoints` scales to [-1, 1])."""
+    """Each link's ``per_link`` boxes (:func:`link_boxes`; one: its bounding box) at the poses
+    of ``keypoints`` (a :class:`Keypoints`: its robot, FK and poses on ``x``'s device, float32):
+    ``(centre, axes, half)``, the boxes' centres ``(B, poses, L * per_link, 3)`` (a link's boxes
+    in a row; a link with fewer repeats its last), unit axes as rows ``(..., 3, 3)`` and half
+    sizes ``(..., 3)``, in voxels of the store's grid about its box's centre (the frame the
+    keypoints scale to [-1, 1])."""
 
-    def __init__(self, spec: BuildSpec | dict, poses: int = 5, per_link: int = 1):
-        spec = BuildSpec.from_dict(spec) if isinstance(spec, dict) else spec
-        if poses < 2 or per_link < 1:
-            raise ValueError(f"Expected at least 2 poses and 1 box a link. Got {poses} poses, {per_link} boxes")
-        self.poses, self.per_link = int(poses), int(per_link)
-        r = self._cpu = robot_for(spec, "cpu")
-        centre, half = np.zeros((len(r.meshes), per_link, 3)), np.zeros((len(r.meshes), per_link, 3))
-        for n, m in enumerate(r.meshes):
+    def __init__(self, keypoints: Keypoints, per_link: int = 1):
+        if per_link < 1:
+            raise ValueError(f"Expected at least 1 box a link. Got {per_link}")
+        self.keypoints, self.per_link = keypoints, int(per_link)
+        meshes = keypoints._cpu.meshes
+        centre, half = np.zeros((len(meshes), per_link, 3)), np.zeros((len(meshes), per_link, 3))
+        for n, m in enumerate(meshes):
             surface = _surface(m, per_link)
             boxes = link_boxes(surface.vertices, surface.faces, per_link)
             boxes += boxes[-1:] * (per_link - len(boxes))
             centre[n] = [(lo + hi) / 2 for lo, hi in boxes]
             half[n] = [(hi - lo) / 2 for lo, hi in boxes]
-        self._fk = FoldedFK(r, points=centre).to("cpu", torch.float32)
-        g = r.grid
-        self._origin = np.asarray(g.origin, np.float64) + np.asarray(g.shape, np.float64) * g.voxel / 2
-        self._voxel, self.dof, self.boxes = float(g.voxel), r.dof, len(r.meshes) * per_link
+        g = keypoints.grid
+        self._voxel, self.boxes = float(g.voxel), len(meshes) * per_link
+        self._centre = torch.tensor(centre, dtype=torch.float32)  # (L, per_link, 3) in the link frames
         self._half = torch.tensor(half.reshape(-1, 3) / g.voxel, dtype=torch.float32)
         self._on = {}
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor):
         if x.device not in self._on:
-            import copy
-
-            robot = copy.copy(self._cpu).to(x.device, torch.float32)
-            fk = copy.copy(self._fk).to(x.device, torch.float32)
-            lo = torch.tensor(robot.lower, dtype=torch.float32, device=x.device)
-            span = torch.tensor(robot.upper - robot.lower, dtype=torch.float32, device=x.device)
-            origin = torch.tensor(self._origin, dtype=torch.float32, device=x.device)
-            self._on[x.device] = robot, fk, lo, span, origin, self._half.to(x.device)
-        robot, fk, lo, span, origin, half = self._on[x.device]
+            self._on[x.device] = self._centre.to(x.device), self._half.to(x.device)
+        centre, half = self._on[x.device]
+        _, fk, origin, _, _, _ = self.keypoints._on(x.device)  # origin: the grid's centre, metres
         with torch.autocast(x.device.type, enabled=False):
-            q = _joint_values(x, lo, span)
-            path = robot.interpolate(q[:, 0], q[:, 1], self.poses).reshape(-1, self.dof)
-            centre = fk.points(path) - origin  # (N, L, per_link, 3)
-            axes = fk(path)[..., None, :3, :3].transpose(-1, -2).expand(-1, -1, self.per_link, 3, 3)
-            shape = (len(x), self.poses, self.boxes)
-            return (centre.reshape(*shape, 3) / self._voxel, axes.reshape(*shape, 3, 3),
+            T = fk(self.keypoints.path(x))  # link poses (N, L, 4, 4): one FK
+            R = T[..., None, :3, :3]
+            world = (R @ centre[..., None]).squeeze(-1) + T[..., None, :3, 3]  # (N, L, per_link, 3)
+            shape = (len(x), self.keypoints.poses, self.boxes)
+            return (((world - origin) / self._voxel).reshape(*shape, 3),
+                    R.transpose(-1, -2).expand(*R.shape[:2], self.per_link, 3, 3).reshape(*shape, 3, 3),
                     half.expand(*shape, 3))
 
 

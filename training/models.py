@@ -377,7 +377,7 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
-            return Implicit(2 * dof, kp, BoxPoses(spec, kp.poses, boxes_per_link or IMPLICIT_BOXES_PER_LINK), **kw)
+            return Implicit(2 * dof, kp, BoxPoses(kp, boxes_per_link or IMPLICIT_BOXES_PER_LINK), **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":

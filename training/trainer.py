@@ -95,7 +95,7 @@ class TrainConfig:
     max_minutes: float | None = None  # wall-clock budget: no step starts after it (several ranks: the epoch ends)
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
-    boxes_per_link: int | None = None  # box: boxes per link in its sweep, implicit: in its reach (None: 4, 1)
+    boxes_per_link: int | None = None  # box: in its sweep, implicit: in its reach (None: the model's default)
     queries: int | None = None      # implicit: voxels a training step asks for (None: IMPLICIT_QUERIES)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
@@ -118,9 +118,10 @@ class TrainConfig:
         if self.model not in KEYPOINT_MODELS and self.poses is not None:
             raise ValueError(f"--poses is the kin, box and implicit models' (keypoints of that many poses); --model is "
                              f"{self.model!r}")
-        if self.model in ("box", "implicit") and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds them
-            object.__setattr__(self, "boxes_per_link", BOX_PER_LINK if self.model == "box" else IMPLICIT_BOXES_PER_LINK)
-        if self.model not in ("box", "implicit") and self.boxes_per_link is not None:
+        per_link = {"box": BOX_PER_LINK, "implicit": IMPLICIT_BOXES_PER_LINK}
+        if self.model in per_link and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds them
+            object.__setattr__(self, "boxes_per_link", per_link[self.model])
+        if self.model not in per_link and self.boxes_per_link is not None:
             raise ValueError(f"--boxes-per-link is the box and implicit models'; --model is {self.model!r}")
         if self.model == "implicit" and self.queries is None:  # recorded: a resume draws the same voxels
             object.__setattr__(self, "queries", IMPLICIT_QUERIES)
