@@ -163,15 +163,19 @@ def box_reach(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor, poin
     """``(B, Q, L)`` float32: each box's least signed distance over the poses from each point
     (:func:`kernels.box_reach`), for boxes of B motions of K poses and L links (``centre``,
     ``half``: ``(B, K, L, 3)``, ``axes``: ``(B, K, L, 3, 3)``, unit axes as rows) and ``points``
-    ``(Q, 3)``, in the same units, all on one device (on CUDA, in its current stream)."""
+    ``(Q, 3)`` (shared by the motions) or ``(B, Q, 3)`` (each motion's own), in the same units,
+    all on one device (on CUDA, in its current stream)."""
     B, K, L = centre.shape[:3]
+    per_motion = points.ndim == 3
+    if per_motion and points.shape[0] != B:
+        raise ValueError(f"Expected points of shape (Q, 3) or ({B}, Q, 3). Got {tuple(points.shape)}")
     c, a, h, p = (t.detach().float().contiguous() for t in (centre, axes, half, points))
-    out = torch.empty(B, p.shape[0], L, dtype=torch.float32, device=c.device)
+    out = torch.empty(B, p.shape[-2], L, dtype=torch.float32, device=c.device)
     if out.numel():
         stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
         _box_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
-                   wp.from_torch(h.view(-1, 3), dtype=wp.vec3), wp.from_torch(p, dtype=wp.vec3),
-                   wp.from_torch(out.view(-1)), poses=K, links=L, stream=stream)
+                   wp.from_torch(h.view(-1, 3), dtype=wp.vec3), wp.from_torch(p.view(-1, 3), dtype=wp.vec3),
+                   wp.from_torch(out.view(-1)), poses=K, links=L, per_motion=per_motion, stream=stream)
     return out
 
 

@@ -441,13 +441,15 @@ def test_closed_surfaces():
     assert _closed_surfaces(v[f.reshape(-1)], np.arange(3 * len(f)).reshape(-1, 3))
 
 
-def _reach_case(seed=0, B=3, K=4, L=2, Q=200):
-    """Random boxes of B motions (K poses, L links) and Q points, and numpy's float64 answer."""
+def _reach_case(seed=0, B=3, K=4, L=2, Q=200, per_motion=False):
+    """Random boxes of B motions (K poses, L links) and Q points (each motion's own Q with
+    ``per_motion``), and numpy's float64 answer."""
     rng = np.random.default_rng(seed)
     R = np.stack([random_pose(rng)[:3, :3] for _ in range(B * K * L)]).reshape(B, K, L, 3, 3)
     centre, half = rng.uniform(-0.3, 0.3, (B, K, L, 3)), rng.uniform(0.02, 0.2, (B, K, L, 3))
-    points = rng.uniform(-0.5, 0.5, (Q, 3))
-    local = np.einsum("bklad,bklqd->bqkla", R, points[None, None, None] - centre[..., None, :])
+    points = rng.uniform(-0.5, 0.5, (B, Q, 3) if per_motion else (Q, 3))
+    each = points[:, None, None] if per_motion else points[None, None, None]
+    local = np.einsum("bklad,bklqd->bqkla", R, each - centre[..., None, :])
     d = np.abs(local) - half[:, None]
     sd = np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)  # (B, Q, K, L)
     return (centre, R, half, points), sd.min(2)
@@ -460,27 +462,34 @@ def _reach_on(device, centre, R, half, points):
     arr = [wp.array(np.ascontiguousarray(a, np.float32).reshape(-1, *shape), dtype=t, device=device)
            for a, shape, t in ((centre, (3,), wp.vec3), (R, (3, 3), wp.mat33), (half, (3,), wp.vec3),
                                (points, (3,), wp.vec3))]
-    out = wp.zeros(centre.shape[0] * len(points) * L, dtype=float, device=device)
-    return box_reach(*arr, out, poses=K, links=L).numpy().reshape(centre.shape[0], len(points), L)
+    Q = points.shape[-2]
+    out = wp.zeros(centre.shape[0] * Q * L, dtype=float, device=device)
+    return box_reach(*arr, out, poses=K, links=L, per_motion=points.ndim == 3).numpy().reshape(-1, Q, L)
 
 
 def test_box_reach_is_the_least_signed_box_distance_over_the_poses():
     """box_reach: per (motion, point, link), the least over the poses of the signed distance
-    to the box (negative inside), against numpy in float64; points inside and outside."""
-    args, want = _reach_case()
-    got = _reach_on("cpu", *args)
-    assert (want < 0).any() and (want > 0).any()
-    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    to the box (negative inside), against numpy in float64; points inside and outside, shared
+    by the motions or each motion's own."""
+    for per_motion in (False, True):
+        args, want = _reach_case(per_motion=per_motion)
+        got = _reach_on("cpu", *args)
+        assert (want < 0).any() and (want > 0).any()
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
     from kernels import box_reach
 
     vec = wp.zeros(12, dtype=wp.vec3)  # 2 motions of 3 poses and 2 links; 5 points
     with pytest.raises(ValueError, match="Expected out of 20 floats. Got 7"):
         box_reach(vec, wp.zeros(12, dtype=wp.mat33), vec, wp.zeros(5, dtype=wp.vec3), wp.zeros(7, dtype=float),
                   poses=3, links=2)
+    with pytest.raises(ValueError, match="Expected points of 2 motions, the same count each. Got 5 points"):
+        box_reach(vec, wp.zeros(12, dtype=wp.mat33), vec, wp.zeros(5, dtype=wp.vec3), wp.zeros(20, dtype=float),
+                  poses=3, links=2, per_motion=True)
 
 
 def test_box_reach_on_cuda_equals_cpu():
     if not wp.get_cuda_device_count():
         pytest.skip("no CUDA device")
-    args, want = _reach_case(seed=1, B=8, K=17, L=7, Q=3000)
-    np.testing.assert_allclose(_reach_on("cuda:0", *args), _reach_on("cpu", *args), rtol=0, atol=1e-6)
+    for per_motion in (False, True):
+        args, want = _reach_case(seed=1, B=8, K=17, L=7, Q=3000, per_motion=per_motion)
+        np.testing.assert_allclose(_reach_on("cuda:0", *args), _reach_on("cpu", *args), rtol=0, atol=1e-6)

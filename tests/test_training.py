@@ -2,6 +2,7 @@
 sample is trained on, resume equals an uninterrupted run, DDP (gloo) equals the data split."""
 
 import csv
+import itertools
 import json
 import math
 from pathlib import Path
@@ -858,6 +859,8 @@ def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store)
         idx = torch.tensor([0, 7, 7, X * Y * Z - 1, 123])
         torch.testing.assert_close(model(x, idx), full[:, idx])
         torch.testing.assert_close(model(x, torch.arange(X * Y * Z)), full)
+        own = torch.randint(X * Y * Z, (5, 9), generator=torch.Generator().manual_seed(1))  # each sample its own
+        torch.testing.assert_close(model(x, own), full.gather(1, own), rtol=1e-5, atol=1e-5)
         lo, shape = (2, 3, 1), (4, 5, 3)
         block = {"shape": list(shape), "voxel": g["voxel"],
                  "origin": [o + i * g["voxel"] for o, i in zip(g["origin"], lo)]}
@@ -873,6 +876,37 @@ def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store)
 
     flat = _octaves((1, 100, 100))  # planar's grid: one voxel across x, pi .. 16 pi along y and z
     assert torch.equal(flat > 0, torch.tensor([[True] + [False] * 4, [True] * 5, [True] * 5]))
+
+
+def test_near_surface_queries_draw_their_share_by_the_surface():
+    """implicit's training voxels: the first IMPLICIT_NEAR_SURFACE of each sample's lie within
+    one voxel (26 neighbours) of a voxel of the other value, by a loop over the neighbours; the
+    rest are uniform over the grid (far voxels among them); a sample with no surface draws in
+    range; the same generator seed draws the same voxels."""
+    from training.models import IMPLICIT_NEAR_SURFACE
+    from training.trainer import near_surface_queries
+
+    shape = (6, 7, 5)
+    i, j, k = np.meshgrid(*[np.arange(n) for n in shape], indexing="ij")
+    y = np.stack([(i - 2) ** 2 + (j - 3) ** 2 + (k - 2) ** 2 <= r * r for r in (1.5, 2.5, 0)]).astype(np.float32)
+    y[2] = 0  # no surface
+    near = np.zeros_like(y, dtype=bool)
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        lo = [max(0, -o) for o in d]
+        hi = [n - max(0, o) for n, o in zip(shape, d)]
+        here = (slice(None), *[slice(a, b) for a, b in zip(lo, hi)])
+        there = (slice(None), *[slice(a + o, b + o) for a, b, o in zip(lo, hi, d)])
+        near[here] |= y[here] != y[there]
+    near = near.reshape(3, -1)
+    draw = lambda: near_surface_queries(torch.from_numpy(y).view(3, -1), shape, 400,  # noqa: E731
+                                        torch.Generator().manual_seed(5))
+    idx = draw()
+    k = round(400 * IMPLICIT_NEAR_SURFACE)
+    assert idx.shape == (3, 400) and 0 < k < 400
+    assert ((idx >= 0) & (idx < math.prod(shape))).all()
+    for b in (0, 1):
+        assert near[b][idx[b, :k].numpy()].all() and not near[b][idx[b, k:].numpy()].all()
+    assert torch.equal(idx, draw())
 
 
 def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_store):
@@ -927,7 +961,7 @@ def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_pa
     from training.compare import VARIANTS
     from training.data import DeviceSplit
     from training.evaluate import evaluate, load_model
-    from training.models import IMPLICIT_QUERIES, probabilities
+    from training.models import IMPLICIT_NEAR_SURFACE, IMPLICIT_QUERIES, probabilities
 
     urdf = tmp_path / "tiny.urdf"
     urdf.write_text(TINY_URDF)
@@ -950,6 +984,11 @@ def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_pa
     assert ck["config"]["queries"] == 256 and TrainConfig(dataset=store, model="implicit").queries == IMPLICIT_QUERIES
     with pytest.raises(ValueError, match="--queries is the implicit model's"):
         TrainConfig(dataset=store, model="kin", queries=256)
+    assert ck["config"]["near_surface"] == IMPLICIT_NEAR_SURFACE
+    with pytest.raises(ValueError, match="--near-surface is the implicit model's"):
+        TrainConfig(dataset=store, model="kin", near_surface=0.5)
+    with pytest.raises(ValueError, match=r"Expected --near-surface in \[0, 1\]. Got 1.5"):
+        TrainConfig(dataset=store, model="implicit", near_surface=1.5)
     counts = ThresholdCounts()
     big = DeviceSplit(store, "eval", "cpu").batches(64)
     for (x, y, _), (xs, ys, _) in zip(big, DeviceSplit(small, "eval", "cpu").batches(64)):

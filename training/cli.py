@@ -15,7 +15,8 @@ def _cmd_train(a):
 
     recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
-                                        "warmup", "decay_epochs", "amp", "poses", "boxes_per_link", "queries")
+                                        "warmup", "decay_epochs", "amp", "poses", "boxes_per_link", "queries",
+                                        "near_surface")
              if getattr(a, k) is not None}
     model = a.model or recipe.get("model", "paper")
     cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
@@ -227,7 +228,10 @@ def _add_model_shape(t) -> None:
                    help="box, implicit: boxes per link in its sweep or reach, slabs of the link's box "
                         "shrunk to its surface (default: box 4, implicit 1; more: tighter, slower)")
     t.add_argument("--queries", type=int, default=None,
-                   help="implicit: voxels a training step asks for, the same for the batch (default: 4096)")
+                   help="implicit: voxels a training step asks of each sample (default: 4096)")
+    t.add_argument("--near-surface", type=float, default=None,
+                   help="implicit: the fraction of those drawn within a voxel of the sample's surface, "
+                        "the rest uniform over the grid (default: 0.5)")
 
 
 def _add_evaluate(sub) -> None:

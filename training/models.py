@@ -29,7 +29,8 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   distance over the keypoints' poses to its bounding box (``--boxes-per-link``: to the union of
   ``box``'s boxes; :class:`factory.kinematics.BoxPoses`, :meth:`Implicit._reach`), so that
   each voxel starts from how near the links pass it. Trained on
-  :data:`IMPLICIT_QUERIES` voxels a step (the trainer draws them, ``--queries``); asked for any
+  :data:`IMPLICIT_QUERIES` voxels of each sample a step, :data:`IMPLICIT_NEAR_SURFACE` of them
+  within a voxel of its surface (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
   at kuka80. Across resolutions only ``center`` stores hold the same function (a voxel centre
   inside the robot); an ``overlap`` voxel's answer depends on its width.
@@ -54,7 +55,7 @@ from .options import MODELS
 
 __all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "Implicit", "Refined", "refinement",
            "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK",
-           "IMPLICIT_QUERIES"]
+           "IMPLICIT_QUERIES", "IMPLICIT_NEAR_SURFACE"]
 
 KEYPOINT_MODELS = ("kin", "box", "implicit")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
@@ -64,7 +65,8 @@ BOX_PER_LINK = 4  # boxes per link in ``box``'s sweep (factory.kinematics.link_b
 BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link field took
 CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take (SweepCache)
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
-IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for (the same for every sample of the batch)
+IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample its own
+IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 IMPLICIT_BOXES_PER_LINK = 1  # boxes per link (factory.kinematics.link_boxes) that implicit's reach measures to
 REACH_SCALE = 4.0  # training voxels: implicit's box distances enter as d / this, clamped to [-1, 2]
@@ -236,12 +238,13 @@ class Implicit(nn.Module):
         return self
 
     def _features(self, u: torch.Tensor) -> torch.Tensor:
-        a = u[:, :, None] * self.octaves  # (Q, 3, octaves)
-        return torch.cat([u, a.sin().flatten(1), a.cos().flatten(1)], dim=1)
+        a = u[..., None] * self.octaves  # (..., 3, octaves)
+        return torch.cat([u, a.sin().flatten(-2), a.cos().flatten(-2)], dim=-1)
 
     def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
         """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
-        poses from the points ``u`` (``(Q, 3)``, the [-1, 1]^3 frame) to its boxes ``boxes``
+        poses from the points ``u`` (``(Q, 3)`` or each motion's ``(B, Q, 3)``, the [-1, 1]^3
+        frame) to its boxes ``boxes``
         (:class:`factory.kinematics.BoxPoses` of the motions; :func:`factory.kinematics.box_reach`,
         a Warp kernel, float32)."""
         from factory.kinematics import box_reach
@@ -253,13 +256,15 @@ class Implicit(nn.Module):
         kp = self.keypoints(x)
         code = self.encoder(torch.cat([x, kp.to(x.dtype)], dim=1))  # (B, width)
         boxes = self.boxes(x)
-        points = self.points if queries is None else self.points[queries]
+        points = self.points if queries is None else self.points[queries]  # (Q, 3), or (B, Q, 3): a sample's own
         # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
-        step = len(points) if torch.is_grad_enabled() else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
+        whole = torch.is_grad_enabled() or points.ndim == 3
+        step = len(points) if whole else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
         out = []
-        for p in points.split(step):
+        for p in (points,) if whole else points.split(step):
             reach = (self._reach(boxes, p) / REACH_SCALE).clamp(-1, 2).to(code.dtype)
-            h = code[:, None, :] + self.point_in(self._features(p))[None] + self.reach_in(reach)
+            at = self.point_in(self._features(p))
+            h = code[:, None, :] + (at if at.ndim == 3 else at[None]) + self.reach_in(reach)
             out.append(self.decoder(h).squeeze(-1))
         return torch.cat(out, dim=1)
 

@@ -43,6 +43,7 @@ from .models import (
     BOX_LEGACY_PER_LINK,
     BOX_PER_LINK,
     IMPLICIT_BOXES_PER_LINK,
+    IMPLICIT_NEAR_SURFACE,
     IMPLICIT_QUERIES,
     KEYPOINT_MODELS,
     KIN_LEGACY_POSES,
@@ -59,7 +60,7 @@ log = logging.getLogger(__name__)
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
                "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None,
-               "boxes_per_link": None, "queries": None}
+               "boxes_per_link": None, "queries": None, "near_surface": None}
 
 
 def _stored_key(key: dict) -> dict:
@@ -97,6 +98,7 @@ class TrainConfig:
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
     boxes_per_link: int | None = None  # box: in its sweep, implicit: in its reach (None: the model's default)
     queries: int | None = None      # implicit: voxels a training step asks for (None: IMPLICIT_QUERIES)
+    near_surface: float | None = None  # implicit: of them, drawn by the surface (None: IMPLICIT_NEAR_SURFACE)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
@@ -123,10 +125,13 @@ class TrainConfig:
             object.__setattr__(self, "boxes_per_link", per_link[self.model])
         if self.model not in per_link and self.boxes_per_link is not None:
             raise ValueError(f"--boxes-per-link is the box and implicit models'; --model is {self.model!r}")
-        if self.model == "implicit" and self.queries is None:  # recorded: a resume draws the same voxels
-            object.__setattr__(self, "queries", IMPLICIT_QUERIES)
-        if self.model != "implicit" and self.queries is not None:
-            raise ValueError(f"--queries is the implicit model's; --model is {self.model!r}")
+        for name, default in (("queries", IMPLICIT_QUERIES), ("near_surface", IMPLICIT_NEAR_SURFACE)):
+            if self.model == "implicit" and getattr(self, name) is None:  # recorded: a resume draws the same voxels
+                object.__setattr__(self, name, default)
+            if self.model != "implicit" and getattr(self, name) is not None:
+                raise ValueError(f"--{name.replace('_', '-')} is the implicit model's; --model is {self.model!r}")
+        if self.near_surface is not None and not 0 <= self.near_surface <= 1:
+            raise ValueError(f"Expected --near-surface in [0, 1]. Got {self.near_surface}")
         if self.queries is not None and self.queries < 1:
             raise ValueError(f"Expected --queries >= 1. Got {self.queries}")
         if self.boxes_per_link is not None and self.boxes_per_link < 1:
@@ -417,14 +422,28 @@ def _forward(net, x, rows):
 
 
 def _train_pair(cfg: TrainConfig, net, x, y, rows, step: int):
-    """(output, target) of a training step. implicit learns from ``cfg.queries`` voxels a step,
-    the same for the batch, drawn from (seed, step) alone, so a resumed run draws the same ones;
-    the other models answer every voxel."""
+    """(output, target) of a training step. implicit learns from ``cfg.queries`` voxels of each
+    sample a step (:func:`near_surface_queries`), drawn from (seed, step) and the targets alone,
+    so a resumed run draws the same ones; the other models answer every voxel."""
     if not cfg.queries:
         return _forward(net, x, rows), y
-    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-    index = torch.randint(y.shape[1], (cfg.queries,), generator=g).to(y.device)
-    return net(x, index), y[:, index]
+    g = torch.Generator(y.device).manual_seed(cfg.seed * 1_000_003 + step)
+    index = near_surface_queries(y, getattr(net, "module", net).grid_shape, cfg.queries, g, cfg.near_surface)
+    return net(x, index), y.gather(1, index)
+
+
+def near_surface_queries(y: torch.Tensor, grid_shape, count: int, generator: torch.Generator,
+                         near: float = IMPLICIT_NEAR_SURFACE) -> torch.Tensor:
+    """``(B, count)`` voxel indices for each sample of targets ``y`` ``(B, voxels)``: a fraction
+    ``near`` of them drawn among the voxels within one voxel (of 26 neighbours) of a voxel of the
+    other value, the rest uniform over the grid (a sample with no surface draws all uniform)."""
+    B = len(y)
+    v = y.view(B, 1, *grid_shape).float()
+    surface = (F.max_pool3d(v, 3, 1, 1) != -F.max_pool3d(-v, 3, 1, 1)).view(B, -1)
+    k = round(count * near)
+    drawn = torch.multinomial(surface.float() + 1e-6, k, replacement=True, generator=generator) if k else None
+    uniform = torch.randint(y.shape[1], (B, count - k), generator=generator, device=y.device)
+    return uniform if drawn is None else torch.cat([drawn, uniform], dim=1)
 
 
 def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0,
