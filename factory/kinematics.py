@@ -6,6 +6,9 @@ network inputs.
     boxes = BoxSweep(spec)
     inside = boxes(x)                              # (B, voxels) bool: holds the store's volume
     d = box_reach(*BoxPoses(kp)(x), points)        # (B, Q, links): least box distances
+    placed = BoxPoses(kp)
+    c, axes, _ = placed(x)
+    d = field_reach(c, axes, points, placed.fields(x.device))  # least mesh distances
 
 For each of ``poses`` evenly spaced poses of the motion c0 -> c1 (the same interpolation the
 store's volumes were swept along: the joint-space line, or the closed loop's IK path), the
@@ -18,8 +21,9 @@ mapped linearly from its limits to [-1, 1] (``training.data``).
 
 :class:`BoxPoses` places each link's boxes (its bounding box, or :func:`link_boxes`' slabs) at
 the poses of each motion, in voxels about the grid's centre; :func:`box_reach` (a Warp kernel)
-gives each box's least signed distance over the poses from query points (``implicit``'s input
-per voxel).
+gives each box's least signed distance over the poses from query points; :func:`field_reach`
+each link mesh's, from the links' distance fields (:meth:`BoxPoses.fields`: the meshes' signed
+distances on a grid in each bounding box's frame): ``implicit``'s input per voxel.
 
 :class:`BoxSweep` is the store's own sweep (its poses, grid, semantics and kernels) with every
 link's mesh replaced by ``per_link`` boxes in the link frame (:func:`link_boxes`; one: the
@@ -41,13 +45,18 @@ import torch
 import trimesh
 import warp as wp
 
+from kernels import Fields, LinkMeshes, signed_distance
 from kernels import box_reach as _box_reach
+from kernels import field_reach as _field_reach
 from robots.fk import FoldedFK
 
 from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints", "BoxPoses", "BoxSweep", "link_boxes", "box_reach"]
+__all__ = ["Keypoints", "BoxPoses", "BoxSweep", "link_boxes", "box_reach", "field_reach"]
+
+FIELD_CELLS = 24  # nodes along a link's longest side in its distance field (BoxPoses.fields)
+FIELD_MARGIN = 1.0  # voxels the field's grid extends past the link's bounding box
 
 
 def _joint_values(x: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
@@ -140,7 +149,30 @@ class BoxPoses:
         self._voxel, self.boxes = float(g.voxel), len(meshes) * per_link
         self._centre = torch.tensor(centre, dtype=torch.float32)  # (L, per_link, 3) in the link frames
         self._half = torch.tensor(half.reshape(-1, 3) / g.voxel, dtype=torch.float32)
-        self._on = {}
+        self._on, self._grids, self._fields = {}, {}, {}
+
+    def fields(self, device, cells: int = FIELD_CELLS, margin: float = FIELD_MARGIN) -> Fields:
+        """Each link's signed distance to its mesh (``kernels.signed_distance``: negative inside,
+        by the sweeps' inside test), in voxels, on a node grid over its bounding box grown by
+        ``margin`` voxels, ``cells`` nodes along its longest side, in its box's frame (what
+        :func:`field_reach` puts a point in): ``kernels.Fields`` on ``device``, built once (on
+        the CPU) a device. One box a link."""
+        if self.per_link != 1:
+            raise ValueError(f"Expected one box a link for the links' distance fields. Got {self.per_link}")
+        shape = (int(cells), float(margin))
+        if shape not in self._grids:
+            meshes = self.keypoints._cpu.meshes
+            lm, grids = LinkMeshes([(m.vertices, m.faces) for m in meshes]), []
+            for n in range(len(meshes)):
+                h = self._half[n].double().numpy() + margin
+                dims = np.maximum(np.ceil((cells - 1) * h / h.max()).astype(int) + 1, 2)
+                r = np.stack(np.meshgrid(*[np.linspace(-h[d], h[d], dims[d]) for d in range(3)], indexing="ij"), -1)
+                d = signed_distance(lm, n, self._centre[n, 0].double().numpy() + r.reshape(-1, 3) * self._voxel)
+                grids.append((-h, h, d.reshape(*dims) / self._voxel))
+            self._grids[shape] = grids
+        if (str(device), shape) not in self._fields:
+            self._fields[(str(device), shape)] = Fields(self._grids[shape], device=str(device))
+        return self._fields[(str(device), shape)]
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor):
@@ -176,6 +208,25 @@ def box_reach(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor, poin
         _box_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
                    wp.from_torch(h.view(-1, 3), dtype=wp.vec3), wp.from_torch(p.view(-1, 3), dtype=wp.vec3),
                    wp.from_torch(out.view(-1)), poses=K, links=L, per_motion=per_motion, stream=stream)
+    return out
+
+
+@torch.no_grad()
+def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, fields: Fields) -> torch.Tensor:
+    """:func:`box_reach` to the links' meshes: ``(B, Q, L)`` float32, each link's least signed
+    distance over the poses from each point, by its distance field (``fields``: one a link,
+    :meth:`BoxPoses.fields`; :func:`kernels.field_reach`)."""
+    B, K, L = centre.shape[:3]
+    per_motion = points.ndim == 3
+    if per_motion and points.shape[0] != B:
+        raise ValueError(f"Expected points of shape (Q, 3) or ({B}, Q, 3). Got {tuple(points.shape)}")
+    c, a, p = (t.detach().float().contiguous() for t in (centre, axes, points))
+    out = torch.empty(B, p.shape[-2], L, dtype=torch.float32, device=c.device)
+    if out.numel():
+        stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
+        _field_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
+                     wp.from_torch(p.view(-1, 3), dtype=wp.vec3), wp.from_torch(out.view(-1)), fields, poses=K,
+                     per_motion=per_motion, stream=stream)
     return out
 
 

@@ -8,7 +8,7 @@ Imports only Warp and numpy: it knows no other project package.
 
 from .grid import Grid
 from .occupancy import LAYOUTS, SEMANTICS, LinkMeshes, pack_bits, preload, swept_occupancy, unpack_bits
-from .reach import box_reach
+from .reach import Fields, box_reach, field_reach, signed_distance
 
-__all__ = ["Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "box_reach", "pack_bits", "preload", "swept_occupancy",
-           "unpack_bits"]
+__all__ = ["Fields", "Grid", "LAYOUTS", "LinkMeshes", "SEMANTICS", "box_reach", "field_reach", "pack_bits",
+           "preload", "signed_distance", "swept_occupancy", "unpack_bits"]

@@ -1,6 +1,8 @@
-"""Each link's least signed distance over a motion's poses from query points to its box.
+"""Each link's least signed distance over a motion's poses from query points to its box or mesh.
 
-    box_reach(centre, axes, half, points, out, poses=K, links=L)   # Warp arrays
+    box_reach(centre, axes, half, points, out, poses=K, links=L)      # Warp arrays
+    field_reach(centre, axes, points, out, Fields(grids), poses=K)    # to the meshes
+    d = signed_distance(LinkMeshes(links), link, points)              # numpy, the link's frame
 
 For B motions of ``poses`` poses and ``links`` boxes (a pose's box: its centre, its three unit
 axes as the rows of a ``mat33``, its half sizes, all flat in (sample, pose, link) order) and
@@ -8,16 +10,22 @@ Q points (shared by the motions, or ``per_motion``: Q of each motion's own, B * 
 ``out[b, q, l]`` is the least over the poses of the signed distance from point q (of motion
 b's) to box l of motion b (negative inside: minus the distance to the nearest face). One thread
 per (sample, point, link), looping over the poses: nothing of size B x Q x L x poses is
-stored. Its own Warp module, with the package's module options.
+stored. ``field_reach`` does the same with each link's distance field (:class:`Fields`: values
+on a node grid in the frame ``axes * (p - centre)`` puts a point in, trilinear, and outside the
+grid the nearest grid point's value plus the way there), such as a mesh's signed distances
+from :func:`signed_distance` (negative inside by the generalized winding number, the sweeps'
+inside test). Its own Warp module, with the package's module options.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from ._warp import MODULE_OPTIONS
+from .occupancy import LinkMeshes, _winding_number
 
-__all__ = ["box_reach"]
+__all__ = ["Fields", "box_reach", "field_reach", "signed_distance"]
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -50,6 +58,57 @@ def least_box_distance(
     out[tid] = best
 
 
+@wp.func
+def _field_at(values: wp.array(dtype=float), start: int, dims: wp.vec3i, lo: wp.vec3, step: wp.vec3, r: wp.vec3):
+    """A link's distance field at ``r`` (its frame): trilinear between its nodes within its box,
+    the nearest box point's value plus the way there outside it."""
+    c = wp.vec3(0.0, 0.0, 0.0)
+    f = wp.vec3(0.0, 0.0, 0.0)
+    i = wp.vec3i(0, 0, 0)
+    for a in range(3):
+        hi = lo[a] + step[a] * float(dims[a] - 1)
+        c[a] = wp.clamp(r[a], lo[a], hi)
+        t = (c[a] - lo[a]) / step[a]
+        i[a] = wp.clamp(int(wp.floor(t)), 0, dims[a] - 2)
+        f[a] = t - float(i[a])
+    v = float(0.0)
+    for corner in range(8):
+        di = corner / 4
+        dj = (corner / 2) % 2
+        dk = corner % 2
+        w = wp.where(di == 1, f[0], 1.0 - f[0]) * wp.where(dj == 1, f[1], 1.0 - f[1])
+        w *= wp.where(dk == 1, f[2], 1.0 - f[2])
+        v += w * values[start + ((i[0] + di) * dims[1] + i[1] + dj) * dims[2] + i[2] + dk]
+    return v + wp.length(r - c)
+
+
+@wp.kernel
+def least_field_distance(
+    centre: wp.array(dtype=wp.vec3),
+    axes: wp.array(dtype=wp.mat33),
+    points: wp.array(dtype=wp.vec3),
+    count: int,
+    stride: int,
+    poses: int,
+    links: int,
+    values: wp.array(dtype=float),
+    start: wp.array(dtype=int),
+    dims: wp.array(dtype=wp.vec3i),
+    lo: wp.array(dtype=wp.vec3),
+    step: wp.array(dtype=wp.vec3),
+    out: wp.array(dtype=float),
+):
+    tid = wp.tid()
+    link = tid % links
+    b = tid / (links * count)
+    p = points[b * stride + (tid / links) % count]
+    best = float(1.0e30)
+    for k in range(poses):
+        i = (b * poses + k) * links + link
+        best = wp.min(best, _field_at(values, start[link], dims[link], lo[link], step[link], axes[i] * (p - centre[i])))
+    out[tid] = best
+
+
 def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array, out: wp.array, *,
               poses: int, links: int, per_motion: bool = False, stream=None) -> wp.array:
     """Fill ``out`` (B * Q * links floats, (sample, point, link) order) from boxes of B motions
@@ -72,4 +131,81 @@ def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array
         stride = count if per_motion else 0
         wp.launch(least_box_distance, dim=dim, inputs=[centre, axes, half, points, count, stride, poses, links],
                   outputs=[out], device=centre.device, stream=stream)
+    return out
+
+
+@wp.kernel
+def signed_distances(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), out: wp.array(dtype=float)):
+    tid = wp.tid()
+    p = points[tid]
+    q = wp.mesh_query_point_no_sign(mesh, p, 1.0e6)
+    d = float(1.0e6)
+    if q.result:
+        d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+    if _winding_number(mesh, p, 2.0) > 0.5:  # inside, as the sweeps decide it
+        d = -d
+    out[tid] = d
+
+
+def signed_distance(meshes: LinkMeshes, link: int, points) -> np.ndarray:
+    """``(N,)`` float32: the signed distance from ``points`` ``(N, 3)`` (the link's frame) to
+    link ``link`` of ``meshes``: to its surface, negative inside (the generalized winding number
+    above 1/2, the sweeps' inside test), on the meshes' device."""
+    p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=meshes.device)
+    out = wp.empty(p.shape[0], dtype=float, device=meshes.device)
+    if p.shape[0]:
+        wp.launch(signed_distances, dim=p.shape[0], inputs=[meshes.meshes[link].id, p], outputs=[out],
+                  device=meshes.device)
+    return out.numpy()
+
+
+class Fields:
+    """Links' distance fields on a device: link l's values on a node grid ``dims[l]`` from
+    ``lo[l]`` to ``hi[l]`` (its frame; C order), from ``grids``: ``(lo (3,), hi (3,), values (D, H, W))``
+    a link, at least 2 nodes an axis. What :func:`field_reach` samples."""
+
+    def __init__(self, grids, device: str = "cpu"):
+        lo, step, dims, start, flat, n = [], [], [], [], [], 0
+        for a, b, v in grids:
+            v = np.asarray(v, np.float32)
+            if v.ndim != 3 or min(v.shape) < 2:
+                raise ValueError(f"Expected a field of at least 2 nodes an axis. Got shape {v.shape}")
+            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+            lo.append(a)
+            step.append((b - a) / (np.asarray(v.shape) - 1))
+            dims.append(v.shape)
+            start.append(n)
+            flat.append(v.reshape(-1))
+            n += v.size
+        self.links, self.device = len(grids), str(wp.get_device(device))
+        self.values = wp.array(np.concatenate(flat), dtype=float, device=self.device)
+        self.start = wp.array(np.array(start, np.int32), dtype=int, device=self.device)
+        self.dims = wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=self.device)
+        self.lo = wp.array(np.array(lo, np.float32), dtype=wp.vec3, device=self.device)
+        self.step = wp.array(np.array(step, np.float32), dtype=wp.vec3, device=self.device)
+
+
+def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.array, fields: Fields, *,
+                poses: int, per_motion: bool = False, stream=None) -> wp.array:
+    """:func:`box_reach` with each link's distance field (``fields``, one a link, in the frame
+    ``axes[i] * (p - centre[i])`` puts a point in) instead of its box's distance: ``out[b, q, l]``
+    the least over the poses of link l's field at point q (of motion b's)."""
+    links = fields.links
+    n = centre.shape[0]
+    if n % (poses * links) or axes.shape[0] != n:
+        raise ValueError(f"Expected B * {poses} * {links} poses in centre and axes. Got {centre.shape[0]}, "
+                         f"{axes.shape[0]}")
+    motions, count = n // (poses * links), points.shape[0]
+    if per_motion:
+        if count and (not motions or count % motions):
+            raise ValueError(f"Expected points of {motions} motions, the same count each. Got {count} points")
+        count = count // motions if motions else 0
+    dim = motions * count * links
+    if out.shape[0] != dim:
+        raise ValueError(f"Expected out of {dim} floats. Got {out.shape[0]}")
+    if dim:
+        f = fields
+        wp.launch(least_field_distance, dim=dim,
+                  inputs=[centre, axes, points, count, count if per_motion else 0, poses, links, f.values, f.start,
+                          f.dims, f.lo, f.step], outputs=[out], device=centre.device, stream=stream)
     return out

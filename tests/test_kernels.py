@@ -487,9 +487,75 @@ def test_box_reach_is_the_least_signed_box_distance_over_the_poses():
                   poses=3, links=2, per_motion=True)
 
 
-def test_box_reach_on_cuda_equals_cpu():
+def _field_case(seed=0, B=2, K=3, L=2, Q=150, per_motion=False):
+    """Random fields (one a link), poses of B motions (K poses, L links) and Q points, and the
+    answer by scipy's trilinear interpolation: at the point clamped into the field's box, plus
+    the way there."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    rng = np.random.default_rng(seed)
+    grids = []
+    for _ in range(L):
+        lo, hi = -rng.uniform(0.1, 0.3, 3), rng.uniform(0.1, 0.3, 3)
+        grids.append((lo, hi, rng.uniform(-1, 1, tuple(rng.integers(2, 7, 3)))))
+    R = np.stack([random_pose(rng)[:3, :3] for _ in range(B * K * L)]).reshape(B, K, L, 3, 3)
+    centre = rng.uniform(-0.2, 0.2, (B, K, L, 3))
+    points = rng.uniform(-0.6, 0.6, (B, Q, 3) if per_motion else (Q, 3))
+    each = points[:, None, None] if per_motion else points[None, None, None]
+    local = np.einsum("bklad,bklqd->bqkla", R, each - centre[..., None, :])  # (B, Q, K, L, 3)
+    want = np.empty(local.shape[:-1])
+    for n, (lo, hi, v) in enumerate(grids):
+        f = RegularGridInterpolator([np.linspace(lo[d], hi[d], v.shape[d]) for d in range(3)], v)
+        r = local[..., n, :]
+        c = np.clip(r, lo, hi)
+        want[..., n] = f(c.reshape(-1, 3)).reshape(c.shape[:-1]) + np.linalg.norm(r - c, axis=-1)
+    return grids, (centre, R, points), want.min(2)
+
+
+def _field_on(device, grids, centre, R, points):
+    from kernels import Fields, field_reach
+
+    K, L = centre.shape[1:3]
+    arr = [wp.array(np.ascontiguousarray(a, np.float32).reshape(-1, *shape), dtype=t, device=device)
+           for a, shape, t in ((centre, (3,), wp.vec3), (R, (3, 3), wp.mat33), (points, (3,), wp.vec3))]
+    Q = points.shape[-2]
+    out = wp.zeros(centre.shape[0] * Q * L, dtype=float, device=device)
+    return field_reach(*arr, out, Fields(grids, device), poses=K,
+                       per_motion=points.ndim == 3).numpy().reshape(-1, Q, L)
+
+
+def test_field_reach_is_the_least_trilinear_field_value_over_the_poses():
+    """field_reach: per (motion, point, link), the least over the poses of the link's field at
+    the point in its frame (trilinear within the field's box, the clamped point's value plus
+    the way there outside), against scipy in float64; shared points and each motion's own."""
+    for per_motion in (False, True):
+        grids, args, want = _field_case(per_motion=per_motion)
+        np.testing.assert_allclose(_field_on("cpu", grids, *args), want, rtol=0, atol=2e-5)
+    from kernels import Fields
+
+    with pytest.raises(ValueError, match="Expected a field of at least 2 nodes an axis. Got shape"):
+        Fields([(np.zeros(3), np.ones(3), np.zeros((2, 1, 2)))])
+
+
+def test_signed_distance_of_a_sphere():
+    """kernels.signed_distance: the distance to the mesh, negative inside, against a sphere's
+    |p| - r within its facets' depth."""
+    from kernels import LinkMeshes, signed_distance
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    p = np.random.default_rng(0).uniform(-1, 1, (2000, 3))
+    d = signed_distance(LinkMeshes([(s.vertices, s.faces)]), 0, p)
+    want = np.linalg.norm(p, axis=1) - 0.5
+    assert (want < -0.01).sum() > 100 and (want > 0.01).sum() > 100
+    np.testing.assert_allclose(d, want, rtol=0, atol=3e-3)  # the facets lie up to 2.3 mm inside the sphere
+
+
+def test_box_and_field_reach_on_cuda_equal_cpu():
     if not wp.get_cuda_device_count():
         pytest.skip("no CUDA device")
     for per_motion in (False, True):
         args, want = _reach_case(seed=1, B=8, K=17, L=7, Q=3000, per_motion=per_motion)
         np.testing.assert_allclose(_reach_on("cuda:0", *args), _reach_on("cpu", *args), rtol=0, atol=1e-6)
+        grids, args, want = _field_case(seed=1, B=8, K=17, L=7, Q=3000, per_motion=per_motion)
+        np.testing.assert_allclose(_field_on("cuda:0", grids, *args), _field_on("cpu", grids, *args), rtol=0,
+                                   atol=1e-5)

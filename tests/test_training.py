@@ -829,7 +829,7 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     del old["config"]["boxes_per_link"], old["config"]["model_key"]["boxes_per_link"]
     torch.save(old, tmp_path / "old.pt")
     assert load_model(tmp_path / "old.pt")[0]._boxes("cpu").per_link == 1
-    with pytest.raises(ValueError, match="--boxes-per-link is the box and implicit models'"):
+    with pytest.raises(ValueError, match="--boxes-per-link is the box model's"):
         TrainConfig(dataset=tiny_store, model="kin", boxes_per_link=2)
     ds = open_dataset(tiny_store)
     off, scale = normalizer(ds)
@@ -909,18 +909,20 @@ def test_near_surface_queries_draw_their_share_by_the_surface():
     assert torch.equal(idx, draw())
 
 
-def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_store):
+def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_store):
     """implicit's per-voxel geometry: each link's least signed distance (training voxels) from a
-    voxel centre to the link's bounding box over the motion's poses, from the box corners of its
-    keypoints; the reference puts each centre in the link frames of the robot's own FK (float64,
-    ``link_poses``) and measures against the mesh bounds there."""
+    voxel centre to the link's mesh over the motion's poses, from its distance field; the
+    reference puts each centre in the link frames of the robot's own FK (float64,
+    ``link_poses``) and asks the mesh there (kernels.signed_distance). Within a voxel of a link
+    the field interpolates (cells of ~0.3 voxels here); farther out it never underestimates."""
     import copy
 
     from factory.pipeline import robot_for
+    from kernels import LinkMeshes, signed_distance
     from robots.model import link_poses
 
     ds = open_dataset(tiny_store)
-    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4, boxes_per_link=1)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
     x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(2)) * 2 - 1
     with torch.autocast("cpu", dtype=torch.bfloat16):  # as trained: the geometry stays float32
         got = model._reach(model.boxes(x), model.points).double()  # (B, V, L)
@@ -933,18 +935,50 @@ def test_implicit_reach_is_each_links_least_box_distance_over_the_motion(tiny_st
     centres = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
     local = torch.einsum("bklji,bkljv->bvkli", T[..., :3, :3],
                          (centres.T[None, None, None] - T[..., :3, 3:]))  # R^T (p - t): (B, V, K, L, 3)
-    bounds = torch.tensor(np.array([m.bounds for m in r.meshes]))  # (L, 2, 3)
-    below, above = bounds[:, 0] - local, local - bounds[:, 1]
-    outside = torch.maximum(below, above).clamp_min(0).norm(dim=-1)
-    inside = torch.maximum(below, above).amax(-1).clamp_max(0)
-    want = ((outside + inside) / g["voxel"]).amin(2)  # least over the poses: (B, V, L)
+    lm = LinkMeshes([(m.vertices, m.faces) for m in r.meshes])
+    want = torch.stack([torch.from_numpy(signed_distance(lm, n, local[..., n, :].reshape(-1, 3).numpy()))
+                        .double().view(local.shape[:3]) for n in range(len(r.meshes))], -1)
+    want = (want / g["voxel"]).amin(2)  # least over the poses: (B, V, L)
     assert got.shape == want.shape == (3, math.prod(g["shape"]), len(r.meshes))
-    assert (want <= 0).any() and (want > 0).any()
-    torch.testing.assert_close(got, want, rtol=0, atol=2e-3)
-    # a box link cut into up to 4 slabs stays one box (link_boxes), repeated: the same reach
-    four = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4, boxes_per_link=4)
-    assert four.boxes.boxes == 4 * len(r.meshes)
-    torch.testing.assert_close(four._reach(four.boxes(x), four.points).double(), got, rtol=0, atol=1e-5)
+    near = want < 1.0
+    assert (want <= 0).any() and near.float().mean() > 0.03
+    torch.testing.assert_close(got[near], want[near], rtol=0, atol=0.15)
+    assert (got >= want - 1e-3).all() and (got <= want + 1.0).all()
+
+
+def test_link_fields_are_the_meshes_signed_distances(tiny_store):
+    """BoxPoses.fields: each link's signed distance to its mesh in its box's frame, in voxels.
+    The tiny arm's links are boxes, so their field reach equals their box reach (box_reach,
+    checked against numpy) within the trilinear interpolation's error; and at the fields' own
+    nodes the values are the meshes' signed distances (kernels.signed_distance)."""
+    from factory.kinematics import BoxPoses, Keypoints, box_reach, field_reach
+    from kernels import LinkMeshes, signed_distance
+
+    ds = open_dataset(tiny_store)
+    kp = Keypoints(ds.spec, poses=4)
+    boxes = BoxPoses(kp)
+    x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    g = ds.robot.grid
+    axes = [(np.arange(n) + 0.5 - n / 2) for n in g["shape"]]  # voxel centres about the grid's centre, voxels
+    points = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3), dtype=torch.float32)
+    centre, R, half = boxes(x)
+    want = box_reach(centre, R, half, points)
+    got = field_reach(centre, R, points, boxes.fields("cpu"))
+    near = want < 1.0  # within the fields' grids (1 voxel past each box): trilinear, cells of ~0.3 voxels
+    assert (want < 0).any() and near.float().mean() > 0.05
+    torch.testing.assert_close(got[near], want[near], rtol=0, atol=0.1)
+    # farther out, the nearest grid point's value plus the way there: never below the distance
+    assert (got >= want - 1e-4).all() and (got <= want + 1.0).all()
+    meshes = kp._cpu.meshes
+    lm = LinkMeshes([(m.vertices, m.faces) for m in meshes])
+    for n, (lo, hi, v) in enumerate(boxes._grids[(24, 1.0)]):
+        assert max(v.shape) == 24 and np.allclose(hi, -lo) and np.allclose(hi, boxes._half[n].numpy() + 1.0)
+        nodes = np.stack(np.meshgrid(*[np.linspace(lo[d], hi[d], v.shape[d]) for d in range(3)], indexing="ij"), -1)
+        centre_m = np.asarray(meshes[n].bounds, np.float64).mean(0)
+        direct = signed_distance(lm, n, centre_m + nodes.reshape(-1, 3) * g["voxel"]) / g["voxel"]
+        np.testing.assert_allclose(v.reshape(-1), direct, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="Expected one box a link for the links' distance fields. Got 4"):
+        BoxPoses(kp, per_link=4).fields("cpu")
 
 
 def test_implicit_trains_resumes_and_scores_another_grid_of_center_stores(tmp_path):

@@ -225,8 +225,8 @@ def _add_model_shape(t) -> None:
     t.add_argument("--poses", type=int, default=None,
                    help="kin, box, implicit: poses per motion whose link keypoints it takes (default: 17)")
     t.add_argument("--boxes-per-link", type=int, default=None,
-                   help="box, implicit: boxes per link in its sweep or reach, slabs of the link's box "
-                        "shrunk to its surface (default: box 4, implicit 1; more: tighter, slower)")
+                   help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
+                        "(default: 4; more: tighter, slower)")
     t.add_argument("--queries", type=int, default=None,
                    help="implicit: voxels a training step asks of each sample (default: 4096)")
     t.add_argument("--near-surface", type=float, default=None,

@@ -26,9 +26,9 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   into a code, and a small MLP per voxel of the code, the Fourier features of the voxel centre
   (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
   training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
-  distance over the keypoints' poses to its bounding box (``--boxes-per-link``: to the union of
-  ``box``'s boxes; :class:`factory.kinematics.BoxPoses`, :meth:`Implicit._reach`), so that
-  each voxel starts from how near the links pass it. Trained on
+  distance over the keypoints' poses to its mesh (negative inside; the links' distance fields,
+  :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`), so that each voxel
+  starts from how near the links pass it. Trained on
   :data:`IMPLICIT_QUERIES` voxels of each sample a step, :data:`IMPLICIT_NEAR_SURFACE` of them
   within a voxel of its surface (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
@@ -68,7 +68,6 @@ CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample its own
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
-IMPLICIT_BOXES_PER_LINK = 1  # boxes per link (factory.kinematics.link_boxes) that implicit's reach measures to
 REACH_SCALE = 4.0  # training voxels: implicit's box distances enter as d / this, clamped to [-1, 2]
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
 
@@ -195,9 +194,9 @@ class SweepCache:
 
 class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
-    code (once per sample); each centre's Fourier features, its reach (each link's least
-    distance over the poses to its ``boxes``, a :class:`factory.kinematics.BoxPoses` of the
-    keypoints' poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to [-1, 2])
+    code (once per sample); each centre's Fourier features, its reach (each link's least signed
+    distance over the poses to its mesh, placed by ``boxes``, a :class:`factory.kinematics.BoxPoses`
+    of the keypoints' poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to [-1, 2])
     and the code meet in one layer of ``width`` units, then ``depth`` more layers and one
     logit. The keypoints' grid (the store's) is the grid it is trained on; its box, mapped to
     [-1, 1]^3 as the keypoints are, is the frame of every grid :meth:`at_grid` asks for.
@@ -213,7 +212,7 @@ class Implicit(nn.Module):
         shape, voxel, origin = _grid_fields(keypoints.grid)
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
-        self.links = boxes.boxes // boxes.per_link
+        self.links = boxes.boxes
         self.reach_in = nn.Linear(self.links, width)
         layers = [nn.ReLU()]
         for _ in range(depth):
@@ -244,13 +243,12 @@ class Implicit(nn.Module):
     def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
         """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
         poses from the points ``u`` (``(Q, 3)`` or each motion's ``(B, Q, 3)``, the [-1, 1]^3
-        frame) to its boxes ``boxes``
-        (:class:`factory.kinematics.BoxPoses` of the motions; :func:`factory.kinematics.box_reach`,
-        a Warp kernel, float32)."""
-        from factory.kinematics import box_reach
+        frame) to its mesh, placed by ``boxes`` (:class:`factory.kinematics.BoxPoses` of the
+        motions), by the links' distance fields (:func:`factory.kinematics.field_reach`, a Warp
+        kernel, float32)."""
+        from factory.kinematics import field_reach
 
-        d = box_reach(*boxes, u.float() * self.to_voxels)
-        return d.view(*d.shape[:2], self.links, self.boxes.per_link).amin(-1)
+        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device))
 
     def forward(self, x, queries=None):
         kp = self.keypoints(x)
@@ -382,7 +380,7 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
-            return Implicit(2 * dof, kp, BoxPoses(kp, boxes_per_link or IMPLICIT_BOXES_PER_LINK), **kw)
+            return Implicit(2 * dof, kp, BoxPoses(kp), **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":

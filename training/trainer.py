@@ -42,7 +42,6 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import (
     BOX_LEGACY_PER_LINK,
     BOX_PER_LINK,
-    IMPLICIT_BOXES_PER_LINK,
     IMPLICIT_NEAR_SURFACE,
     IMPLICIT_QUERIES,
     KEYPOINT_MODELS,
@@ -96,7 +95,7 @@ class TrainConfig:
     max_minutes: float | None = None  # wall-clock budget: no step starts after it (several ranks: the epoch ends)
     hidden: tuple[int, ...] | None = None  # FC widths; None: the paper's (or the conv default)
     poses: int | None = None        # kin: poses per motion whose keypoints it takes (None: KIN_POSES)
-    boxes_per_link: int | None = None  # box: in its sweep, implicit: in its reach (None: the model's default)
+    boxes_per_link: int | None = None  # box: in its sweep (None: BOX_PER_LINK)
     queries: int | None = None      # implicit: voxels a training step asks for (None: IMPLICIT_QUERIES)
     near_surface: float | None = None  # implicit: of them, drawn by the surface (None: IMPLICIT_NEAR_SURFACE)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
@@ -120,11 +119,10 @@ class TrainConfig:
         if self.model not in KEYPOINT_MODELS and self.poses is not None:
             raise ValueError(f"--poses is the kin, box and implicit models' (keypoints of that many poses); --model is "
                              f"{self.model!r}")
-        per_link = {"box": BOX_PER_LINK, "implicit": IMPLICIT_BOXES_PER_LINK}
-        if self.model in per_link and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds them
-            object.__setattr__(self, "boxes_per_link", per_link[self.model])
-        if self.model not in per_link and self.boxes_per_link is not None:
-            raise ValueError(f"--boxes-per-link is the box and implicit models'; --model is {self.model!r}")
+        if self.model == "box" and self.boxes_per_link is None:  # recorded: a checkpoint rebuilds them
+            object.__setattr__(self, "boxes_per_link", BOX_PER_LINK)
+        if self.model != "box" and self.boxes_per_link is not None:
+            raise ValueError(f"--boxes-per-link is the box model's; --model is {self.model!r}")
         for name, default in (("queries", IMPLICIT_QUERIES), ("near_surface", IMPLICIT_NEAR_SURFACE)):
             if self.model == "implicit" and getattr(self, name) is None:  # recorded: a resume draws the same voxels
                 object.__setattr__(self, name, default)
