@@ -111,11 +111,12 @@ class Keypoints:
             pts = fk.points(self.path(x))  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
 
-    def path(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B * poses, dof)`` float32: the ``poses`` poses of each motion, on ``x``'s device."""
+    def path(self, x: torch.Tensor, poses: int | None = None) -> torch.Tensor:
+        """``(B * poses, dof)`` float32: ``poses`` (default: the keypoints') evenly spaced poses of
+        each motion, on ``x``'s device."""
         robot, _, _, _, lo, span = self._on(x.device)
         q = _joint_values(x, lo, span)  # (B, 2, dof)
-        return robot.interpolate(q[:, 0], q[:, 1], self.poses).reshape(-1, self.dof)  # (B, K, dof) flat
+        return robot.interpolate(q[:, 0], q[:, 1], poses or self.poses).reshape(-1, self.dof)  # (B, K, dof) flat
 
 
 def _surface(mesh: trimesh.Trimesh, per_link: int) -> trimesh.Trimesh:
@@ -126,17 +127,20 @@ def _surface(mesh: trimesh.Trimesh, per_link: int) -> trimesh.Trimesh:
 
 
 class BoxPoses:
-    """Each link's ``per_link`` boxes (:func:`link_boxes`; one: its bounding box) at the poses
-    of ``keypoints`` (a :class:`Keypoints`: its robot, FK and poses on ``x``'s device, float32):
-    ``(centre, axes, half)``, the boxes' centres ``(B, poses, L * per_link, 3)`` (a link's boxes
+    """Each link's ``per_link`` boxes (:func:`link_boxes`; one: its bounding box) at ``poses``
+    evenly spaced poses of each motion (default: the keypoints'), by ``keypoints`` (a
+    :class:`Keypoints`: its robot and FK on ``x``'s device, float32): ``(centre, axes, half)``,
+    the boxes' centres ``(B, poses, L * per_link, 3)`` (a link's boxes
     in a row; a link with fewer repeats its last), unit axes as rows ``(..., 3, 3)`` and half
     sizes ``(..., 3)``, in voxels of the store's grid about its box's centre (the frame the
     keypoints scale to [-1, 1])."""
 
-    def __init__(self, keypoints: Keypoints, per_link: int = 1):
+    def __init__(self, keypoints: Keypoints, per_link: int = 1, poses: int | None = None):
         if per_link < 1:
             raise ValueError(f"Expected at least 1 box a link. Got {per_link}")
-        self.keypoints, self.per_link = keypoints, int(per_link)
+        if poses is not None and poses < 2:
+            raise ValueError(f"Expected at least 2 poses per motion (its two ends). Got {poses}")
+        self.keypoints, self.per_link, self.poses = keypoints, int(per_link), int(poses or keypoints.poses)
         meshes = keypoints._cpu.meshes
         centre, half = np.zeros((len(meshes), per_link, 3)), np.zeros((len(meshes), per_link, 3))
         for n, m in enumerate(meshes):
@@ -181,10 +185,10 @@ class BoxPoses:
         centre, half = self._on[x.device]
         _, fk, origin, _, _, _ = self.keypoints._on(x.device)  # origin: the grid's centre, metres
         with torch.autocast(x.device.type, enabled=False):
-            T = fk(self.keypoints.path(x))  # link poses (N, L, 4, 4): one FK
+            T = fk(self.keypoints.path(x, self.poses))  # link poses (N, L, 4, 4): one FK
             R = T[..., None, :3, :3]
             world = (R @ centre[..., None]).squeeze(-1) + T[..., None, :3, 3]  # (N, L, per_link, 3)
-            shape = (len(x), self.keypoints.poses, self.boxes)
+            shape = (len(x), self.poses, self.boxes)
             return (((world - origin) / self._voxel).reshape(*shape, 3),
                     R.transpose(-1, -2).expand(*R.shape[:2], self.per_link, 3, 3).reshape(*shape, 3, 3),
                     half.expand(*shape, 3))

@@ -920,6 +920,7 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     from factory.pipeline import robot_for
     from kernels import LinkMeshes, signed_distance
     from robots.model import link_poses
+    from training.models import IMPLICIT_REACH_POSES
 
     ds = open_dataset(tiny_store)
     model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
@@ -929,7 +930,8 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     r = copy.copy(robot_for(ds.spec, "cpu")).to("cpu", torch.float64)
     lo, span = torch.tensor(r.lower), torch.tensor(r.upper - r.lower)
     q = lo + (x.double().view(3, 2, -1) + 1) / 2 * span
-    T = link_poses(r, r.interpolate(q[:, 0], q[:, 1], 4))  # (B, K, L, 4, 4)
+    assert model.boxes.poses == IMPLICIT_REACH_POSES and model.keypoints.poses == 4
+    T = link_poses(r, r.interpolate(q[:, 0], q[:, 1], IMPLICIT_REACH_POSES))  # (B, K, L, 4, 4)
     g = ds.robot.grid
     axes = [g["origin"][d] + (np.arange(g["shape"][d]) + 0.5) * g["voxel"] for d in range(3)]
     centres = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
@@ -944,6 +946,36 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     assert (want <= 0).any() and near.float().mean() > 0.03
     torch.testing.assert_close(got[near], want[near], rtol=0, atol=0.15)
     assert (got >= want - 1e-3).all() and (got <= want + 1.0).all()
+
+
+def test_untrained_implicit_answers_its_geometry_rule(tiny_store):
+    """implicit's logit is its decoder's plus slope * (threshold - least reach); the decoder's
+    last layer starts at zero, so an untrained model answers the rule alone: the store's
+    semantics' threshold (overlap: in the asked grid's voxel widths), and on the tiny store's
+    volumes that rule is most of the answer (F1 against the truth)."""
+    from evaluation import ThresholdCounts
+    from training.data import DeviceSplit
+    from training.models import PRIOR_SLOPE, PRIOR_THRESHOLDS, probabilities
+
+    ds = open_dataset(tiny_store)
+    assert ds.spec.semantics == "overlap"
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=3).eval()
+    counts = ThresholdCounts()
+    with torch.no_grad():
+        for x, y, _ in DeviceSplit(tiny_store, "eval", "cpu").batches(64):
+            d = model._reach(model.boxes(x), model.points).amin(-1)
+            out = model(x)
+            torch.testing.assert_close(out, PRIOR_SLOPE * (PRIOR_THRESHOLDS["overlap"] - d), rtol=0, atol=1e-5)
+            counts.update(probabilities(model, out), y)
+        g = ds.robot.grid
+        fine = model.at_grid({"shape": [2 * n for n in g["shape"]], "voxel": g["voxel"] / 2, "origin": g["origin"]})
+        d = fine._reach(fine.boxes(x), fine.points).amin(-1)
+        torch.testing.assert_close(fine(x), PRIOR_SLOPE * (PRIOR_THRESHOLDS["overlap"] / 2 - d), rtol=0, atol=1e-5)
+    f1 = float(counts.metrics()["f1"][np.searchsorted(counts.taus, 0.5)])
+    assert f1 > 0.8, f1
+    spec = {**ds.spec.to_dict(), "semantics": "center"}
+    center = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), spec)
+    assert center.threshold.item() == PRIOR_THRESHOLDS["center"] == 0.0
 
 
 def test_link_fields_are_the_meshes_signed_distances(tiny_store):

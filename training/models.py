@@ -55,7 +55,7 @@ from .options import MODELS
 
 __all__ = ["PaperFC", "LogitFC", "KinFC", "BoxKin", "SweepCache", "Implicit", "Refined", "refinement",
            "PaperDeconv", "ConvDecoder", "build_model", "probabilities", "MODELS", "KEYPOINT_MODELS", "BOX_PER_LINK",
-           "IMPLICIT_QUERIES", "IMPLICIT_NEAR_SURFACE"]
+           "IMPLICIT_QUERIES", "IMPLICIT_NEAR_SURFACE", "IMPLICIT_REACH_POSES"]
 
 KEYPOINT_MODELS = ("kin", "box", "implicit")  # the models fed keypoints of ``poses`` poses (and built from the spec)
 OUTSIDE = -1.0e4  # box's logit outside the boxes' sweep: occupancy exactly 0
@@ -68,7 +68,10 @@ CACHE_CPU_BYTES = 1 << 30  # and on the CPU
 IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample its own
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
-REACH_SCALE = 4.0  # training voxels: implicit's box distances enter as d / this, clamped to [-1, 2]
+REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
+IMPLICIT_REACH_POSES = 33  # poses per motion at which implicit measures its reach (its keypoints: --poses)
+PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
+PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
 
 
@@ -195,19 +198,26 @@ class SweepCache:
 class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
     code (once per sample); each centre's Fourier features, its reach (each link's least signed
-    distance over the poses to its mesh, placed by ``boxes``, a :class:`factory.kinematics.BoxPoses`
-    of the keypoints' poses, in training voxels, as ``d /`` :data:`REACH_SCALE` clamped to [-1, 2])
-    and the code meet in one layer of ``width`` units, then ``depth`` more layers and one
-    logit. The keypoints' grid (the store's) is the grid it is trained on; its box, mapped to
-    [-1, 1]^3 as the keypoints are, is the frame of every grid :meth:`at_grid` asks for.
-    ``forward(x, queries)`` predicts the voxels ``queries`` (flat indices) of the current grid,
-    all of them without."""
+    distance to its mesh over ``boxes.poses`` poses, placed by ``boxes``, a
+    :class:`factory.kinematics.BoxPoses`, in training voxels, as ``d /`` :data:`REACH_SCALE`
+    clamped to [-1, 2]) and the code meet in one layer of ``width`` units, then ``depth`` more
+    layers and one logit, added to the geometry's own answer ``slope * (threshold - least
+    reach)``: on where some link's mesh passes within ``threshold`` voxels of the centre (both
+    learned, from :data:`PRIOR_SLOPE` and :data:`PRIOR_THRESHOLDS` of the store's
+    ``semantics``; an overlap voxel's threshold is in its own widths). The decoder's last layer
+    starts at zero: an untrained model answers that rule. The keypoints' grid (the store's) is
+    the grid it is trained on; its box, mapped to [-1, 1]^3 as the keypoints are, is the frame
+    of every grid :meth:`at_grid` asks for. ``forward(x, queries)`` predicts the voxels
+    ``queries`` (flat indices) of the current grid, all of them without."""
 
     logits = True
 
-    def __init__(self, in_dim: int, keypoints, boxes, hidden=(500, 1000), *, width=128, depth=2):
+    def __init__(self, in_dim: int, keypoints, boxes, hidden=(500, 1000), *, width=128, depth=2,
+                 semantics: str = "overlap"):
         super().__init__()
-        self.keypoints, self.boxes = keypoints, boxes
+        self.keypoints, self.boxes, self.semantics = keypoints, boxes, semantics
+        self.slope = nn.Parameter(torch.tensor(PRIOR_SLOPE))
+        self.threshold = nn.Parameter(torch.tensor(PRIOR_THRESHOLDS[semantics]))
         self.encoder = _mlp([in_dim + keypoints.features, *hidden, width], final_relu=False)
         shape, voxel, origin = _grid_fields(keypoints.grid)
         self.register_buffer("octaves", _octaves(shape), persistent=False)
@@ -218,8 +228,10 @@ class Implicit(nn.Module):
         for _ in range(depth):
             layers += [nn.Linear(width, width), nn.ReLU()]
         self.decoder = nn.Sequential(*layers, nn.Linear(width, 1))
+        nn.init.zeros_(self.decoder[-1].weight)
+        nn.init.zeros_(self.decoder[-1].bias)
         extent = np.asarray(shape, np.float64) * voxel
-        self._centre, self._half = np.asarray(origin, np.float64) + extent / 2, extent / 2
+        self._centre, self._half, self._voxel = np.asarray(origin, np.float64) + extent / 2, extent / 2, voxel
         # [-1, 1]^3 to training voxels about the box's centre (the frame of ``boxes``)
         self.register_buffer("to_voxels", torch.tensor(self._half / voxel, dtype=torch.float32), persistent=False)
         self.register_buffer("points", torch.zeros(0, 3), persistent=False)
@@ -234,6 +246,8 @@ class Implicit(nn.Module):
         u = (centres - self._centre) / self._half
         self.points = torch.tensor(u, dtype=torch.float32, device=self.points.device)
         self.grid_shape, self.voxels = shape, math.prod(shape)
+        # an overlap voxel is on where a link meets its cell: the threshold is in its own widths
+        self.width_ratio = voxel / self._voxel if self.semantics == "overlap" else 1.0
         return self
 
     def _features(self, u: torch.Tensor) -> torch.Tensor:
@@ -260,10 +274,12 @@ class Implicit(nn.Module):
         step = len(points) if whole else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
         out = []
         for p in (points,) if whole else points.split(step):
-            reach = (self._reach(boxes, p) / REACH_SCALE).clamp(-1, 2).to(code.dtype)
+            d = self._reach(boxes, p)
             at = self.point_in(self._features(p))
+            reach = (d / REACH_SCALE).clamp(-1, 2).to(code.dtype)
             h = code[:, None, :] + (at if at.ndim == 3 else at[None]) + self.reach_in(reach)
-            out.append(self.decoder(h).squeeze(-1))
+            prior = self.slope * (self.threshold * self.width_ratio - d.amin(-1))
+            out.append(self.decoder(h).squeeze(-1).float() + prior)
         return torch.cat(out, dim=1)
 
 
@@ -380,7 +396,8 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
         if name == "kin":
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
-            return Implicit(2 * dof, kp, BoxPoses(kp), **kw)
+            semantics = (spec.get("semantics") if isinstance(spec, dict) else spec.semantics) or "overlap"
+            return Implicit(2 * dof, kp, BoxPoses(kp, poses=IMPLICIT_REACH_POSES), semantics=semantics, **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":
