@@ -201,18 +201,25 @@ def box_reach(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor, poin
     ``half``: ``(B, K, L, 3)``, ``axes``: ``(B, K, L, 3, 3)``, unit axes as rows) and ``points``
     ``(Q, 3)`` (shared by the motions) or ``(B, Q, 3)`` (each motion's own), in the same units,
     all on one device (on CUDA, in its current stream)."""
-    B, K, L = centre.shape[:3]
-    per_motion = points.ndim == 3
-    if per_motion and points.shape[0] != B:
-        raise ValueError(f"Expected points of shape (Q, 3) or ({B}, Q, 3). Got {tuple(points.shape)}")
-    c, a, h, p = (t.detach().float().contiguous() for t in (centre, axes, half, points))
-    out = torch.empty(B, p.shape[-2], L, dtype=torch.float32, device=c.device)
+    c, a, p, out, stream = _reach_arrays(centre, axes, points)
     if out.numel():
-        stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
-        _box_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
-                   wp.from_torch(h.view(-1, 3), dtype=wp.vec3), wp.from_torch(p.view(-1, 3), dtype=wp.vec3),
-                   wp.from_torch(out.view(-1)), poses=K, links=L, per_motion=per_motion, stream=stream)
+        h = wp.from_torch(half.detach().float().contiguous().view(-1, 3), dtype=wp.vec3)
+        _box_reach(c, a, h, p, wp.from_torch(out.view(-1)), poses=centre.shape[1], links=centre.shape[2],
+                   per_motion=points.ndim == 3, stream=stream)
     return out
+
+
+def _reach_arrays(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor):
+    """A reach launch's Warp views of ``centre``, ``axes`` and ``points`` (float32, contiguous),
+    its ``(B, Q, L)`` output tensor and the CUDA stream (torch's current) or None."""
+    B, K, L = centre.shape[:3]
+    if points.ndim == 3 and points.shape[0] != B:
+        raise ValueError(f"Expected points of shape (Q, 3) or ({B}, Q, 3). Got {tuple(points.shape)}")
+    c, a, p = (t.detach().float().contiguous() for t in (centre, axes, points))
+    out = torch.empty(B, p.shape[-2], L, dtype=torch.float32, device=c.device)
+    stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
+    return (wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
+            wp.from_torch(p.view(-1, 3), dtype=wp.vec3), out, stream)
 
 
 @torch.no_grad()
@@ -220,17 +227,10 @@ def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, 
     """:func:`box_reach` to the links' meshes: ``(B, Q, L)`` float32, each link's least signed
     distance over the poses from each point, by its distance field (``fields``: one a link,
     :meth:`BoxPoses.fields`; :func:`kernels.field_reach`)."""
-    B, K, L = centre.shape[:3]
-    per_motion = points.ndim == 3
-    if per_motion and points.shape[0] != B:
-        raise ValueError(f"Expected points of shape (Q, 3) or ({B}, Q, 3). Got {tuple(points.shape)}")
-    c, a, p = (t.detach().float().contiguous() for t in (centre, axes, points))
-    out = torch.empty(B, p.shape[-2], L, dtype=torch.float32, device=c.device)
+    c, a, p, out, stream = _reach_arrays(centre, axes, points)
     if out.numel():
-        stream = wp.stream_from_torch(torch.cuda.current_stream(c.device)) if c.is_cuda else None
-        _field_reach(wp.from_torch(c.view(-1, 3), dtype=wp.vec3), wp.from_torch(a.view(-1, 3, 3), dtype=wp.mat33),
-                     wp.from_torch(p.view(-1, 3), dtype=wp.vec3), wp.from_torch(out.view(-1)), fields, poses=K,
-                     per_motion=per_motion, stream=stream)
+        _field_reach(c, a, p, wp.from_torch(out.view(-1)), fields, poses=centre.shape[1], per_motion=points.ndim == 3,
+                     stream=stream)
     return out
 
 

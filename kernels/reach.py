@@ -119,7 +119,17 @@ def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array
     if n % (poses * links) or axes.shape[0] != n or half.shape[0] != n:
         raise ValueError(f"Expected B * {poses} * {links} boxes in centre, axes and half. Got "
                          f"{centre.shape[0]}, {axes.shape[0]}, {half.shape[0]}")
-    motions, count = n // (poses * links), points.shape[0]
+    count, stride, dim = _points_per_motion(n // (poses * links), points, out, links, per_motion)
+    if dim:
+        wp.launch(least_box_distance, dim=dim, inputs=[centre, axes, half, points, count, stride, poses, links],
+                  outputs=[out], device=centre.device, stream=stream)
+    return out
+
+
+def _points_per_motion(motions: int, points: wp.array, out: wp.array, links: int, per_motion: bool):
+    """``(count, stride, threads)`` of a reach launch: the points a motion asks for, the stride
+    between motions' points (0: shared) and the (motion, point, link) threads, which ``out`` holds."""
+    count = points.shape[0]
     if per_motion:
         if count and (not motions or count % motions):
             raise ValueError(f"Expected points of {motions} motions, the same count each. Got {count} points")
@@ -127,11 +137,7 @@ def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array
     dim = motions * count * links
     if out.shape[0] != dim:
         raise ValueError(f"Expected out of {dim} floats. Got {out.shape[0]}")
-    if dim:
-        stride = count if per_motion else 0
-        wp.launch(least_box_distance, dim=dim, inputs=[centre, axes, half, points, count, stride, poses, links],
-                  outputs=[out], device=centre.device, stream=stream)
-    return out
+    return count, count if per_motion else 0, dim
 
 
 @wp.kernel
@@ -195,17 +201,10 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
     if n % (poses * links) or axes.shape[0] != n:
         raise ValueError(f"Expected B * {poses} * {links} poses in centre and axes. Got {centre.shape[0]}, "
                          f"{axes.shape[0]}")
-    motions, count = n // (poses * links), points.shape[0]
-    if per_motion:
-        if count and (not motions or count % motions):
-            raise ValueError(f"Expected points of {motions} motions, the same count each. Got {count} points")
-        count = count // motions if motions else 0
-    dim = motions * count * links
-    if out.shape[0] != dim:
-        raise ValueError(f"Expected out of {dim} floats. Got {out.shape[0]}")
+    count, stride, dim = _points_per_motion(n // (poses * links), points, out, links, per_motion)
     if dim:
         f = fields
         wp.launch(least_field_distance, dim=dim,
-                  inputs=[centre, axes, points, count, count if per_motion else 0, poses, links, f.values, f.start,
-                          f.dims, f.lo, f.step], outputs=[out], device=centre.device, stream=stream)
+                  inputs=[centre, axes, points, count, stride, poses, links, f.values, f.start, f.dims, f.lo, f.step],
+                  outputs=[out], device=centre.device, stream=stream)
     return out
