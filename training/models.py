@@ -26,9 +26,11 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   into a code, and a small MLP per voxel of the code, the Fourier features of the voxel centre
   (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
   training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
-  distance over the keypoints' poses to its mesh (negative inside; the links' distance fields,
-  :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`), so that each voxel
-  starts from how near the links pass it. Trained on
+  distance over :data:`IMPLICIT_REACH_POSES` poses to its mesh (negative inside; the links'
+  distance fields, :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`), so that
+  each voxel starts from how near the links pass it; its logit is the MLP's plus the reach's own
+  rule (on where a link passes within a learned threshold), so that it starts from the geometry's
+  answer. Trained on
   :data:`IMPLICIT_QUERIES` voxels of each sample a step, :data:`IMPLICIT_NEAR_SURFACE` of them
   within a voxel of its surface (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
