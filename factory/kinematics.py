@@ -153,30 +153,29 @@ class BoxPoses:
         self._voxel, self.boxes = float(g.voxel), len(meshes) * per_link
         self._centre = torch.tensor(centre, dtype=torch.float32)  # (L, per_link, 3) in the link frames
         self._half = torch.tensor(half.reshape(-1, 3) / g.voxel, dtype=torch.float32)
-        self._on, self._grids, self._fields = {}, {}, {}
+        self._on, self._grids, self._fields = {}, None, {}
 
-    def fields(self, device, cells: int = FIELD_CELLS, margin: float = FIELD_MARGIN) -> Fields:
+    def fields(self, device) -> Fields:
         """Each link's signed distance to its mesh (``kernels.signed_distance``: negative inside,
         by the sweeps' inside test), in voxels, on a node grid over its bounding box grown by
-        ``margin`` voxels, ``cells`` nodes along its longest side, in its box's frame (what
-        :func:`field_reach` puts a point in): ``kernels.Fields`` on ``device``, built once (on
-        the CPU) a device. One box a link."""
+        :data:`FIELD_MARGIN` voxels, :data:`FIELD_CELLS` nodes along its longest side, in its
+        box's frame (what :func:`field_reach` puts a point in): ``kernels.Fields`` on ``device``,
+        the grids computed once (on the CPU). One box a link."""
         if self.per_link != 1:
             raise ValueError(f"Expected one box a link for the links' distance fields. Got {self.per_link}")
-        shape = (int(cells), float(margin))
-        if shape not in self._grids:
+        if self._grids is None:
             meshes = self.keypoints._cpu.meshes
             lm, grids = LinkMeshes([(m.vertices, m.faces) for m in meshes]), []
             for n in range(len(meshes)):
-                h = self._half[n].double().numpy() + margin
-                dims = np.maximum(np.ceil((cells - 1) * h / h.max()).astype(int) + 1, 2)
+                h = self._half[n].double().numpy() + FIELD_MARGIN
+                dims = np.maximum(np.ceil((FIELD_CELLS - 1) * h / h.max()).astype(int) + 1, 2)
                 r = np.stack(np.meshgrid(*[np.linspace(-h[d], h[d], dims[d]) for d in range(3)], indexing="ij"), -1)
                 d = signed_distance(lm, n, self._centre[n, 0].double().numpy() + r.reshape(-1, 3) * self._voxel)
                 grids.append((-h, h, d.reshape(*dims) / self._voxel))
-            self._grids[shape] = grids
-        if (str(device), shape) not in self._fields:
-            self._fields[(str(device), shape)] = Fields(self._grids[shape], device=str(device))
-        return self._fields[(str(device), shape)]
+            self._grids = grids
+        if str(device) not in self._fields:
+            self._fields[str(device)] = Fields(self._grids, device=str(device))
+        return self._fields[str(device)]
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor):

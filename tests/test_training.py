@@ -1003,7 +1003,7 @@ def test_link_fields_are_the_meshes_signed_distances(tiny_store):
     assert (got >= want - 1e-4).all() and (got <= want + 1.0).all()
     meshes = kp._cpu.meshes
     lm = LinkMeshes([(m.vertices, m.faces) for m in meshes])
-    for n, (lo, hi, v) in enumerate(boxes._grids[(24, 1.0)]):
+    for n, (lo, hi, v) in enumerate(boxes._grids):
         assert max(v.shape) == 24 and np.allclose(hi, -lo) and np.allclose(hi, boxes._half[n].numpy() + 1.0)
         nodes = np.stack(np.meshgrid(*[np.linspace(lo[d], hi[d], v.shape[d]) for d in range(3)], indexing="ij"), -1)
         centre_m = np.asarray(meshes[n].bounds, np.float64).mean(0)
