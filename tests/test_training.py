@@ -375,7 +375,7 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
 
     ok(run("paper"))
     stamp = (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns
-    ok(run("fc"))
+    ok(run("fc", "rule"))
     assert (out / "runs" / "paper" / "summary.json").stat().st_mtime_ns == stamp
     settings = (out / "compare.json").read_text()
     r = run("conv", minutes="0.02")  # another budget over the folder: refused, nothing touched
@@ -394,6 +394,7 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
         assert rows[f"[{v}]({v}/report.md)"][4] == f"{ev['best_f1_pct']:.2f} ({ev['tau_best_f1']:.2f})"
         assert json.loads((out / v / "run.json").read_text())["command"].startswith("factory compare")
     assert load_checkpoint(out / "runs" / "fc" / "last.pt")["config"]["optimizer"] == "adamw"
+    assert rows["[rule](rule/report.md)"][1:4] == ["0", "untrained", "0"]  # implicit's geometry rule, untrained
     (out / "comparison.md").unlink()
     r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=tmp_path, capture_output=True,
                        text=True, timeout=300)
@@ -976,6 +977,43 @@ def test_untrained_implicit_answers_its_geometry_rule(tiny_store):
     spec = {**ds.spec.to_dict(), "semantics": "center"}
     center = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), spec)
     assert center.threshold.item() == PRIOR_THRESHOLDS["center"] == 0.0
+
+
+def test_rule_recipe_keeps_and_scores_the_untrained_implicit(tiny_store, tmp_path):
+    """--recipe rule (epochs 0): no step is taken; the model as built is saved as the best and
+    last checkpoint, its eval loss logged as epoch 0 (equal to the loss computed here over the
+    eval split), and a run of it resumed changes nothing."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from training.data import DeviceSplit
+    from training.evaluate import load_model
+    from training.options import VARIANTS
+
+    cfg = TrainConfig(dataset=tiny_store, out=str(tmp_path / "rule"), device="cpu", hidden=(16, 16), poses=3,
+                      progress=False, **{**VARIANTS["rule"], "amp": "off"})
+    s = train(cfg)
+    assert (s["epochs"], s["steps"], s["stopped"], s["best_epoch"]) == (0, 0, "untrained", 0)
+    ds = open_dataset(tiny_store)
+    torch.manual_seed(cfg.seed)
+    fresh = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=3)
+    model, ck = load_model(tmp_path / "rule")
+    for k, v in fresh.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[k], v, rtol=0, atol=0)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for x, y, _ in DeviceSplit(tiny_store, "eval", "cpu").batches(5):
+            total += float(F.binary_cross_entropy_with_logits(fresh.eval()(x), y)) * len(x)
+            count += len(x)
+    assert count == 12 and ck["best_loss"] == pytest.approx(total / count, rel=1e-5)
+    log_rows = (tmp_path / "rule" / "log.csv").read_text().splitlines()
+    assert len(log_rows) == 2 and float(log_rows[1].split(",")[3]) == ck["best_loss"]
+    stamp = (tmp_path / "rule" / "best.pt").stat().st_mtime_ns
+    assert train(dataclasses.replace(cfg, resume=True))["stopped"] == "untrained"
+    assert (tmp_path / "rule" / "best.pt").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="--epochs >= 0"):
+        TrainConfig(dataset=tiny_store, epochs=-1)
 
 
 def test_link_fields_are_the_meshes_signed_distances(tiny_store):

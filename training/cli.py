@@ -16,12 +16,13 @@ def _cmd_train(a):
     recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
                                         "warmup", "decay_epochs", "amp", "poses", "boxes_per_link", "queries",
-                                        "near_surface")
+                                        "near_surface", "epochs")
              if getattr(a, k) is not None}
     model = a.model or recipe.get("model", "paper")
-    cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{model}",
-                      epochs=a.epochs, patience=a.patience, seed=a.seed, device=a.device,
-                      workers=a.workers, in_memory=a.in_memory, max_minutes=a.max_minutes,
+    name = a.model or a.recipe or model  # the default folder: runs/<store>-<model, or the recipe's name>
+    cfg = TrainConfig(dataset=a.dataset, out=a.out or f"runs/{_stem(a.dataset)}-{name}",
+                      patience=a.patience, seed=a.seed, device=a.device, workers=a.workers,
+                      in_memory=a.in_memory, max_minutes=a.max_minutes,
                       pos_weight=a.pos_weight, hidden=a.hidden, save_every=a.save_every, resume=a.resume,
                       overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32,
                       **{**recipe, **given, "model": model})
@@ -169,22 +170,22 @@ def _add_train(sub) -> None:
     t.add_argument("dataset", help="a store written by factory build")
     t.add_argument("--out", help="run folder (default runs/<store>-<model>)")
     t.add_argument("--model", choices=MODELS, default=None,
-                   help="default: paper, or the --recipe's. paper: FC [500,1000,2000,4000] (deconv "
-                        "decoder for 80^3); fc: the same widths with logits (ours; train it with "
-                        "--recipe fc); kin: fc fed also the motion's link keypoints by the robot's FK "
-                        "(--recipe kin); box: kin carving the links' bounding-box sweep, which holds the "
-                        "true volume (--recipe box); implicit: an MLP per voxel centre of kin's code "
-                        "and the centre's link-box distances, any grid (--recipe implicit); conv: "
-                        "a 3D transposed-convolution decoder")
+                   help="default: paper, or the --recipe's. paper: FC [500,1000,2000,4000] (deconv decoder for "
+                        "80^3); fc: the same widths with logits (ours; train it with --recipe fc); kin: fc fed also "
+                        "the motion's link keypoints by the robot's FK (--recipe kin); box: kin carving the links' "
+                        "bounding-box sweep, which holds the true volume (--recipe box); implicit: per voxel centre, "
+                        "the rule 'some link's mesh passes within a threshold of it' corrected by an MLP of kin's "
+                        "code and the links' distances, any grid (--recipe implicit; --recipe rule: the rule "
+                        "untrained); conv: a 3D transposed-convolution decoder")
     t.add_argument("--recipe", choices=RECIPES, default=None,
-                   help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as "
-                        "one name; flags given as well win (fc: BCE, batch 1024, AdamW 1e-3 "
-                        "wd 0.01, 100 warm-up steps, cosine to zero at the budget, bf16)")
-    t.add_argument("--loss", choices=LOSSES, default=None,
-                   help="default mse for paper, bce_dice for conv, else bce; conservative = BCE with "
-                        "--pos-weight on occupied voxels (few false negatives)")
-    t.add_argument("--epochs", type=int, default=100_000,
-                   help="upper bound on epochs (default: 100000; early stop or --max-minutes end runs first)")
+                   help="a model's training recipe (loss, batch, optimizer, schedule, autocast) as one name; flags "
+                        "given as well win (fc: BCE, batch 1024, AdamW 1e-3 wd 0.01, 100 warm-up steps, cosine to "
+                        "zero at the budget, bf16)")
+    t.add_argument("--loss", choices=LOSSES, default=None, help="default mse for paper, bce_dice for conv, else "
+                   "bce; conservative = BCE with --pos-weight on occupied voxels (few false negatives)")
+    t.add_argument("--epochs", type=int, default=None,
+                   help="upper bound on epochs (default: 100000; early stop or --max-minutes end runs first); "
+                        "0 (--recipe rule's): no step, the model as built is saved and scored")
     t.add_argument("--patience", type=int, default=100,
                    help="early stop after this many epochs without a lower eval loss (default: 100, the paper's)")
     t.add_argument("--batch", type=int, default=None, help="default: 100, the paper's")

@@ -21,7 +21,8 @@ AMPS = ("off", "bf16")
 # The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
 # widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero
 # at the budget, bfloat16 autocast); kin is fc with the motion's FK keypoints as inputs, under fc's
-# recipe, and box (kin inside the links' box sweep) under it too; the conv decoders use lr 1e-3.
+# recipe, and box (kin inside the links' box sweep) under it too; rule is implicit untrained (its
+# geometry rule alone: what learning adds is implicit's row minus this one); the conv decoders use lr 1e-3.
 _LARGE_BATCH = dict(loss="bce", batch=1024, lr=1e-3, optimizer="adamw", weight_decay=0.01, schedule="cosine",
                     warmup=100, amp="bf16")
 VARIANTS = {"paper": dict(model="paper"),
@@ -29,6 +30,7 @@ VARIANTS = {"paper": dict(model="paper"),
             "kin": dict(model="kin", **_LARGE_BATCH),
             "box": dict(model="box", **_LARGE_BATCH),
             "implicit": dict(model="implicit", **_LARGE_BATCH),
+            "rule": dict(model="implicit", epochs=0, **_LARGE_BATCH),
             "conv": dict(model="conv", loss="bce_dice", lr=1e-3),
             "conv-conservative": dict(model="conv", loss="conservative", lr=1e-3)}
 

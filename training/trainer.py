@@ -82,7 +82,7 @@ class TrainConfig:
     out: str = "runs/run"
     model: str = "paper"            # paper | fc | conv
     loss: str | None = None         # default: mse for paper, bce for fc, bce_dice for conv
-    epochs: int = 100_000           # upper bound; early stopping ends runs first
+    epochs: int = 100_000           # upper bound; early stopping ends runs first (0: the model as built, scored once)
     patience: int = 100             # epochs without a lower eval loss before stopping
     batch: int = 100
     lr: float = 1e-4
@@ -154,7 +154,9 @@ class TrainConfig:
                              f"{self.weight_decay}, {self.warmup}")
         if self.optimizer == "adam" and self.weight_decay:
             raise ValueError("--weight-decay needs --optimizer adamw (Adam's L2 penalty is not offered)")
-        for name in ("epochs", "patience", "batch"):
+        if int(self.epochs) < 0:
+            raise ValueError(f"Expected --epochs >= 0. Got {self.epochs}")
+        for name in ("patience", "batch"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"Expected --{name} > 0. Got {getattr(self, name)}")
         if self.train_samples is not None and self.train_samples < 1:
@@ -576,7 +578,7 @@ def train(cfg: TrainConfig) -> dict:
     sched = Schedule.for_run(cfg, batches.n_train) if cfg.schedule != "constant" or cfg.warmup else None
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
-    stopped = "epochs"
+    stopped = "epochs" if cfg.epochs else _untrained(parts, st, batches.eval(), world)
     for st.epoch in range(first, cfg.epochs):
         t0 = time.perf_counter()
         lr = None if sched is None else functools.partial(sched, elapsed=_agreed(
@@ -606,7 +608,7 @@ def train(cfg: TrainConfig) -> dict:
         if stopped != "epochs":
             break
     bar.close()
-    summary = {"epochs": len(st.history), "last_epoch": st.epoch, "best_epoch": st.best_epoch,
+    summary = {"epochs": len(st.history) if cfg.epochs else 0, "last_epoch": st.epoch, "best_epoch": st.best_epoch,
                "best_eval_loss": st.best_loss, "stopped": stopped, "steps": st.step,
                "seconds": st.history[-1]["elapsed_seconds"] if st.history else 0.0,
                "in_memory": batches.in_memory, "world_size": world, "rank": rank, "device": device,
@@ -614,10 +616,28 @@ def train(cfg: TrainConfig) -> dict:
     return _finish(parts, st, summary)
 
 
+def _untrained(p: _Parts, st: _State, batches, world: int) -> str:
+    """``epochs=0``: the model as built (implicit's: its geometry rule alone), its eval loss
+    logged as epoch 0 and its parameters kept as the best; returns the stop reason."""
+    if st.history:  # a finished run resumed: nothing to score again
+        return "untrained"
+    t0 = time.perf_counter()
+    loss = eval_loss(p.cfg, p.model, batches, world)
+    st.epoch, st.best_epoch, st.best_loss = 0, 0, loss
+    st.history.append({"epoch": 0, "step": 0, "train_loss": math.nan, "eval_loss": loss, "best_eval_loss": loss,
+                       "epoch_seconds": time.perf_counter() - t0, "train_samples_per_s": 0.0,
+                       "elapsed_seconds": 0.0})
+    if p.run.is_main:
+        p.run.log(st.history[-1])
+        st.best_params = {k: v.detach().clone() for k, v in p.model.state_dict().items()}
+    return "untrained"
+
+
 def _finish(p: _Parts, st: _State, summary: dict) -> dict:
-    """The last checkpoints (where the last epoch was not saved), the curve and the summary."""
+    """The last checkpoints (where the last epoch, or a best not yet on disk, was not saved),
+    the curve and the summary."""
     run, cfg, ds = p.run, p.cfg, p.ds
-    if run.is_main and st.history and (st.epoch + 1) % cfg.save_every:
+    if run.is_main and st.history and ((st.epoch + 1) % cfg.save_every or st.best_params is not None):
         _save(p, st, st.epoch)
     run.close()
     summary = {"run": str(run.path), **summary}
