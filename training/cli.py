@@ -294,7 +294,7 @@ def _cmd_compare(a):
 
 
 def _add_study(sub) -> None:
-    from .options import MODELS, STUDIES
+    from .options import MODELS, STUDIES, VARIANTS
 
     s = sub.add_parser(
         "study", help="build, train and evaluate a robot set (resolution, robots) or one robot "
@@ -327,8 +327,9 @@ def _add_study(sub) -> None:
                         "one GPU several paper networks train faster together (default: 1)")
     s.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="data: training-set sizes (default 10000 100000 1000000)")
-    s.add_argument("--models", nargs="+", choices=MODELS, default=None,
-                   help="data: the models compared, each with its recipe (default: paper fc)")
+    s.add_argument("--models", nargs="+", choices=list(VARIANTS), default=None,
+                   help="data: the models compared, each with its recipe (default: paper fc; rule: implicit's "
+                        "geometry rule untrained, the same at every size)")
     s.add_argument("--eval-samples", type=int, default=None,
                    help="data: the fixed eval set every run is scored on (default 10000)")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")

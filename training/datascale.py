@@ -208,7 +208,9 @@ def _plot(rows: list[dict], out: Path, robot: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
     for model in dict.fromkeys(r["model"] for r in rows):
         mine = [r for r in rows if r["model"] == model]
-        ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o-", label=model)
+        untrained = all(r["epochs"] == 0 for r in mine)  # the rule: no data, drawn dashed
+        ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o--" if untrained else "o-",
+                label=f"{model} (untrained)" if untrained else model)
     ax.set(xscale="log", xlabel="training samples", ylabel="best F1 (%)", title=f"{robot}: F1 against data")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
