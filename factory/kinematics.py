@@ -53,7 +53,7 @@ from robots.fk import FoldedFK
 from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
-__all__ = ["Keypoints", "BoxPoses", "BoxSweep", "link_boxes", "box_reach", "field_reach"]
+__all__ = ["Keypoints", "BoxPoses", "BoxSweep", "link_boxes", "box_reach", "field_reach", "box_travel"]
 
 FIELD_CELLS = 24  # nodes along a link's longest side in its distance field (BoxPoses.fields)
 FIELD_MARGIN = 1.0  # voxels the field's grid extends past the link's bounding box
@@ -222,15 +222,34 @@ def _reach_arrays(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor
 
 
 @torch.no_grad()
-def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, fields: Fields) -> torch.Tensor:
+def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, fields: Fields,
+                travel: torch.Tensor | None = None):
     """:func:`box_reach` to the links' meshes: ``(B, Q, L)`` float32, each link's least signed
     distance over the poses from each point, by its distance field (``fields``: one a link,
-    :meth:`BoxPoses.fields`; :func:`kernels.field_reach`)."""
+    :meth:`BoxPoses.fields`; :func:`kernels.field_reach`). With ``travel`` (:func:`box_travel`,
+    ``(B, K - 1, L)``) also a lower bound of that distance over the whole motion, between the
+    poses too: ``(reach, bound)``."""
     c, a, p, out, stream = _reach_arrays(centre, axes, points)
+    bound = None if travel is None else torch.empty_like(out)
     if out.numel():
+        extra = {} if travel is None else {
+            "travel": wp.from_torch(travel.detach().float().contiguous().view(-1)),
+            "bound": wp.from_torch(bound.view(-1))}
         _field_reach(c, a, p, wp.from_torch(out.view(-1)), fields, poses=centre.shape[1], per_motion=points.ndim == 3,
-                     stream=stream)
-    return out
+                     stream=stream, **extra)
+    return out if travel is None else (out, bound)
+
+
+_CORNERS = torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=torch.float32)
+
+
+@torch.no_grad()
+def box_travel(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """``(B, K - 1, L)``: how far each box (:class:`BoxPoses`' ``(centre, axes, half)``) moves from
+    each pose to the next: the farthest of its corners (a rigid motion moves a point by an
+    affine map of it, whose length is convex, so no point of the box moves farther)."""
+    corners = centre[..., None, :] + torch.einsum("bklcj,bklji->bklci", _CORNERS.to(half) * half[..., None, :], axes)
+    return (corners[:, 1:] - corners[:, :-1]).norm(dim=-1).amax(-1)
 
 
 def _crossings(v: np.ndarray, f: np.ndarray, axis: int, z: float) -> np.ndarray:

@@ -2,6 +2,7 @@
 
     box_reach(centre, axes, half, points, out, poses=K, links=L)      # Warp arrays
     field_reach(centre, axes, points, out, Fields(grids), poses=K)    # to the meshes
+    field_reach(..., travel=t, bound=lb)                              # and a bound between the poses
     d = signed_distance(LinkMeshes(links), link, points)              # numpy, the link's frame
 
 For B motions of ``poses`` poses and ``links`` boxes (a pose's box: its centre, its three unit
@@ -14,7 +15,8 @@ stored. ``field_reach`` does the same with each link's distance field (:class:`F
 on a node grid in the frame ``axes * (p - centre)`` puts a point in, trilinear, and outside the
 grid the nearest grid point's value plus the way there), such as a mesh's signed distances
 from :func:`signed_distance` (negative inside by the generalized winding number, the sweeps'
-inside test). Its own Warp module, with the package's module options.
+inside test); given how far each link moves between consecutive poses it also bounds the least
+distance over the whole motion from below. Its own Warp module, with the package's module options.
 """
 
 from __future__ import annotations
@@ -96,17 +98,28 @@ def least_field_distance(
     dims: wp.array(dtype=wp.vec3i),
     lo: wp.array(dtype=wp.vec3),
     step: wp.array(dtype=wp.vec3),
+    travel: wp.array(dtype=float),
+    bounded: int,
     out: wp.array(dtype=float),
+    bound: wp.array(dtype=float),
 ):
     tid = wp.tid()
     link = tid % links
     b = tid / (links * count)
     p = points[b * stride + (tid / links) % count]
     best = float(1.0e30)
+    lower = float(1.0e30)
+    prev = float(0.0)
     for k in range(poses):
         i = (b * poses + k) * links + link
-        best = wp.min(best, _field_at(values, start[link], dims[link], lo[link], step[link], axes[i] * (p - centre[i])))
+        d = _field_at(values, start[link], dims[link], lo[link], step[link], axes[i] * (p - centre[i]))
+        best = wp.min(best, d)
+        if bounded != 0 and k > 0:  # the link moves at most travel between the two poses: 1-Lipschitz
+            lower = wp.min(lower, 0.5 * (prev + d - travel[(b * (poses - 1) + k - 1) * links + link]))
+        prev = d
     out[tid] = best
+    if bounded != 0:
+        bound[tid] = wp.min(lower, best)
 
 
 def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array, out: wp.array, *,
@@ -192,19 +205,33 @@ class Fields:
 
 
 def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.array, fields: Fields, *,
-                poses: int, per_motion: bool = False, stream=None) -> wp.array:
+                poses: int, per_motion: bool = False, travel: wp.array | None = None, bound: wp.array | None = None,
+                stream=None) -> wp.array:
     """:func:`box_reach` with each link's distance field (``fields``, one a link, in the frame
     ``axes[i] * (p - centre[i])`` puts a point in) instead of its box's distance: ``out[b, q, l]``
-    the least over the poses of link l's field at point q (of motion b's)."""
+    the least over the poses of link l's field at point q (of motion b's). With ``travel``
+    (B * (poses - 1) * links floats: how far any point of link l moves from pose k to k + 1) it
+    fills ``bound`` (as ``out``) with a lower bound of that least distance over the whole motion:
+    between two poses whose distances are a and b the link's distance is 1-Lipschitz in its
+    travel t, so at least ``min(a, b, (a + b - t) / 2)`` (exact for straight travel; an arc
+    travels a little more than its chord)."""
     links = fields.links
     n = centre.shape[0]
     if n % (poses * links) or axes.shape[0] != n:
         raise ValueError(f"Expected B * {poses} * {links} poses in centre and axes. Got {centre.shape[0]}, "
                          f"{axes.shape[0]}")
     count, stride, dim = _points_per_motion(n // (poses * links), points, out, links, per_motion)
+    bounded = travel is not None
+    if bounded != (bound is not None):
+        raise ValueError("Expected travel and bound both or neither")
+    if bounded and (travel.shape[0] != n // poses * (poses - 1) or bound.shape[0] != out.shape[0]):
+        raise ValueError(f"Expected travel of B * {poses - 1} * {links} floats and bound as out. Got "
+                         f"{travel.shape[0]}, {bound.shape[0]}")
     if dim:
         f = fields
+        spare = out if not bounded else None  # an unread stand-in for the arrays a plain launch lacks
         wp.launch(least_field_distance, dim=dim,
-                  inputs=[centre, axes, points, count, stride, poses, links, f.values, f.start, f.dims, f.lo, f.step],
-                  outputs=[out], device=centre.device, stream=stream)
+                  inputs=[centre, axes, points, count, stride, poses, links, f.values, f.start, f.dims, f.lo, f.step,
+                          travel if bounded else spare, int(bounded)],
+                  outputs=[out, bound if bounded else spare], device=centre.device, stream=stream)
     return out

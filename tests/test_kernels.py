@@ -490,7 +490,7 @@ def test_box_reach_is_the_least_signed_box_distance_over_the_poses():
 def _field_case(seed=0, B=2, K=3, L=2, Q=150, per_motion=False):
     """Random fields (one a link), poses of B motions (K poses, L links) and Q points, and the
     answer by scipy's trilinear interpolation: at the point clamped into the field's box, plus
-    the way there."""
+    the way there: ``(B, Q, K, L)``, a value per pose."""
     from scipy.interpolate import RegularGridInterpolator
 
     rng = np.random.default_rng(seed)
@@ -509,10 +509,11 @@ def _field_case(seed=0, B=2, K=3, L=2, Q=150, per_motion=False):
         r = local[..., n, :]
         c = np.clip(r, lo, hi)
         want[..., n] = f(c.reshape(-1, 3)).reshape(c.shape[:-1]) + np.linalg.norm(r - c, axis=-1)
-    return grids, (centre, R, points), want.min(2)
+    return grids, (centre, R, points), want
 
 
-def _field_on(device, grids, centre, R, points):
+def _field_on(device, grids, centre, R, points, travel=None):
+    """field_reach's ``out`` as (B, Q, L), and with ``travel`` (B, K - 1, L) its ``bound`` too."""
     from kernels import Fields, field_reach
 
     K, L = centre.shape[1:3]
@@ -520,8 +521,11 @@ def _field_on(device, grids, centre, R, points):
            for a, shape, t in ((centre, (3,), wp.vec3), (R, (3, 3), wp.mat33), (points, (3,), wp.vec3))]
     Q = points.shape[-2]
     out = wp.zeros(centre.shape[0] * Q * L, dtype=float, device=device)
-    return field_reach(*arr, out, Fields(grids, device), poses=K,
-                       per_motion=points.ndim == 3).numpy().reshape(-1, Q, L)
+    extra = {} if travel is None else {"travel": wp.array(np.asarray(travel, np.float32).reshape(-1), device=device),
+                                       "bound": wp.zeros_like(out)}
+    field_reach(*arr, out, Fields(grids, device), poses=K, per_motion=points.ndim == 3, **extra)
+    got = out.numpy().reshape(-1, Q, L)
+    return got if travel is None else (got, extra["bound"].numpy().reshape(-1, Q, L))
 
 
 def test_field_reach_is_the_least_trilinear_field_value_over_the_poses():
@@ -530,11 +534,41 @@ def test_field_reach_is_the_least_trilinear_field_value_over_the_poses():
     the way there outside), against scipy in float64; shared points and each motion's own."""
     for per_motion in (False, True):
         grids, args, want = _field_case(per_motion=per_motion)
-        np.testing.assert_allclose(_field_on("cpu", grids, *args), want, rtol=0, atol=2e-5)
+        np.testing.assert_allclose(_field_on("cpu", grids, *args), want.min(2), rtol=0, atol=2e-5)
     from kernels import Fields
 
     with pytest.raises(ValueError, match="Expected a field of at least 2 nodes an axis. Got shape"):
         Fields([(np.zeros(3), np.ones(3), np.zeros((2, 1, 2)))])
+
+
+def test_field_reach_bounds_the_distance_between_poses():
+    """field_reach with travel: beside the least over the poses, a lower bound over the motion,
+    min over consecutive poses k, k+1 of min(a, b, (a + b - travel) / 2) (a, b: the field there),
+    against numpy; a link that does not move (travel 0) keeps its least value, and a single
+    pose has nothing between poses. A travel array of another length is refused."""
+    from kernels import Fields, field_reach
+
+    for per_motion in (False, True):
+        grids, args, want = _field_case(seed=3, K=4, per_motion=per_motion)
+        travel = np.random.default_rng(4).uniform(0, 0.5, (2, 3, 2))
+        travel[:, :, 1] = 0
+        a, b = want[:, :, :-1], want[:, :, 1:]
+        bound = np.minimum(np.minimum(a, b), (a + b - travel[:, None]) / 2).min(2)
+        got, got_bound = _field_on("cpu", grids, *args, travel)
+        np.testing.assert_allclose(got, want.min(2), rtol=0, atol=2e-5)
+        np.testing.assert_allclose(got_bound, bound, rtol=0, atol=2e-5)
+        assert (got_bound[..., 0] < got[..., 0] - 1e-3).any()
+        np.testing.assert_allclose(got_bound[..., 1], got[..., 1], rtol=0, atol=0)
+    grids, (centre, R, points), want = _field_case(seed=3, K=1)
+    got, got_bound = _field_on("cpu", grids, centre, R, points, np.zeros((2, 0, 2)))
+    np.testing.assert_array_equal(got_bound, got)
+    arr = [wp.zeros(2 * 4 * 2, dtype=t) for t in (wp.vec3, wp.mat33)]
+    out = wp.zeros(2 * 5 * 2, dtype=float)
+    with pytest.raises(ValueError, match="Expected travel of B \\* 3 \\* 2 floats and bound as out. Got 10, 20"):
+        field_reach(*arr, wp.zeros(5, dtype=wp.vec3), out, Fields(grids), poses=4, travel=wp.zeros(10, dtype=float),
+                    bound=wp.zeros_like(out))
+    with pytest.raises(ValueError, match="travel and bound both or neither"):
+        field_reach(*arr, wp.zeros(5, dtype=wp.vec3), out, Fields(grids), poses=4, travel=wp.zeros(12, dtype=float))
 
 
 def test_signed_distance_of_a_sphere():
@@ -557,5 +591,8 @@ def test_box_and_field_reach_on_cuda_equal_cpu():
         args, want = _reach_case(seed=1, B=8, K=17, L=7, Q=3000, per_motion=per_motion)
         np.testing.assert_allclose(_reach_on("cuda:0", *args), _reach_on("cpu", *args), rtol=0, atol=1e-6)
         grids, args, want = _field_case(seed=1, B=8, K=17, L=7, Q=3000, per_motion=per_motion)
+        travel = np.random.default_rng(2).uniform(0, 0.3, (8, 16, 7))
+        for got, ref in zip(_field_on("cuda:0", grids, *args, travel), _field_on("cpu", grids, *args, travel)):
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
         np.testing.assert_allclose(_field_on("cuda:0", grids, *args), _field_on("cpu", grids, *args), rtol=0,
                                    atol=1e-5)

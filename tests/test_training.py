@@ -13,6 +13,7 @@ import torch
 from conftest import table_rows
 from torch.utils.data import DataLoader
 
+from factory.kinematics import box_travel
 from factory.store import open_dataset
 from training import (
     DeviceSplit,
@@ -915,7 +916,8 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     voxel centre to the link's mesh over the motion's poses, from its distance field; the
     reference puts each centre in the link frames of the robot's own FK (float64,
     ``link_poses``) and asks the mesh there (kernels.signed_distance). Within a voxel of a link
-    the field interpolates (cells of ~0.3 voxels here); farther out it never underestimates."""
+    the field interpolates (cells of ~0.3 voxels here); farther out it never underestimates.
+    Its bound between the poses lies below it, and below the distance at four times the poses."""
     import copy
 
     from factory.pipeline import robot_for
@@ -927,26 +929,36 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
     x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(2)) * 2 - 1
     with torch.autocast("cpu", dtype=torch.bfloat16):  # as trained: the geometry stays float32
-        got = model._reach(model.boxes(x), model.points).double()  # (B, V, L)
+        boxes = model.boxes(x)
+        got, bound = (r.double() for r in model._reach(boxes, model.points, box_travel(*boxes)))  # (B, V, L)
     r = copy.copy(robot_for(ds.spec, "cpu")).to("cpu", torch.float64)
     lo, span = torch.tensor(r.lower), torch.tensor(r.upper - r.lower)
     q = lo + (x.double().view(3, 2, -1) + 1) / 2 * span
     assert model.boxes.poses == IMPLICIT_REACH_POSES and model.keypoints.poses == 4
-    T = link_poses(r, r.interpolate(q[:, 0], q[:, 1], IMPLICIT_REACH_POSES))  # (B, K, L, 4, 4)
     g = ds.robot.grid
     axes = [g["origin"][d] + (np.arange(g["shape"][d]) + 0.5) * g["voxel"] for d in range(3)]
     centres = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
-    local = torch.einsum("bklji,bkljv->bvkli", T[..., :3, :3],
-                         (centres.T[None, None, None] - T[..., :3, 3:]))  # R^T (p - t): (B, V, K, L, 3)
     lm = LinkMeshes([(m.vertices, m.faces) for m in r.meshes])
-    want = torch.stack([torch.from_numpy(signed_distance(lm, n, local[..., n, :].reshape(-1, 3).numpy()))
-                        .double().view(local.shape[:3]) for n in range(len(r.meshes))], -1)
-    want = (want / g["voxel"]).amin(2)  # least over the poses: (B, V, L)
+
+    def least(poses):  # each link's least mesh distance over that many poses, voxels: (B, V, L)
+        T = link_poses(r, r.interpolate(q[:, 0], q[:, 1], poses))  # (B, K, L, 4, 4)
+        local = torch.einsum("bklji,bkljv->bvkli", T[..., :3, :3],
+                             (centres.T[None, None, None] - T[..., :3, 3:]))  # R^T (p - t): (B, V, K, L, 3)
+        d = torch.stack([torch.from_numpy(signed_distance(lm, n, local[..., n, :].reshape(-1, 3).numpy()))
+                         .double().view(local.shape[:3]) for n in range(len(r.meshes))], -1)
+        return (d / g["voxel"]).amin(2)
+
+    want = least(IMPLICIT_REACH_POSES)
     assert got.shape == want.shape == (3, math.prod(g["shape"]), len(r.meshes))
     near = want < 1.0
     assert (want <= 0).any() and near.float().mean() > 0.03
     torch.testing.assert_close(got[near], want[near], rtol=0, atol=0.15)
     assert (got >= want - 1e-3).all() and (got <= want + 1.0).all()
+    # the bound between the poses: below the reach, and below the distance at 4x the poses too
+    dense = least(4 * (IMPLICIT_REACH_POSES - 1) + 1)
+    assert (bound <= got).all() and (bound < got - 0.05).any()
+    near = dense < 1.0
+    assert (dense < want - 0.05).any() and (bound[near] <= dense[near] + 0.15).all()
 
 
 def test_untrained_implicit_answers_its_geometry_rule(tiny_store):
@@ -964,13 +976,15 @@ def test_untrained_implicit_answers_its_geometry_rule(tiny_store):
     counts = ThresholdCounts()
     with torch.no_grad():
         for x, y, _ in DeviceSplit(tiny_store, "eval", "cpu").batches(64):
-            d = model._reach(model.boxes(x), model.points).amin(-1)
+            boxes = model.boxes(x)
+            d = model._reach(boxes, model.points, box_travel(*boxes))[0].amin(-1)
             out = model(x)
             torch.testing.assert_close(out, PRIOR_SLOPE * (PRIOR_THRESHOLDS["overlap"] - d), rtol=0, atol=1e-5)
             counts.update(probabilities(model, out), y)
         g = ds.robot.grid
         fine = model.at_grid({"shape": [2 * n for n in g["shape"]], "voxel": g["voxel"] / 2, "origin": g["origin"]})
-        d = fine._reach(fine.boxes(x), fine.points).amin(-1)
+        boxes = fine.boxes(x)
+        d = fine._reach(boxes, fine.points, box_travel(*boxes))[0].amin(-1)
         torch.testing.assert_close(fine(x), PRIOR_SLOPE * (PRIOR_THRESHOLDS["overlap"] / 2 - d), rtol=0, atol=1e-5)
     f1 = float(counts.metrics()["f1"][np.searchsorted(counts.taus, 0.5)])
     assert f1 > 0.8, f1
@@ -1014,6 +1028,21 @@ def test_rule_recipe_keeps_and_scores_the_untrained_implicit(tiny_store, tmp_pat
     assert (tmp_path / "rule" / "best.pt").stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="--epochs >= 0"):
         TrainConfig(dataset=tiny_store, epochs=-1)
+
+
+def test_box_travel_is_the_farthest_corners_chord():
+    """box_travel: a box translated by v travels |v|; turned by an angle a about its centre, its
+    corners' chord 2 sin(a / 2) times their distance from the centre."""
+    half = torch.tensor([1.0, 2.0, 3.0]).expand(1, 3, 1, 3)
+    centre = torch.zeros(1, 3, 1, 3)
+    centre[0, 1, 0] = torch.tensor([3.0, 4.0, 0.0])  # pose 0 -> 1: a translation of 5
+    a = 0.3
+    turn = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    axes = torch.stack([torch.eye(3), torch.eye(3), turn]).view(1, 3, 1, 3, 3)
+    centre[0, 2, 0] = centre[0, 1, 0]  # pose 1 -> 2: a turn about z in place
+    t = box_travel(centre, axes, half)
+    assert t.shape == (1, 2, 1)
+    torch.testing.assert_close(t[0, :, 0], torch.tensor([5.0, 2 * math.sin(a / 2) * math.sqrt(1 + 4)]))
 
 
 def test_link_fields_are_the_meshes_signed_distances(tiny_store):

@@ -27,8 +27,9 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
   training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
   distance over :data:`IMPLICIT_REACH_POSES` poses to its mesh (negative inside; the links'
-  distance fields, :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`), so that
-  each voxel starts from how near the links pass it; its logit is the MLP's plus the reach's own
+  distance fields, :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`) and a
+  lower bound of it between the poses (from how far each link moves: the truth lies between),
+  so that each voxel starts from how near the links pass it; its logit is the MLP's plus the reach's own
   rule (on where a link passes within a learned threshold), so that it starts from the geometry's
   answer. Trained on
   :data:`IMPLICIT_QUERIES` voxels of each sample a step, :data:`IMPLICIT_NEAR_SURFACE` of them
@@ -201,8 +202,9 @@ class Implicit(nn.Module):
     """Occupancy of voxel centres given a motion: ``encoder([x, keypoints(x)])`` is the motion's
     code (once per sample); each centre's Fourier features, its reach (each link's least signed
     distance to its mesh over ``boxes.poses`` poses, placed by ``boxes``, a
-    :class:`factory.kinematics.BoxPoses`, in training voxels, as ``d /`` :data:`REACH_SCALE`
-    clamped to [-1, 2]) and the code meet in one layer of ``width`` units, then ``depth`` more
+    :class:`factory.kinematics.BoxPoses`, in training voxels, and a lower bound of it between
+    the poses from how far each link moves, both as ``d /`` :data:`REACH_SCALE` clamped to
+    [-1, 2]) and the code meet in one layer of ``width`` units, then ``depth`` more
     layers and one logit, added to the geometry's own answer ``slope * (threshold - least
     reach)``: on where some link's mesh passes within ``threshold`` voxels of the centre (both
     learned, from :data:`PRIOR_SLOPE` and :data:`PRIOR_THRESHOLDS` of the store's
@@ -225,7 +227,7 @@ class Implicit(nn.Module):
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
         self.links = boxes.boxes
-        self.reach_in = nn.Linear(self.links, width)
+        self.reach_in = nn.Linear(2 * self.links, width)  # each link's reach and its bound between the poses
         layers = [nn.ReLU()]
         for _ in range(depth):
             layers += [nn.Linear(width, width), nn.ReLU()]
@@ -256,29 +258,34 @@ class Implicit(nn.Module):
         a = u[..., None] * self.octaves  # (..., 3, octaves)
         return torch.cat([u, a.sin().flatten(-2), a.cos().flatten(-2)], dim=-1)
 
-    def _reach(self, boxes, u: torch.Tensor) -> torch.Tensor:
-        """``(B, Q, L)``: each link's least signed distance (training voxels) over the motion's
-        poses from the points ``u`` (``(Q, 3)`` or each motion's ``(B, Q, 3)``, the [-1, 1]^3
-        frame) to its mesh, placed by ``boxes`` (:class:`factory.kinematics.BoxPoses` of the
-        motions), by the links' distance fields (:func:`factory.kinematics.field_reach`, a Warp
-        kernel, float32)."""
+    def _reach(self, boxes, u: torch.Tensor, travel: torch.Tensor):
+        """``(reach, bound)``, each ``(B, Q, L)``: each link's least signed distance (training
+        voxels) over the motion's poses from the points ``u`` (``(Q, 3)`` or each motion's
+        ``(B, Q, 3)``, the [-1, 1]^3 frame) to its mesh, placed by ``boxes``
+        (:class:`factory.kinematics.BoxPoses` of the motions), by the links' distance fields, and
+        a lower bound of it between the poses too, from how far the links move (``travel``,
+        :func:`factory.kinematics.box_travel`): the truth lies between
+        (:func:`factory.kinematics.field_reach`, a Warp kernel, float32)."""
         from factory.kinematics import field_reach
 
-        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device))
+        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device), travel)
 
     def forward(self, x, queries=None):
+        from factory.kinematics import box_travel
+
         kp = self.keypoints(x)
         code = self.encoder(torch.cat([x, kp.to(x.dtype)], dim=1))  # (B, width)
         boxes = self.boxes(x)
+        travel = box_travel(*boxes)
         points = self.points if queries is None else self.points[queries]  # (Q, 3), or (B, Q, 3): a sample's own
         # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
         whole = torch.is_grad_enabled() or points.ndim == 3
         step = len(points) if whole else max(1, IMPLICIT_CHUNK // (len(x) * code.shape[1]))
         out = []
         for p in (points,) if whole else points.split(step):
-            d = self._reach(boxes, p)
+            d, bound = self._reach(boxes, p, travel)
             at = self.point_in(self._features(p))
-            reach = (d / REACH_SCALE).clamp(-1, 2).to(code.dtype)
+            reach = (torch.cat([d, bound], dim=-1) / REACH_SCALE).clamp(-1, 2).to(code.dtype)
             h = code[:, None, :] + (at if at.ndim == 3 else at[None]) + self.reach_in(reach)
             prior = self.slope * (self.threshold * self.width_ratio - d.amin(-1))
             out.append(self.decoder(h).squeeze(-1).float() + prior)
