@@ -77,6 +77,7 @@ class Keypoints:
             raise ValueError(f"Expected at least 2 poses per motion (its two ends). Got {poses}")
         self.poses = int(poses)
         self._cpu = robot_for(spec, "cpu")
+        self.store_poses = spec.resolve_steps(self._cpu.dt)  # the poses per motion the store's sweeps took
         self._robots = {}
         r = self._cpu
         corners = []

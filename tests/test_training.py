@@ -934,7 +934,8 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     r = copy.copy(robot_for(ds.spec, "cpu")).to("cpu", torch.float64)
     lo, span = torch.tensor(r.lower), torch.tensor(r.upper - r.lower)
     q = lo + (x.double().view(3, 2, -1) + 1) / 2 * span
-    assert model.boxes.poses == IMPLICIT_REACH_POSES and model.keypoints.poses == 4
+    K = model.boxes.poses  # the tiny store's 9 poses, fewer than IMPLICIT_REACH_POSES
+    assert K == model.keypoints.store_poses == 9 < IMPLICIT_REACH_POSES and model.keypoints.poses == 4
     g = ds.robot.grid
     axes = [g["origin"][d] + (np.arange(g["shape"][d]) + 0.5) * g["voxel"] for d in range(3)]
     centres = torch.tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
@@ -948,14 +949,14 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
                          .double().view(local.shape[:3]) for n in range(len(r.meshes))], -1)
         return (d / g["voxel"]).amin(2)
 
-    want = least(IMPLICIT_REACH_POSES)
+    want = least(K)
     assert got.shape == want.shape == (3, math.prod(g["shape"]), len(r.meshes))
     near = want < 1.0
     assert (want <= 0).any() and near.float().mean() > 0.03
     torch.testing.assert_close(got[near], want[near], rtol=0, atol=0.15)
     assert (got >= want - 1e-3).all() and (got <= want + 1.0).all()
     # the bound between the poses: below the reach, and below the distance at 4x the poses too
-    dense = least(4 * (IMPLICIT_REACH_POSES - 1) + 1)
+    dense = least(4 * (K - 1) + 1)
     assert (bound <= got).all() and (bound < got - 0.05).any()
     near = dense < 1.0
     assert (dense < want - 0.05).any() and (bound[near] <= dense[near] + 0.15).all()
@@ -1028,6 +1029,27 @@ def test_rule_recipe_keeps_and_scores_the_untrained_implicit(tiny_store, tmp_pat
     assert (tmp_path / "rule" / "best.pt").stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="--epochs >= 0"):
         TrainConfig(dataset=tiny_store, epochs=-1)
+
+
+def test_implicit_geometry_settles_voxels_as_the_store_does(tiny_store):
+    """implicit's geometry against the store's truth (the generator's sweeps, at the store's own
+    9 poses, which implicit's reach takes): an overlap voxel that some link's mesh reaches
+    within 1/2 voxel of its centre at a pose is on; one that the bound between the poses keeps
+    every link beyond sqrt(3)/2 voxel of its centre is off (each past the fields' error); the
+    two settle most voxels, and the voxels between are left to the decoder."""
+    from training.data import DeviceSplit
+
+    ds = open_dataset(tiny_store)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=3).eval()
+    margin, settled, total = 0.15, 0, 0
+    with torch.no_grad():
+        for x, y, _ in DeviceSplit(tiny_store, "eval", "cpu").batches(64):
+            boxes = model.boxes(x)
+            d, bound = model._reach(boxes, model.points, box_travel(*boxes))
+            on, off = d.amin(-1) <= 0.5 - margin, bound.amin(-1) > math.sqrt(3) / 2 + margin
+            assert (y[on] == 1).all() and (y[off] == 0).all() and on.any()
+            settled, total = settled + int((on | off).sum()), total + y.numel()
+    assert settled > 0.7 * total, settled / total
 
 
 def test_box_travel_is_the_farthest_corners_chord():

@@ -26,12 +26,12 @@ All map ``x: (B, 2*dof)`` (normalized c0, c1) to ``(B, V)`` values for the grid 
   into a code, and a small MLP per voxel of the code, the Fourier features of the voxel centre
   (in the keypoints' frame: the training grid's box mapped to [-1, 1]^3; frequencies those the
   training grid samples, :func:`_octaves`) and the centre's reach: each link's least signed
-  distance over :data:`IMPLICIT_REACH_POSES` poses to its mesh (negative inside; the links'
-  distance fields, :meth:`factory.kinematics.BoxPoses.fields`, :meth:`Implicit._reach`) and a
-  lower bound of it between the poses (from how far each link moves: the truth lies between),
-  so that each voxel starts from how near the links pass it; its logit is the MLP's plus the reach's own
-  rule (on where a link passes within a learned threshold), so that it starts from the geometry's
-  answer. Trained on
+  distance over :data:`IMPLICIT_REACH_POSES` poses (the store's own where it has fewer) to its
+  mesh (negative inside; the links' distance fields, :meth:`factory.kinematics.BoxPoses.fields`,
+  :meth:`Implicit._reach`) and a lower bound of it between the poses (from how far each link
+  moves: the truth lies between), so that each voxel starts from how near the links pass it;
+  its logit is the MLP's plus the reach's own rule (on where a link passes within a learned
+  threshold), so that it starts from the geometry's answer. Trained on
   :data:`IMPLICIT_QUERIES` voxels of each sample a step, :data:`IMPLICIT_NEAR_SURFACE` of them
   within a voxel of its surface (the trainer draws them, ``--queries``); asked for any
   grid of the same workspace (:meth:`Implicit.at_grid`), so one model trained on kuka20 answers
@@ -72,7 +72,7 @@ IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
-IMPLICIT_REACH_POSES = 33  # poses per motion at which implicit measures its reach (its keypoints: --poses)
+IMPLICIT_REACH_POSES = 65  # poses a motion implicit measures its reach at, at most the store's (keypoints: --poses)
 PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
 PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
 IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
@@ -406,7 +406,8 @@ def build_model(name: str, dof: int, grid_shape, hidden=None, spec=None, *, pose
             return KinFC(2 * dof, voxels, kp, **kw)
         if name == "implicit":
             semantics = (spec.get("semantics") if isinstance(spec, dict) else spec.semantics) or "overlap"
-            return Implicit(2 * dof, kp, BoxPoses(kp, poses=IMPLICIT_REACH_POSES), semantics=semantics, **kw)
+            boxes = BoxPoses(kp, poses=min(IMPLICIT_REACH_POSES, kp.store_poses))  # the store's own poses if fewer
+            return Implicit(2 * dof, kp, boxes, semantics=semantics, **kw)
         per_link = boxes_per_link or BOX_PER_LINK
         return BoxKin(2 * dof, voxels, kp, lambda device: BoxSweep(spec, device, per_link=per_link), **kw)
     if name == "conv":
