@@ -396,6 +396,7 @@ def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):
         assert json.loads((out / v / "run.json").read_text())["command"].startswith("factory compare")
     assert load_checkpoint(out / "runs" / "fc" / "last.pt")["config"]["optimizer"] == "adamw"
     assert rows["[rule](rule/report.md)"][1:4] == ["0", "untrained", "0"]  # implicit's geometry rule, untrained
+    assert text.splitlines()[0].endswith(", 0.01 min of training each (rule: untrained, none)")
     (out / "comparison.md").unlink()
     r = subprocess.run([sys.executable, "-m", "factory", "report"], cwd=tmp_path, capture_output=True,
                        text=True, timeout=300)
@@ -690,7 +691,7 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
 
     out = tmp_path / "reports" / "data-scale"
     cmd = [sys.executable, "-m", "factory", "study", "data", "--robot", "kuka10", "--sizes", "16", "8",
-           "--models", "paper", "--eval-samples", "8", "--max-minutes", "0.01", "--steps", "3",
+           "--models", "paper", "rule", "--eval-samples", "8", "--max-minutes", "0.01", "--steps", "3",
            "--hidden", "16", "32", "--device", "cpu", "--out", str(out), "--no-progress"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -705,6 +706,10 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     text = (out / "report.md").read_text()
     sizes = [r[1] for r in table_rows(text) if r[0] == "paper"]
     assert sizes == ["8", "16"]
+    # the rule takes no step: scored once, on the same eval rows, one row for every size
+    assert [r[1:4] for r in table_rows(text) if r[0] == "rule"] == [["any", "0", "untrained"]]
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["paper-16", "paper-8", "rule"]
+    assert json.loads((out / "rule" / "summary.json").read_text())["eval_samples"] == 8
     assert (out / "f1_vs_size.png").stat().st_size > 5000
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
@@ -1289,6 +1294,28 @@ def test_differences_from_the_paper_name_their_size_and_known_cause():
                        "of its grid against the paper's 35.1 %; over the other 3 robots here F1 changes +0.50 "
                        "points per point of space usage (least squares), which accounts for +6.8 of the +13.3 "
                        "points."]
+
+
+def test_prediction_timing_takes_seconds_for_a_slow_model():
+    """A model that takes 50 ms a pair (implicit's rule on a CPU takes ~1 s) is timed in
+    seconds: the batch grows only while a call takes under seconds / 10, each figure takes at
+    least 3 calls and stops near ``seconds``; its figures are the model's own."""
+    import time
+
+    from training.evaluate import prediction_timing
+
+    class Slow(torch.nn.Module):
+        logits = True
+
+        def forward(self, x):
+            time.sleep(0.05 * len(x))
+            return torch.zeros(len(x), 8)
+
+    t0 = time.perf_counter()
+    t = prediction_timing(Slow(), 3, 8, "cpu", seconds=1.0)
+    assert time.perf_counter() - t0 < 15  # the batch of 4096 it asks for would take minutes a call
+    assert t["batch_cpu"] == 2  # 1 pair: 50 ms < 100 ms, so 2; 2 pairs: 100 ms, not under
+    assert 50 <= t["latency_ms_cpu"] < 80 and 10 < t["pairs_per_s_cpu"] <= 20
 
 
 @pytest.mark.parametrize("name", ["fc", "kin", "implicit"])

@@ -93,7 +93,13 @@ def compare_report(root) -> Path:
     """``comparison.md`` from the folder alone; each variant's card, commit and command."""
     root = Path(root)
     s = json.loads((root / "compare.json").read_text())
+    untrained = [n for n in s["variants"]
+                 if json.loads((root / "runs" / n / "summary.json").read_text())["epochs"] == 0]
     budget = f", {s['minutes']} min of training each" if s.get("minutes") else ""
+    if untrained == s["variants"]:  # no row trains: no budget to state
+        budget = ""
+    elif budget and untrained:  # the rule's row takes no step
+        budget += f" ({', '.join(untrained)}: untrained, none)"
     lines = [f"# Same data{', same budget' if budget else ''}: `{s['store']}`{budget}", ""]
     if s.get("train_samples") is not None:
         widths = f"; fully connected widths {s['hidden']} for every model" if s.get("hidden") else ""

@@ -9,7 +9,8 @@ samples; a training of size N reads the first N rows of the train split. The eva
 first (``BuildSpec.eval_first``), so they and every size's training rows are the same whatever
 the largest size: the study can grow a size at a time, on fresh machines, building only the
 store the sizes asked for need (``<out>/data/``, a cache: delete it when a larger size is
-asked). Per (model, size): ``runs/<model>-<N>`` and its evaluation ``<model>-<N>/``; then
+asked). Per (model, size): ``runs/<model>-<N>`` and its evaluation ``<model>-<N>/`` (a model
+that takes no step, the rule, once: ``runs/<model>`` and ``<model>/``, a line across the sizes); then
 ``report.md`` (every finished run: best F1, tau_c, FP/FN within one voxel, epochs and seconds)
 and ``f1_vs_size.png``. Finished runs and evaluations are not redone; ``study.json`` records
 the settings every run shares (a rerun with others is refused) and the sizes and models run.
@@ -101,8 +102,9 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     if not _holds(store, spec):
         ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
     for model in cfg.models:
-        for n in cfg.sizes:
-            run, report = root / "runs" / f"{model}-{n}", root / f"{model}-{n}"
+        for n in cfg.sizes[:1] if _untrained(model) else cfg.sizes:
+            tag = _tag(model, n)
+            run, report = root / "runs" / tag, root / tag
             if not (run / "summary.json").exists():
                 train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, train_samples=n,
                                   max_minutes=cfg.max_minutes, patience=cfg.patience, hidden=cfg.hidden,
@@ -113,6 +115,16 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
                 write_run_record(report, cfg.device, cfg.command)
         _record(root, cfg, ran, model)
     return data_scale_report(root)
+
+
+def _untrained(model: str) -> bool:
+    """Whether ``model`` takes no training step (the rule): the same at every size, run once."""
+    return VARIANTS.get(model, {}).get("epochs") == 0
+
+
+def _tag(model: str, n: int) -> str:
+    """A run's folder name: ``<model>-<size>``, an untrained model's ``<model>`` alone."""
+    return model if _untrained(model) else f"{model}-{n}"
 
 
 def _holds(store: Path, spec) -> bool:
@@ -163,13 +175,14 @@ def data_scale_report(root) -> Path:
     s = json.loads((root / "study.json").read_text())
     rows = []
     for model in s["models"]:
-        for n in s["sizes"]:
-            e, t = root / f"{model}-{n}" / "summary.json", root / "runs" / f"{model}-{n}" / "summary.json"
+        for n in s["sizes"][:1] if _untrained(model) else s["sizes"]:
+            tag = _tag(model, n)
+            e, t = root / tag / "summary.json", root / "runs" / tag / "summary.json"
             if e.exists() and t.exists():
-                run = root / f"{model}-{n}" / "run.json"
-                rows.append({"model": model, "size": n, **json.loads(t.read_text()),
+                run = root / tag / "run.json"
+                rows.append({"model": model, "size": None if tag == model else n, **json.loads(t.read_text()),
                              **json.loads(e.read_text()), **(json.loads(run.read_text()) if run.exists() else {}),
-                             "rate": _training_rate(root / "runs" / f"{model}-{n}" / "log.csv")})
+                             "rate": _training_rate(root / "runs" / tag / "log.csv")})
     lines = [f"# Accuracy against training-set size: {s['robot']}", "",
              f"Every run trained for at most {s['max_minutes']} minutes (early stop after {s['patience']} "
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
@@ -180,7 +193,8 @@ def data_scale_report(root) -> Path:
     lines += [f"- {m} trained in float32 on {d}: bfloat16 is not native there"
               for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off"
                                   and s.get("recipes", {}).get(r["model"], {}).get("amp") == "bf16"})] + [""]
-    body = [[r["model"], f"{r['size']:,}", r["epochs"], r["stopped"], f"{r['seconds']:.0f}", _num(r["rate"], ",.0f"),
+    body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", r["epochs"], r["stopped"],
+             f"{r['seconds']:.0f}", _num(r["rate"], ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
              f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
@@ -188,7 +202,7 @@ def data_scale_report(root) -> Path:
                                        "training samples/s (median epoch)", "best F1 % (tau)", "tau_c",
                                        "FP/FN within 1 voxel %", "missed collisions % (best F1)"], "lrrlrrlrlr"))
     if rows:
-        _plot(rows, root / "f1_vs_size.png", s["robot"])
+        _plot(rows, root / "f1_vs_size.png", s["robot"], s["sizes"])
         lines += ["", "![F1 against training-set size](f1_vs_size.png)"]
     path = root / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
@@ -199,7 +213,7 @@ def _num(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def _plot(rows: list[dict], out: Path, robot: str) -> None:
+def _plot(rows: list[dict], out: Path, robot: str, sizes: list[int]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -208,10 +222,12 @@ def _plot(rows: list[dict], out: Path, robot: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
     for model in dict.fromkeys(r["model"] for r in rows):
         mine = [r for r in rows if r["model"] == model]
-        untrained = all(r["epochs"] == 0 for r in mine)  # the rule: no data, drawn dashed
-        ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o--" if untrained else "o-",
-                label=f"{model} (untrained)" if untrained else model)
+        if mine[0]["size"] is None:  # untrained (the rule): no data, the same at every size
+            ax.axhline(mine[0]["best_f1_pct"], ls="--", color=f"C{len(ax.lines)}", label=f"{model} (untrained)")
+        else:
+            ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o-", label=model)
     ax.set(xscale="log", xlabel="training samples", ylabel="best F1 (%)", title=f"{robot}: F1 against data")
+    ax.set_xlim(min(sizes) / 2, max(sizes) * 2)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.savefig(out, dpi=120)

@@ -125,32 +125,41 @@ def _graph_latency(model, x1, device, repeats: int) -> dict:
 
 @torch.no_grad()
 def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
-                      repeats: int = 50) -> dict:
+                      repeats: int = 50, seconds: float = 2.0) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
-    batch is capped by :func:`safe_batch` for the model's ``voxels``. On CUDA also one pair's
-    latency replayed from a CUDA graph (``latency_ms_cuda_graph``)."""
+    batch is capped by :func:`safe_batch` for the model's ``voxels``, and by what one call
+    answers in about ``seconds / 10`` (a model that takes seconds a pair is timed in seconds,
+    not hours: the batch doubles from 1 until a call takes that long). Each figure takes up to
+    ``repeats`` calls, at least 3, within about ``seconds``. On CUDA also one pair's latency
+    replayed from a CUDA graph (``latency_ms_cuda_graph``)."""
     dev_type = torch.device(device).type
-    batch = safe_batch(voxels, device, batch)
+    cap = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
-    xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
-    for _ in range(5):
-        model(x1)
-        model(xb)
-    _sync(device)
-    times = []
-    for _ in range(repeats):
+
+    def timed(x) -> float:
         t0 = time.perf_counter()
-        probabilities(model, model(x1))
+        probabilities(model, model(x))
         _sync(device)
-        times.append(time.perf_counter() - t0)
-    reps = max(3, repeats // 10)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        probabilities(model, model(xb))
-    _sync(device)
-    rate = reps * batch / (time.perf_counter() - t0)
+        return time.perf_counter() - t0
+
+    def enough(times) -> bool:
+        return len(times) >= repeats or (len(times) >= 3 and sum(times) >= seconds)
+
+    for _ in range(2):  # warm-up
+        timed(x1)
+    times = []
+    while not enough(times):
+        times.append(timed(x1))
+    batch = 1
+    while batch < cap and timed(torch.rand(batch, 2 * dof, device=device) * 2 - 1) < seconds / 10:
+        batch = min(cap, 2 * batch)  # each size once, the last one's call a warm-up at its size
+    xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
+    timed(xb)
+    spent = []
+    while not enough(spent):
+        spent.append(timed(xb))
     out = {f"latency_ms_{dev_type}": 1e3 * float(np.median(times)),
-           f"pairs_per_s_{dev_type}": rate, f"batch_{dev_type}": batch}
+           f"pairs_per_s_{dev_type}": len(spent) * batch / sum(spent), f"batch_{dev_type}": batch}
     if dev_type == "cuda":
         out.update(_graph_latency(model, x1, device, repeats))
     return out
