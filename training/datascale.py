@@ -188,13 +188,14 @@ def data_scale_report(root) -> Path:
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
-    lines += [f"- {m}: " + ", ".join(f"{k} {v}" for k, v in recipe.items())
+    lines += [f"- {m}: " + ("no training step: the model as built" if _untrained(m) else
+                            ", ".join(f"{k} {v}" for k, v in recipe.items()))
               for m, recipe in s.get("recipes", {}).items()]
     lines += [f"- {m} trained in float32 on {d}: bfloat16 is not native there"
-              for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off"
+              for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off" and r["epochs"]
                                   and s.get("recipes", {}).get(r["model"], {}).get("amp") == "bf16"})] + [""]
     body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", r["epochs"], r["stopped"],
-             f"{r['seconds']:.0f}", _num(r["rate"], ",.0f"),
+             f"{r['seconds']:.0f}", _num(r["rate"] if r["epochs"] else None, ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
              f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
