@@ -125,7 +125,7 @@ def _graph_latency(model, x1, device, repeats: int) -> dict:
 
 @torch.no_grad()
 def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
-                      repeats: int = 50, seconds: float = 2.0) -> dict:
+                      repeats: int = 50, *, seconds: float = 2.0) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
     batch is capped by :func:`safe_batch` for the model's ``voxels``, and by what one call
     answers in about ``seconds / 10`` (a model that takes seconds a pair is timed in seconds,
