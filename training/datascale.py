@@ -102,8 +102,7 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     if not _holds(store, spec):
         ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
     for model in cfg.models:
-        for n in cfg.sizes[:1] if _untrained(model) else cfg.sizes:
-            tag = _tag(model, n)
+        for n, tag in _runs(model, cfg.sizes):
             run, report = root / "runs" / tag, root / tag
             if not (run / "summary.json").exists():
                 train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, train_samples=n,
@@ -122,9 +121,10 @@ def _untrained(model: str) -> bool:
     return VARIANTS.get(model, {}).get("epochs") == 0
 
 
-def _tag(model: str, n: int) -> str:
-    """A run's folder name: ``<model>-<size>``, an untrained model's ``<model>`` alone."""
-    return model if _untrained(model) else f"{model}-{n}"
+def _runs(model: str, sizes) -> list[tuple[int, str]]:
+    """``(size, folder name)`` of ``model``'s runs: ``<model>-<size>`` for each size; an untrained
+    model's one run, ``<model>`` alone, at the first size."""
+    return [(sizes[0], model)] if _untrained(model) else [(n, f"{model}-{n}") for n in sizes]
 
 
 def _holds(store: Path, spec) -> bool:
@@ -175,8 +175,7 @@ def data_scale_report(root) -> Path:
     s = json.loads((root / "study.json").read_text())
     rows = []
     for model in s["models"]:
-        for n in s["sizes"][:1] if _untrained(model) else s["sizes"]:
-            tag = _tag(model, n)
+        for n, tag in _runs(model, s["sizes"]):
             e, t = root / tag / "summary.json", root / "runs" / tag / "summary.json"
             if e.exists() and t.exists():
                 run = root / tag / "run.json"
@@ -221,12 +220,12 @@ def _plot(rows: list[dict], out: Path, robot: str, sizes: list[int]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
-    for model in dict.fromkeys(r["model"] for r in rows):
+    for i, model in enumerate(dict.fromkeys(r["model"] for r in rows)):  # axhline takes no cycle colour
         mine = [r for r in rows if r["model"] == model]
         if mine[0]["size"] is None:  # untrained (the rule): no data, the same at every size
-            ax.axhline(mine[0]["best_f1_pct"], ls="--", color=f"C{len(ax.lines)}", label=f"{model} (untrained)")
+            ax.axhline(mine[0]["best_f1_pct"], ls="--", color=f"C{i}", label=f"{model} (untrained)")
         else:
-            ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o-", label=model)
+            ax.plot([r["size"] for r in mine], [r["best_f1_pct"] for r in mine], "o-", color=f"C{i}", label=model)
     ax.set(xscale="log", xlabel="training samples", ylabel="best F1 (%)", title=f"{robot}: F1 against data")
     ax.set_xlim(min(sizes) / 2, max(sizes) * 2)
     ax.grid(alpha=0.3)

@@ -152,9 +152,9 @@ def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
         times.append(timed(x1))
     batch = 1
     while batch < cap and timed(torch.rand(batch, 2 * dof, device=device) * 2 - 1) < seconds / 10:
-        batch = min(cap, 2 * batch)  # each size once, the last one's call a warm-up at its size
+        batch = min(cap, 2 * batch)  # each size below the last one called once
     xb = torch.rand(batch, 2 * dof, device=device) * 2 - 1
-    timed(xb)
+    timed(xb)  # warm-up at the batch's size
     spent = []
     while not enough(spent):
         spent.append(timed(xb))
