@@ -38,6 +38,7 @@ measures both sweeps).
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -241,7 +242,11 @@ def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, 
     return out if travel is None else (out, bound)
 
 
-_CORNERS = torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=torch.float32)
+@functools.cache
+def _corners(device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """A box's 8 corners in units of its half extents, one tensor per device: made on the first
+    (eager) call, so a CUDA graph captured later copies nothing from the host."""
+    return torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=dtype, device=device)
 
 
 @torch.no_grad()
@@ -249,7 +254,8 @@ def box_travel(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor) -> 
     """``(B, K - 1, L)``: how far each box (:class:`BoxPoses`' ``(centre, axes, half)``) moves from
     each pose to the next: the farthest of its corners (a rigid motion moves a point by an
     affine map of it, whose length is convex, so no point of the box moves farther)."""
-    corners = centre[..., None, :] + torch.einsum("bklcj,bklji->bklci", _CORNERS.to(half) * half[..., None, :], axes)
+    unit = _corners(half.device, half.dtype)
+    corners = centre[..., None, :] + torch.einsum("bklcj,bklji->bklci", unit * half[..., None, :], axes)
     return (corners[:, 1:] - corners[:, :-1]).norm(dim=-1).amax(-1)
 
 

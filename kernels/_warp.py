@@ -7,7 +7,7 @@ import os
 
 import warp as wp
 
-_BLOCK_DIM = 64  # CUDA threads per block of the sweeps: 64 beat 128 and 256 on the H100
+_BLOCK_DIM = 64  # CUDA threads per block: sawyer's kernel rate on an H100 is 90k samples/s at 64, 79k at 256
 
 # Warp's start-up banner and module-load lines stay out of the output (and of progress bars),
 # unless FACTORY_VERBOSE is set (``factory --verbose`` sets it, for its workers too)
@@ -46,3 +46,10 @@ _init_warp()
 # (~11 s each on a fresh H100 machine), so the sparse sweep's 64 is the default; and no adjoint
 # code (nothing here is differentiated): half the compile time
 MODULE_OPTIONS = {"fuse_fp": False, "block_dim": _BLOCK_DIM, "enable_backward": False}
+
+
+def launch(kernel, dim, **kwargs):
+    """``wp.launch`` at the module's block size: Warp launches at 256 threads a block unless told
+    (the module option names only the default of the compile), and compiles a module once per
+    block size, so a launch that did not say would compile (and preload would miss) a variant."""
+    return wp.launch(kernel, dim, block_dim=kernel.module.options["block_dim"], **kwargs)

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from ._warp import MODULE_OPTIONS
+from ._warp import MODULE_OPTIONS, launch
 from .bvh import build_bvh
 from .grid import Grid
 
@@ -656,7 +656,7 @@ class LinkMeshes:
             sign = wp.empty(int(sizes.sum()), dtype=wp.uint8, device=dev)
             lo = self.lo.numpy()
             for n, (m, d) in enumerate(zip(self.meshes, dims)):
-                wp.launch(lookup_cells, dim=int(sizes[n]), inputs=[m.id, int(self.closed[n]), wp.vec3(*lo[n]),
+                launch(lookup_cells, dim=int(sizes[n]), inputs=[m.id, int(self.closed[n]), wp.vec3(*lo[n]),
                                                                    cells[n], int(d[1]), int(d[2]), int(start[n]),
                                                                    dist, sign], device=dev)
             self._lookups = (wp.array(start, dtype=int, device=dev),
@@ -753,7 +753,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         pads, _keep_pad = _as_warp(pad, wp.float32, dev, B * T)
     if check:
         bad = wp.zeros(1, dtype=int, device=dev)
-        wp.launch(check_poses, dim=n, inputs=[P, 1.0e-3, bad], device=dev)
+        launch(check_poses, dim=n, inputs=[P, 1.0e-3, bad], device=dev)
         if int(bad.numpy()[0]):
             raise ValueError(f"Expected finite rigid poses (R^T R = I within 1e-3, det R > 0, "
                              f"last row 0 0 0 1). Got {int(bad.numpy()[0])} bad of {n}")
@@ -762,7 +762,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     box_lo = wp.empty(n, dtype=wp.vec3i, device=dev)
     box_hi = wp.empty(n, dtype=wp.vec3i, device=dev)
     counts = wp.empty(n, dtype=int, device=dev)
-    wp.launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, origin, grid.voxel,
+    launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, origin, grid.voxel,
                                          sx, sy, sz, box_lo, box_hi, counts], device=dev)
     if out is None:
         out = wp.zeros(B * grid.size, dtype=wp.uint8, device=dev)
@@ -794,7 +794,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         from .dense import sweep_dense  # its own module: compiled only when asked for
 
         for sw.stage in stages:
-            wp.launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
+            launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
         _launch_sparse(sw, out, counts, (box_lo, box_hi), stages, deep)
     return out.reshape((B, sx, sy, sz))
@@ -836,12 +836,12 @@ def _launch_sparse(sw, out, counts, boxes, stages, deep):
         for r, (mapping, total) in enumerate(_device_rounds(counts, links, sw.steps, L, boxes, dev)):
             if total < _MAX_THREADS and not _HOST_ROUNDS:
                 if total > 0:
-                    wp.launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev)
+                    launch(sweep_sparse, dim=total, inputs=[*mapping, sw, out], device=dev)
                 continue
             if host is None:
                 host = counts.numpy().reshape(-1, sw.steps, L)
             for m, t in _round_launches(host, links, *boxes, dev, _MAX_THREADS, only=r):
-                wp.launch(sweep_sparse, dim=t, inputs=[*m, sw, out], device=dev)
+                launch(sweep_sparse, dim=t, inputs=[*m, sw, out], device=dev)
 
 
 _HOST_ROUNDS = False  # every round's thread map on the host (the reference the tests compare)
@@ -857,7 +857,7 @@ def _device_rounds(counts, links, steps: int, L: int, boxes, dev):
         n = len(st) * B * len(links)
         items = wp.empty(n, dtype=int, device=dev)
         cnt = wp.empty(n, dtype=wp.int64, device=dev)
-        wp.launch(round_items, dim=n, inputs=[counts, wp.array(st.astype(np.int32), dtype=int, device=dev),
+        launch(round_items, dim=n, inputs=[counts, wp.array(st.astype(np.int32), dtype=int, device=dev),
                                               links_d, B, steps, L, items, cnt], device=dev)
         inc = wp.empty(n, dtype=wp.int64, device=dev)
         wp.utils.array_scan(cnt, inc, inclusive=True)
@@ -870,7 +870,7 @@ def _device_rounds(counts, links, steps: int, L: int, boxes, dev):
         offs = None
         if 0 < total < _MAX_THREADS:
             offs = wp.empty(n, dtype=int, device=dev)
-            wp.launch(exclusive_offsets, dim=n, inputs=[inc, cnt, offs], device=dev)
+            launch(exclusive_offsets, dim=n, inputs=[inc, cnt, offs], device=dev)
         yield [offs, items, n, *boxes], int(total)
 
 
@@ -913,7 +913,7 @@ def pack_bits(occ: wp.array) -> wp.array:
     flat = occ.reshape((B, voxels))
     out = wp.empty((B, (voxels + 7) // 8), dtype=wp.uint8, device=occ.device)
     _ready(str(occ.device))
-    wp.launch(pack_kernel, dim=out.shape, inputs=[flat, voxels, out], device=occ.device)
+    launch(pack_kernel, dim=out.shape, inputs=[flat, voxels, out], device=occ.device)
     return out
 
 

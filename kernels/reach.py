@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ._warp import MODULE_OPTIONS
+from ._warp import MODULE_OPTIONS, launch
 from .occupancy import LinkMeshes, _winding_number
 
 __all__ = ["Fields", "box_reach", "field_reach", "signed_distance"]
@@ -134,7 +134,7 @@ def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array
                          f"{centre.shape[0]}, {axes.shape[0]}, {half.shape[0]}")
     count, stride, dim = _points_per_motion(n // (poses * links), points, out, links, per_motion)
     if dim:
-        wp.launch(least_box_distance, dim=dim, inputs=[centre, axes, half, points, count, stride, poses, links],
+        launch(least_box_distance, dim=dim, inputs=[centre, axes, half, points, count, stride, poses, links],
                   outputs=[out], device=centre.device, stream=stream)
     return out
 
@@ -173,7 +173,7 @@ def signed_distance(meshes: LinkMeshes, link: int, points) -> np.ndarray:
     p = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=meshes.device)
     out = wp.empty(p.shape[0], dtype=float, device=meshes.device)
     if p.shape[0]:
-        wp.launch(signed_distances, dim=p.shape[0], inputs=[meshes.meshes[link].id, p], outputs=[out],
+        launch(signed_distances, dim=p.shape[0], inputs=[meshes.meshes[link].id, p], outputs=[out],
                   device=meshes.device)
     return out.numpy()
 
@@ -230,7 +230,7 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
     if dim:
         f = fields
         spare = out if not bounded else None  # an unread stand-in for the arrays a plain launch lacks
-        wp.launch(least_field_distance, dim=dim,
+        launch(least_field_distance, dim=dim,
                   inputs=[centre, axes, points, count, stride, poses, links, f.values, f.start, f.dims, f.lo, f.step,
                           travel if bounded else spare, int(bounded)],
                   outputs=[out, bound if bounded else spare], device=centre.device, stream=stream)

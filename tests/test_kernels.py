@@ -269,6 +269,22 @@ def test_kernels_the_build_does_not_launch_on_its_device_are_modules_of_their_ow
             assert module.options[key] == value, (name, key)
 
 
+def test_every_launch_takes_the_module_block_size():
+    """Warp launches at 256 threads a block unless told, whatever the module's ``block_dim`` option
+    (which names the block size a preload compiles): every launch of the package goes through
+    ``kernels._warp.launch``, which passes the module's, so a build compiles the variant that
+    ``kernels.preload`` put in the cache and no other (on CUDA the preload test checks the cache)."""
+    import ast
+    from pathlib import Path
+
+    import kernels
+
+    for path in Path(kernels.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "launch":
+                assert path.name == "_warp.py", f"{path.name}:{node.lineno} calls wp.launch directly"
+
+
 def test_preload_compiles_the_variant_the_sweeps_launch(device, tmp_path):
     """``kernels.preload`` compiles into Warp's kernel cache the very module variant (block
     size, options) that the launches use: in a fresh process over an empty cache, the sweep
