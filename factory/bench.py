@@ -26,14 +26,16 @@ import warp as wp
 
 from kernels import pack_bits, swept_occupancy
 
+from .build import default_writers
 from .devices import card, resolve_device
 from .figures import format_value, markdown_table, write_figures
-from .pipeline import Generator
+from .pipeline import Generator, robot_for
 from .spec import BuildSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["bench", "kernel_rate", "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
+__all__ = ["bench", "kernel_rate", "poses_rate", "write_rate",
+           "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
            "space_usage", "space_usage_rows", "space_usage_table", "revision_diff", "revision_table", "box_sweep",
            "box_sweep_rows", "box_sweep_table"]
 
@@ -181,6 +183,43 @@ def end_to_end_rate(name: str, device: str, samples: int) -> tuple[float, float 
         return samples / seconds, mem.peak
 
 
+def poses_rate(gen: Generator, samples: int) -> float:
+    """Samples/s of what the kernels wait for: sampling and FK (the poses, and their certified
+    pads) in the generator's batches, synchronised; a warm-up batch first."""
+    _pose_batches(gen, 0, min(samples, gen.batch))
+    if gen.device != "cpu":
+        torch.cuda.synchronize(gen.device)
+    t0 = time.perf_counter()
+    _pose_batches(gen, 0, samples)
+    if gen.device != "cpu":
+        torch.cuda.synchronize(gen.device)
+    return samples / (time.perf_counter() - t0)
+
+
+def write_rate(name: str, packed: np.ndarray, shards: int = 4) -> float:
+    """Samples/s of one shard writer (``Dataset.write_shard``: compression, the read-back
+    check, checksums, the completion record) into a temporary store of ``name``'s default
+    spec, its shards holding the rows of ``packed`` over and over (computed samples: their
+    compression is the store's); one shard written first, untimed."""
+    import tempfile
+
+    from robots import sample_pairs
+
+    from .build import _open_or_create
+
+    spec = BuildSpec(robot=name, samples=(shards + 1) * BuildSpec(robot=name, samples=1).shard_size)
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = _open_or_create(spec, f"{tmp}/write.zarr", overwrite=False)
+        size = spec.shard_size
+        rows = np.resize(packed, (size, packed.shape[1]))
+        c0, c1 = sample_pairs(robot_for(spec), spec.seed, 0, size)
+        ds.write_shard(0, c0, c1, rows, {})
+        t0 = time.perf_counter()
+        for k in range(1, shards + 1):
+            ds.write_shard(k, c0, c1, rows, {})
+        return shards * size / (time.perf_counter() - t0)
+
+
 def cold_start_seconds(name: str, device: str, samples: int) -> tuple[float, float]:
     """Wall seconds of ``factory build --robot name --samples samples --device device`` run as a
     user runs it, a new process: over empty kernel caches (a fresh machine's first build, which
@@ -246,7 +285,14 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
             if gen.device == "cpu" and workers > 1:
                 rows.append(_row(name, f"cpu x {workers} processes", workers * n,
                                  processes_rate(name, n, workers)))
-            if end_to_end:
+            if end_to_end:  # the pipeline's rate, and its stages' beside the kernels'
+                fk = poses_rate(gen, n)
+                rows.append(_row(name, gen.device, n, fk, "poses alone (sampling and FK)"))
+                one, writers = write_rate(name, packed), default_writers(gen.device)
+                rows.append(_row(name, "cpu", 4 * gen.spec.shard_size, one, "shard writes of one writer",
+                                 writers=writers))
+                log.info("%-8s %-7s poses alone %12.1f samples/s; shard writes %.1f samples/s a writer, %d writers "
+                         "in a build on %s", name, gen.device, fk, one, max(1, writers), gen.device)
                 e2e, peak = end_to_end_rate(name, gen.device, end_to_end)
                 rows.append(_row(name, gen.device, end_to_end, e2e, "end to end (factory build)",
                                  of_kernel=e2e / rate, peak_host_mb=peak))

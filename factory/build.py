@@ -425,15 +425,18 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
     pool, waiting = _writer_pool(ds.path, writers)
     write = ds.write_shard if writers == 0 else _write_in_worker
     # compute on the device in this thread; compress and write in the pool, one shard each
-    with pool:
+    groups = _shard_groups(spec, todo, gen.batch)
+    runs = [(spec.shard_range(g[0])[0], spec.shard_range(g[-1])[1] - spec.shard_range(g[0])[0]) for g in groups]
+    results = gen.compute_runs(runs, progress)
+    with pool, contextlib.closing(results):
         pending = set()
-        for group in _shard_groups(spec, todo, gen.batch):
+        for group, (start, count) in zip(groups, runs):
+            end = start + count
             if stop["now"]:
                 break
-            start, end = spec.shard_range(group[0])[0], spec.shard_range(group[-1])[1]
             t0 = time.perf_counter()
             try:
-                c0, c1, packed = gen.compute(start, end - start, progress)
+                c0, c1, packed = next(results)
             except _Abandon:
                 break
             seconds = time.perf_counter() - t0

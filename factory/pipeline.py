@@ -8,8 +8,10 @@ The one place where robots (torch, pytorch-kinematics) meet kernels (Warp).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -63,6 +65,9 @@ class Generator:
     #: links that are their own boxes take the boxes' test (``kernels.LinkMeshes.boxes``);
     #: off for stores, whose volumes are the general test's
     boxes = False
+    #: whether ``compute_runs`` computes the next batch's poses while this one's kernels run
+    #: (on by default on a GPU: see ``__init__``)
+    ahead = False
 
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
         if spec.generator != GENERATOR:
@@ -83,6 +88,7 @@ class Generator:
         budget = (1 << 29) if self.device != "cpu" else (1 << 26)
         self.batch = batch or max(1, min(4096, budget // per_sample))
         self._rate = None  # samples/s of the last batch (sizes the CPU's next one)
+        self.ahead = self.device != "cpu"
 
     def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """``[(vertices, faces), ...]`` per link, in the link frames: the robot's meshes."""
@@ -122,6 +128,51 @@ class Generator:
                 progress(e - b)
             b = e
         return c0, c1, out
+
+    def compute_runs(self, runs, progress=None):
+        """``compute`` of each ``(start, count)`` of ``runs`` in turn, each ``(c0, c1, packed)``
+        yielded when done. With ``ahead`` (on a GPU), a thread samples and computes the poses of
+        the next batch, on a CUDA stream of its own, while this batch's kernels run: the device
+        does not wait for the host's FK launches between batches. The samples are the same."""
+        runs = [(int(a), int(n)) for a, n in runs]
+        if not self.ahead:
+            for start, count in runs:
+                yield self.compute(start, count, progress)
+            return
+        spans = [(r, b, min(n, b + self.batch)) for r, (_, n) in enumerate(runs) for b in range(0, n, self.batch)]
+        cuda = self.device != "cpu"
+        side = torch.cuda.Stream(self.robot.device) if cuda else None
+        pairs = {}  # run -> (c0, c1): written by the thread before the main thread asks for them
+
+        def prepare(span):
+            r, b, e = span
+            if b == 0:
+                pairs[r] = sample_pairs(self.robot, self.spec.seed, *runs[r])
+            c0, c1 = pairs[r]
+            with torch.cuda.stream(side) if cuda else contextlib.nullcontext():
+                P, pad = self.poses(c0[b:e], c1[b:e])
+                ready = torch.cuda.Event() if cuda else None
+                if cuda:
+                    ready.record(side)
+            return P, pad, ready
+
+        with ThreadPoolExecutor(1, thread_name_prefix="poses") as pool:
+            upcoming = pool.submit(prepare, spans[0])
+            for i, (r, b, e) in enumerate(spans):
+                P, pad, ready = upcoming.result()
+                if i + 1 < len(spans):
+                    upcoming = pool.submit(prepare, spans[i + 1])
+                if b == 0:
+                    out = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
+                if ready is not None:
+                    ready.synchronize()  # this batch's poses only: the next one's FK goes on
+                occ = swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
+                out[b:e] = pack_bits(occ).numpy()  # waits for the kernels: P is free after
+                del P, pad, occ
+                if progress is not None:
+                    progress(e - b)
+                if e == runs[r][1]:
+                    yield (*pairs.pop(r), out)
 
     def _next_batch(self) -> int:
         if self.device != "cpu":

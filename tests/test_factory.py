@@ -67,6 +67,42 @@ def test_round_trip_matches_direct_computation(reference):
     assert 0 < ds.space_usage() < 100
 
 
+@pytest.mark.parametrize("robot", ["ur3", "cl"])
+def test_compute_runs_ahead_equals_compute(robot, device):
+    """``compute_runs`` with the next batch's poses computed ahead (a thread; on CUDA a stream
+    of its own) yields, run by run, what ``compute`` of each run gives: runs of several
+    batches, of one, and shorter than one; every batch reported to ``progress``; a
+    ``progress`` that raises stops it (and the thread) at once."""
+    spec = BuildSpec(robot=robot, samples=40, steps=7)
+    gen = Generator(spec, device, batch=4)
+    gen.ahead = True
+    runs = [(0, 10), (10, 4), (14, 3), (30, 9)]
+    seen = []
+    got = list(gen.compute_runs(runs, seen.append))
+    assert seen == [4, 4, 2, 4, 3, 4, 4, 1]
+    plain = Generator(spec, device, batch=7)
+    plain.ahead = False
+    for (start, count), (c0, c1, packed) in zip(runs, got, strict=True):
+        e0, e1, expected = plain.compute(start, count)
+        np.testing.assert_array_equal(c0, e0)
+        np.testing.assert_array_equal(c1, e1)
+        np.testing.assert_array_equal(packed, expected)
+    assert any(p.any() for _, _, p in got)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(n):
+        seen.append(n)
+        if len(seen) == 2:
+            raise Stop
+
+    seen.clear()
+    with pytest.raises(Stop):
+        list(gen.compute_runs(runs, stop_after_two))
+    assert seen == [4, 4]
+
+
 def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
     other = build(_spec(shard_size=6, chunk_size=3), str(tmp_path / "b.zarr"), device="cpu",
                   workers=2, progress=False)
@@ -389,8 +425,8 @@ def test_bench_offers_every_kernel_layout(capsys):
 def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_path):
     """``factory bench --json`` records the sha256 of the packed samples it timed: the same
     bytes as samples 0..k of a store ``factory build`` writes (another code path), and with
-    them the card, the commit and the command; the end-to-end, memory and cold-start rows
-    beside it; the figures page renders every row."""
+    them the card, the commit and the command; the stages' rates (poses, one shard writer),
+    the end-to-end, memory and cold-start rows beside it; the figures page renders every row."""
     import hashlib
 
     from factory.figures import render_docs
@@ -403,11 +439,15 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(fig.read_text())
     assert rec["command"].startswith("factory bench --robot kuka10") and rec["commit"]
-    kernel, e2e, mem, cold, warm = rec["rows"]
+    kernel, poses, writes, e2e, mem, cold, warm = rec["rows"]
     ds = build(BuildSpec(robot="kuka10", samples=4, shard_size=4), str(tmp_path / "k.zarr"),
                device="cpu", progress=False)
     assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
+    # the pipeline's stages beside it: the poses the kernels take, and one shard writer
+    assert poses["figure"] == "poses alone (sampling and FK), kuka10, 3 samples on cpu" and poses["value"] > 0
+    assert writes["figure"].startswith("shard writes of one writer, kuka10") and writes["value"] > 0
+    assert writes["writers"] == 0 and writes["unit"] == poses["unit"] == "samples/s"  # the CPU's builds: threads
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
     assert 50 < e2e["peak_host_mb"] == mem["value"] < 24_000 and mem["unit"] == "MB"  # Warp and torch loaded
     # a new factory build process over an empty kernel cache, then over the one it filled
