@@ -130,16 +130,20 @@ class Generator:
         return c0, c1, out
 
     def compute_runs(self, runs, progress=None):
-        """``compute`` of each ``(start, count)`` of ``runs`` in turn, each ``(c0, c1, packed)``
+        """``compute`` of each ``(start, count >= 1)`` of ``runs`` in turn, each ``(c0, c1, packed)``
         yielded when done. With ``ahead`` (on a GPU), a thread samples and computes the poses of
         the next batch, on a CUDA stream of its own, while this batch's kernels run: the device
         does not wait for the host's FK launches between batches. The samples are the same."""
         runs = [(int(a), int(n)) for a, n in runs]
+        if any(n < 1 for _, n in runs):
+            raise ValueError(f"Expected runs of at least one sample. Got {runs}")
         if not self.ahead:
             for start, count in runs:
                 yield self.compute(start, count, progress)
             return
         spans = [(r, b, min(n, b + self.batch)) for r, (_, n) in enumerate(runs) for b in range(0, n, self.batch)]
+        if not spans:
+            return
         cuda = self.device != "cpu"
         side = torch.cuda.Stream(self.robot.device) if cuda else None
         pairs = {}  # run -> (c0, c1): written by the thread before the main thread asks for them
