@@ -3,9 +3,10 @@
     from factory.build import build
     build(BuildSpec(robot="sawyer", samples=100_000), "datasets/sawyer.zarr", device="cuda")
 
-One writer per shard. On the GPU the device computes shard k+1 while a thread compresses and
-writes shard k; on the CPU each worker process owns whole shards (Warp's CPU backend is one
-thread). Ctrl-C finishes the shards in flight and says how to resume; a killed build leaves at
+One writer per shard. On the GPU the kernels compute one batch of shards while a thread
+computes the next batch's poses (FK, on a CUDA stream of its own) and writer processes compress
+and write the shards done; on the CPU each worker process owns whole shards (Warp's CPU backend
+is one thread). Ctrl-C finishes the shards in flight and says how to resume; a killed build leaves at
 most unrecorded shards, which the next run recomputes.
 
 Under ``torchrun --nproc-per-node N -m factory build ...`` each rank owns whole shards (the

@@ -227,6 +227,27 @@ class Dataset:
             return None
         return row if _sha256(row) == record.get("union_sha256") else None
 
+    def _unions(self, records: dict):
+        """``(k, union)`` of each recorded shard ``k``, ``union`` None where the stored row is
+        not the one its record vouches for. Rows are read a block at a time (one read of many
+        chunks: a store of 10^4 shards is one read, not 10^4), a block that does not decode
+        shard by shard."""
+        arr = self.group["shard_union"]
+        per = max(1, UNION_READ_BYTES // max(1, arr.shape[1]))
+        ks = [k for k in sorted(records) if 0 <= k < self.spec.num_shards]
+        i = 0
+        while i < len(ks):
+            lo = ks[i] - ks[i] % per
+            part = [k for k in ks[i:i + per] if k < lo + per]
+            i += len(part)
+            try:
+                rows = arr[lo:min(lo + per, arr.shape[0])]
+                got = [(k, rows[k - lo]) for k in part]
+            except Exception:
+                got = [(k, self._union(k, records[k])) for k in part]
+            for k, row in got:
+                yield k, row if row is not None and _sha256(row) == records[k].get("union_sha256") else None
+
     def union_ok(self, k: int, record: dict) -> bool:
         return self._union(k, record) is not None
 
@@ -244,12 +265,10 @@ class Dataset:
         from kernels import unpack_bits
 
         records = self.records()
-        done = [k for k in sorted(records) if 0 <= k < self.spec.num_shards]
-        if not done:
+        if not any(0 <= k < self.spec.num_shards for k in records):
             return 0.0
         union = np.zeros(self.occupancy.shape[1], np.uint8)
-        for k in done:
-            row = self._union(k, records[k])
+        for k, row in self._unions(records):
             if row is None:  # damaged, or a store from before the union's checksum: from the shard
                 a, b = self.spec.shard_range(k)
                 row = np.bitwise_or.reduce(self.occupancy[a:b], axis=0)
@@ -262,6 +281,7 @@ def _zarr_store(path: str):
 
 
 _ARRAYS = ("c0", "c1", "occupancy", "shard_union")
+UNION_READ_BYTES = 64 << 20  # the most of ``shard_union`` that space usage reads at once
 _ATTRS = ("spec", "robot", "split")
 
 

@@ -284,6 +284,26 @@ def test_space_usage_estimate_equals_store_union(reference):
     assert 0 < fewer["usage_pct"] <= r["usage_pct"]
 
 
+@pytest.mark.parametrize("rows_a_read", [1, 2, 1000])
+def test_space_usage_reads_unions_in_blocks(reference, tmp_path, monkeypatch, rows_a_read):
+    """Space usage is the grid fraction on in the OR of the recorded shards' samples, whatever
+    the number of stored union rows read at once (blocks of one row, of two, all), and only of
+    recorded shards (one unrecorded in the middle: a build stopped there)."""
+    import shutil
+
+    import factory.store as store
+    from kernels import unpack_bits
+
+    monkeypatch.setattr(store, "UNION_READ_BYTES", rows_a_read * reference.occupancy.shape[1])
+    ds = open_dataset(reference.path)
+    truth = lambda rows: 100 * unpack_bits(np.bitwise_or.reduce(rows, 0)[None], ds.grid_shape).mean()  # noqa: E731
+    assert ds.space_usage() == pytest.approx(truth(ds.occupancy[:]), abs=1e-12)
+    part = shutil.copytree(reference.path, tmp_path / "part.zarr")
+    (part / "records" / "000001.json").unlink()
+    occ = ds.occupancy[:]
+    assert open_dataset(str(part)).space_usage() == pytest.approx(truth(np.concatenate([occ[:4], occ[8:]])), abs=1e-12)
+
+
 def test_space_usage_by_center_semantics_equals_a_center_store(tmp_path):
     """--semantics center: the union of a store built with center semantics, below overlap's;
     as figure rows and a table (factory bench --space-usage --json)."""
