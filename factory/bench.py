@@ -34,7 +34,7 @@ from .spec import BuildSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["bench", "kernel_rate", "poses_rate", "write_rate",
+__all__ = ["bench", "kernel_rate", "poses_rate", "compute_rate", "write_rate",
            "end_to_end_rate", "processes_rate", "naive_rate", "dt_study", "dt_table",
            "space_usage", "space_usage_rows", "space_usage_table", "revision_diff", "revision_table", "box_sweep",
            "box_sweep_rows", "box_sweep_table"]
@@ -196,6 +196,19 @@ def poses_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
+def compute_rate(gen: Generator, samples: int) -> float:
+    """Samples/s of the build's compute alone: ``compute_runs`` (sampling, FK, kernels,
+    packing, the copies to the host; with the next poses computed ahead where the generator
+    does) over runs of one batch, nothing written; one run first, untimed."""
+    runs = [(a, min(gen.batch, samples - a)) for a in range(0, samples, gen.batch)]
+    for _ in gen.compute_runs(runs[:1]):
+        pass
+    t0 = time.perf_counter()
+    for _ in gen.compute_runs(runs):
+        pass
+    return samples / (time.perf_counter() - t0)
+
+
 def write_rate(name: str, packed: np.ndarray, shards: int = 4) -> float:
     """Samples/s of one shard writer (``Dataset.write_shard``: compression, the read-back
     check, checksums, the completion record) into a temporary store of ``name``'s default
@@ -288,6 +301,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
             if end_to_end:  # the pipeline's rate, and its stages' beside the kernels'
                 fk = poses_rate(gen, n)
                 rows.append(_row(name, gen.device, n, fk, "poses alone (sampling and FK)"))
+                rows.append(_row(name, gen.device, end_to_end, compute_rate(gen, end_to_end),
+                                 "compute alone (factory build without its writes)"))
                 one, writers = write_rate(name, packed), default_writers(gen.device)
                 rows.append(_row(name, "cpu", 4 * gen.spec.shard_size, one, "shard writes of one writer",
                                  writers=writers))

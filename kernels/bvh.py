@@ -6,7 +6,8 @@ and no stack (``i = i + 1`` to descend, ``i = skip[i]`` to pass a subtree). Leav
 ``count > 0`` triangles at ``first`` in the reordered triangle list.
 
 The build splits each node's triangles at the median of their centroids along the longest
-axis of the centroid box, one tree level at a time (numpy over all nodes of a level).
+axis of the centroid box, one tree level at a time (numpy over all nodes of a level), and
+orders and boxes the nodes a level at a time too.
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Fl
     frontier = np.array([0])
     n_nodes = 1
     s_all, e_all = np.array([0]), np.array([F])
+    levels = []  # the nodes of each tree level, root first (children follow their parents' level)
     while len(frontier):
+        levels.append(frontier)
         s, e = s_all[frontier], e_all[frontier]
         split = (e - s) > leaf_size
         lch = np.full(len(frontier), -1)
@@ -82,17 +85,17 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Fl
         right.append(rch)
         frontier = next_frontier
     left, right = np.concatenate(left), np.concatenate(right)
-    # pre-order: iterative depth-first walk; subtree sizes give the skip pointers
+    # pre-order positions from subtree sizes (which give the skip pointers), a level at a time:
+    # sizes bottom up, positions top down
+    inner = [nodes[left[nodes] >= 0] for nodes in levels]
     pre = np.empty(n_nodes, np.int64)          # pre-order position of each created node
     size = np.ones(n_nodes, np.int64)
-    for i in range(n_nodes - 1, -1, -1):      # children are created after their parents
-        if left[i] >= 0:
-            size[i] = 1 + size[left[i]] + size[right[i]]
+    for i in reversed(inner):
+        size[i] = 1 + size[left[i]] + size[right[i]]
     pre[0] = 0
-    for i in range(n_nodes):                   # parents before children in creation order
-        if left[i] >= 0:
-            pre[left[i]] = pre[i] + 1
-            pre[right[i]] = pre[i] + 1 + size[left[i]]
+    for i in inner:
+        pre[left[i]] = pre[i] + 1
+        pre[right[i]] = pre[i] + 1 + size[left[i]]
     leaf = left < 0
     lo = np.empty((n_nodes, 3), np.float32)
     hi = np.empty((n_nodes, 3), np.float32)
@@ -104,10 +107,9 @@ def build_bvh(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 4) -> Fl
     hi_leaf = np.maximum.reduceat(pthi, ls[idx], axis=0)
     leaf_ids = np.nonzero(leaf)[0][idx]
     lo[leaf_ids], hi[leaf_ids] = lo_leaf, hi_leaf
-    for i in range(n_nodes - 1, -1, -1):
-        if left[i] >= 0:
-            lo[i] = np.minimum(lo[left[i]], lo[right[i]])
-            hi[i] = np.maximum(hi[left[i]], hi[right[i]])
+    for i in reversed(inner):
+        lo[i] = np.minimum(lo[left[i]], lo[right[i]])
+        hi[i] = np.maximum(hi[left[i]], hi[right[i]])
     out_lo = np.empty_like(lo)
     out_hi = np.empty_like(hi)
     out_lo[pre], out_hi[pre] = lo, hi

@@ -445,7 +445,7 @@ def test_bench_offers_every_kernel_layout(capsys):
 def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_path):
     """``factory bench --json`` records the sha256 of the packed samples it timed: the same
     bytes as samples 0..k of a store ``factory build`` writes (another code path), and with
-    them the card, the commit and the command; the stages' rates (poses, one shard writer),
+    them the card, the commit and the command; the stages' rates (poses, compute without writes, one shard writer),
     the end-to-end, memory and cold-start rows beside it; the figures page renders every row."""
     import hashlib
 
@@ -459,13 +459,15 @@ def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_pat
     assert r.returncode == 0, r.stderr[-2000:]
     rec = json.loads(fig.read_text())
     assert rec["command"].startswith("factory bench --robot kuka10") and rec["commit"]
-    kernel, poses, writes, e2e, mem, cold, warm = rec["rows"]
+    kernel, poses, compute, writes, e2e, mem, cold, warm = rec["rows"]
     ds = build(BuildSpec(robot="kuka10", samples=4, shard_size=4), str(tmp_path / "k.zarr"),
                device="cpu", progress=False)
     assert kernel["sha256"] == hashlib.sha256(ds.occupancy[:3].tobytes()).hexdigest()[:12]
     assert kernel["card"].startswith("CPU") and kernel["value"] > 0 and kernel["samples"] == 3
     # the pipeline's stages beside it: the poses the kernels take, and one shard writer
     assert poses["figure"] == "poses alone (sampling and FK), kuka10, 3 samples on cpu" and poses["value"] > 0
+    assert compute["figure"] == "compute alone (factory build without its writes), kuka10, 4 samples on cpu"
+    assert compute["value"] > 0
     assert writes["figure"].startswith("shard writes of one writer, kuka10") and writes["value"] > 0
     assert writes["writers"] == 0 and writes["unit"] == poses["unit"] == "samples/s"  # the CPU's builds: threads
     assert e2e["samples"] == 4 and 0 < e2e["of_kernel"] == pytest.approx(e2e["value"] / kernel["value"])
