@@ -187,7 +187,18 @@ class Dataset:
             d, n = self.c0.shape[1], self.occupancy.shape[1]
             return np.zeros((0, d), np.float32), np.zeros((0, d), np.float32), np.zeros((0, n), np.uint8)
         k0, k1 = self.spec.shard_of(a), self.spec.shard_of(b - 1)
-        lo = self.spec.shard_range(k0)[0]
+        lo, hi = self.spec.shard_range(k0)[0], self.spec.shard_range(k1)[1]
+        try:  # one read an array (Zarr reads the shards concurrently), then each shard's checksum
+            c0, c1, occ = self.c0[lo:hi], self.c1[lo:hi], self.occupancy[lo:hi]
+        except Exception:  # some shard too damaged to decode: read them one by one to name it
+            c0 = None
+        if c0 is not None:
+            for k in range(k0, k1 + 1):
+                s0, s1 = (x - lo for x in self.spec.shard_range(k))
+                rec = records.get(k)
+                if rec is None or shard_checksum(c0[s0:s1], c1[s0:s1], occ[s0:s1]) != rec.get("sha256"):
+                    self._bad_shard(k, rec)
+            return c0[a - lo:b - lo], c1[a - lo:b - lo], occ[a - lo:b - lo]
         parts = []
         for k in range(k0, k1 + 1):
             s0, s1 = self.spec.shard_range(k)
@@ -198,12 +209,15 @@ class Dataset:
             except Exception:  # a shard too damaged to decode
                 ok = False
             if not ok:
-                what = "not built" if rec is None else "corrupted (checksum mismatch)"
-                raise StoreError(f"{self.path}: shard {k} is {what}; 'factory verify' lists the "
-                                 "damage and 'factory build' with the same arguments rewrites it")
+                self._bad_shard(k, rec)
             parts.append(part)
         c0, c1, occ = (np.concatenate([p[i] for p in parts]) for i in range(3))
         return c0[a - lo:b - lo], c1[a - lo:b - lo], occ[a - lo:b - lo]
+
+    def _bad_shard(self, k: int, record: dict | None):
+        what = "not built" if record is None else "corrupted (checksum mismatch)"
+        raise StoreError(f"{self.path}: shard {k} is {what}; 'factory verify' lists the "
+                         "damage and 'factory build' with the same arguments rewrites it")
 
     def _delete_shard(self, k: int) -> None:
         """Remove shard ``k``'s objects of every array (absent ones are fine)."""

@@ -17,7 +17,7 @@ from conftest import table_rows
 from factory.build import build
 from factory.pipeline import Generator
 from factory.spec import GENERATOR, BuildSpec
-from factory.store import open_dataset
+from factory.store import StoreError, open_dataset
 from factory.verify import verify
 from kernels import LinkMeshes, swept_occupancy
 from robots import link_poses, sample_pairs
@@ -101,6 +101,36 @@ def test_compute_runs_ahead_equals_compute(robot, device):
     with pytest.raises(Stop):
         list(gen.compute_runs(runs, stop_after_two))
     assert seen == [4, 4]
+
+
+@pytest.mark.parametrize("damage", ["none", "unrecorded", "checksum", "undecodable"])
+def test_verified_rows_reads_whole_and_names_a_bad_shard(reference, tmp_path, damage):
+    """``verified_rows`` of any row range equals the rows read shard by shard; a shard in the
+    range that is unrecorded, whose bytes decode to other values, or that does not decode is
+    refused with one line naming it (shard 1 of 3), and a range that avoids it still reads."""
+    import shutil
+
+    path = shutil.copytree(reference.path, tmp_path / "s.zarr")
+    ds = open_dataset(str(path))
+    want = [np.concatenate([arr[k * 4:(k + 1) * 4] for k in range(3)]) for arr in (ds.c0, ds.c1, ds.occupancy)]
+    if damage == "unrecorded":
+        (path / "records" / "000001.json").unlink()
+    elif damage == "checksum":  # a valid shard of other values: shard 0's c0 bytes in place of shard 1's
+        shutil.copy(path / "c0" / "c" / "0" / "0", path / "c0" / "c" / "1" / "0")
+    elif damage == "undecodable":
+        f = path / "occupancy" / "c" / "1" / "0"
+        f.write_bytes(f.read_bytes()[:40])
+    ds = open_dataset(str(path))
+    for a, b in ((0, 12), (3, 9), (5, 6)):
+        if damage == "none":
+            for got, full in zip(ds.verified_rows(a, b), want):
+                np.testing.assert_array_equal(got, full[a:b])
+        else:
+            what = "not built" if damage == "unrecorded" else "corrupted"
+            with pytest.raises(StoreError, match=f"shard 1 is {what}"):
+                ds.verified_rows(a, b)
+    for got, full in zip(ds.verified_rows(8, 12), want):
+        np.testing.assert_array_equal(got, full[8:12])
 
 
 def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
