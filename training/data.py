@@ -275,9 +275,10 @@ class DeviceSplit:
                 yield xs[b:b + batch], ys[b:b + batch], rows[b:b + batch]
 
     @staticmethod
-    def fits(path: str, device, fraction: float = 0.25, samples: int | None = None) -> bool:
+    def fits(path: str, device, fraction: float = 0.4, samples: int | None = None) -> bool:
         """Whether the packed store (or ``samples`` of it) takes under ``fraction`` of the
-        device's free memory."""
+        device's free memory (0.4: a 10M-sample sawyer store, 22 GB, trains from an 80 GB
+        card's memory, and the rest keeps 60 % for the model, its batches and the eval split)."""
         ds = open_dataset(path)
         need = ds.occupancy.nbytes + 2 * ds.c0.nbytes
         if samples is not None:
