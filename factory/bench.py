@@ -209,11 +209,11 @@ def compute_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
-def write_rate(name: str, packed: np.ndarray, shards: int = 4) -> float:
+def write_rate(name: str, packed: np.ndarray, shards: int = 4) -> tuple[float, int]:
     """Samples/s of one shard writer (``Dataset.write_shard``: compression, the read-back
     check, checksums, the completion record) into a temporary store of ``name``'s default
     spec, its shards holding the rows of ``packed`` over and over (computed samples: their
-    compression is the store's); one shard written first, untimed."""
+    compression is the store's); one shard written first, untimed. Returns (rate, samples timed)."""
     import tempfile
 
     from robots import sample_pairs
@@ -230,7 +230,7 @@ def write_rate(name: str, packed: np.ndarray, shards: int = 4) -> float:
         t0 = time.perf_counter()
         for k in range(1, shards + 1):
             ds.write_shard(k, c0, c1, rows, {})
-        return shards * size / (time.perf_counter() - t0)
+        return shards * size / (time.perf_counter() - t0), shards * size
 
 
 def cold_start_seconds(name: str, device: str, samples: int) -> tuple[float, float]:
@@ -280,7 +280,7 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
         devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
     rows = []
     for name in robots:
-        ref = None
+        ref = written = None
         for dev in devices:
             gen = Generator(BuildSpec(robot=name, samples=1), dev)
             n = samples or _default_samples(gen)
@@ -303,9 +303,9 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 rows.append(_row(name, gen.device, n, fk, "poses alone (sampling and FK)"))
                 rows.append(_row(name, gen.device, end_to_end, compute_rate(gen, end_to_end),
                                  "compute alone (factory build without its writes)"))
-                one, writers = write_rate(name, packed), default_writers(gen.device)
-                rows.append(_row(name, "cpu", 4 * gen.spec.shard_size, one, "shard writes of one writer",
-                                 writers=writers))
+                written = written or write_rate(name, packed)  # the host's: the same for every device
+                (one, timed), writers = written, default_writers(gen.device)
+                rows.append(_row(name, "cpu", timed, one, "shard writes of one writer", writers=writers))
                 log.info("%-8s %-7s poses alone %12.1f samples/s; shard writes %.1f samples/s a writer, %d writers "
                          "in a build on %s", name, gen.device, fk, one, max(1, writers), gen.device)
                 e2e, peak = end_to_end_rate(name, gen.device, end_to_end)

@@ -427,7 +427,7 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
     write = ds.write_shard if writers == 0 else _write_in_worker
     # compute on the device in this thread; compress and write in the pool, one shard each
     groups = _shard_groups(spec, todo, gen.batch)
-    runs = [(spec.shard_range(g[0])[0], spec.shard_range(g[-1])[1] - spec.shard_range(g[0])[0]) for g in groups]
+    runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]
     results = gen.compute_runs(runs, progress)
     with pool, contextlib.closing(results):
         pending = set()

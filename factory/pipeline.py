@@ -65,9 +65,6 @@ class Generator:
     #: links that are their own boxes take the boxes' test (``kernels.LinkMeshes.boxes``);
     #: off for stores, whose volumes are the general test's
     boxes = False
-    #: whether ``compute_runs`` computes the next batch's poses while this one's kernels run
-    #: (on by default on a GPU: see ``__init__``)
-    ahead = False
 
     def __init__(self, spec: BuildSpec, device: str = "cpu", batch: int | None = None):
         if spec.generator != GENERATOR:
@@ -88,6 +85,7 @@ class Generator:
         budget = (1 << 29) if self.device != "cpu" else (1 << 26)
         self.batch = batch or max(1, min(4096, budget // per_sample))
         self._rate = None  # samples/s of the last batch (sizes the CPU's next one)
+        # whether compute_runs computes the next batch's poses while this one's kernels run
         self.ahead = self.device != "cpu"
 
     def link_geometry(self) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -256,11 +256,12 @@ class Dataset:
             i += len(part)
             try:
                 rows = arr[lo:min(lo + per, arr.shape[0])]
-                got = [(k, rows[k - lo]) for k in part]
-            except Exception:
-                got = [(k, self._union(k, records[k])) for k in part]
-            for k, row in got:
-                yield k, row if row is not None and _sha256(row) == records[k].get("union_sha256") else None
+            except Exception:  # shard by shard: _union checks each
+                yield from ((k, self._union(k, records[k])) for k in part)
+                continue
+            for k in part:
+                row = rows[k - lo]
+                yield k, row if _sha256(row) == records[k].get("union_sha256") else None
 
     def union_ok(self, k: int, record: dict) -> bool:
         return self._union(k, record) is not None

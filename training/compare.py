@@ -93,8 +93,8 @@ def compare_report(root) -> Path:
     """``comparison.md`` from the folder alone; each variant's card, commit and command."""
     root = Path(root)
     s = json.loads((root / "compare.json").read_text())
-    trained = {n: json.loads((root / "runs" / n / "summary.json").read_text()) for n in s["variants"]}
-    untrained = [n for n, r in trained.items() if r["epochs"] == 0]
+    training = {n: json.loads((root / "runs" / n / "summary.json").read_text()) for n in s["variants"]}
+    untrained = [n for n, r in training.items() if r["epochs"] == 0]
     budget = f", {s['minutes']} min of training each" if s.get("minutes") else ""
     if untrained == s["variants"]:  # no row trains: no budget to state
         budget = ""
@@ -109,7 +109,7 @@ def compare_report(root) -> Path:
     body, runs = [], {}
     for name in s["variants"]:
         m = json.loads((root / name / "summary.json").read_text())
-        r = trained[name]
+        r = training[name]
         runs[name] = json.loads((root / name / "run.json").read_text()) if (root / name / "run.json").exists() else {}
         fn05 = _fn_at(root / name / "metrics.csv", 0.5)
         dev = "cuda" if "latency_ms_cuda" in m else "cpu"
