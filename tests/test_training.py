@@ -719,6 +719,15 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0 and (out / "report.md").read_text() == text, r.stderr[-2000:]
     assert "[data-scale](data-scale/report.md)" in (tmp_path / "reports" / "README.md").read_text()
+    # a committed copy without runs/ (checkpoints, logs) and data/: the same report from it alone
+    import shutil
+
+    from training.datascale import data_scale_report
+
+    kept = tmp_path / "kept"
+    shutil.copytree(out, kept, ignore=lambda d, names: [n for n in names if Path(d) == out and n in ("runs", "data")])
+    (kept / "report.md").unlink()
+    assert data_scale_report(kept).read_text() == text
 
     # another budget over the folder: refused in one line, nothing touched
     other = [*cmd[:cmd.index("--max-minutes") + 1], "0.02", *cmd[cmd.index("--max-minutes") + 2:]]
@@ -727,8 +736,6 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     # a larger size later, on a fresh machine (no store): its store has the same eval rows first,
     # so only the new size trains and the report keeps the earlier ones beside it
-    import shutil
-
     shutil.rmtree(out / "data")
     bigger = [*cmd[:cmd.index("--sizes") + 1], "32", *cmd[cmd.index("--sizes") + 3:]]
     r = subprocess.run(bigger, capture_output=True, text=True, timeout=900)

@@ -112,7 +112,8 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
             if not (report / "summary.json").exists():
                 evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
                 write_run_record(report, cfg.device, cfg.command)
-        _record(root, cfg, ran, model)
+            _keep_training(root, tag)
+            _record(root, cfg, ran, model)  # after every run: an interrupted study reports what finished
     return data_scale_report(root)
 
 
@@ -159,6 +160,27 @@ def _recipe(model: str) -> dict:
                                          "warmup", "amp")}
 
 
+def _keep_training(root: Path, tag: str) -> None:
+    """Copy the run's training facts (its ``summary.json`` and median epoch rate) into its report
+    folder as ``training.json``: the report needs no ``runs/`` (checkpoints, logs) to be rebuilt."""
+    t, kept = root / "runs" / tag / "summary.json", root / tag / "training.json"
+    if t.exists() and not kept.exists():
+        record = {**json.loads(t.read_text()), "rate": _training_rate(root / "runs" / tag / "log.csv")}
+        atomic_write_text(kept, json.dumps(record, indent=1) + "\n")
+
+
+def _training(root: Path, tag: str, evaluation: dict) -> dict:
+    """What the run's report row needs of its training: ``<tag>/training.json``, else ``runs/<tag>``;
+    a folder with neither (committed before training.json was kept) has the evaluation's
+    training seconds alone."""
+    kept, t = root / tag / "training.json", root / "runs" / tag / "summary.json"
+    if kept.exists():
+        return json.loads(kept.read_text())
+    if t.exists():
+        return {**json.loads(t.read_text()), "rate": _training_rate(root / "runs" / tag / "log.csv")}
+    return {"epochs": None, "stopped": "-", "seconds": evaluation.get("training_seconds"), "rate": None}
+
+
 def _training_rate(log: Path) -> float | None:
     """The median epoch's training samples/s from a run's log.csv."""
     import csv
@@ -176,12 +198,12 @@ def data_scale_report(root) -> Path:
     rows = []
     for model in s["models"]:
         for n, tag in _runs(model, s["sizes"]):
-            e, t = root / tag / "summary.json", root / "runs" / tag / "summary.json"
-            if e.exists() and t.exists():
-                run = root / tag / "run.json"
-                rows.append({"model": model, "size": None if tag == model else n, **json.loads(t.read_text()),
-                             **json.loads(e.read_text()), **(json.loads(run.read_text()) if run.exists() else {}),
-                             "rate": _training_rate(root / "runs" / tag / "log.csv")})
+            e, run = root / tag / "summary.json", root / tag / "run.json"
+            if e.exists():
+                evaluation = json.loads(e.read_text())
+                rows.append({"model": model, "size": None if tag == model else n,
+                             **_training(root, tag, evaluation), **evaluation,
+                             **(json.loads(run.read_text()) if run.exists() else {})})
     lines = [f"# Accuracy against training-set size: {s['robot']}", "",
              f"Every run trained for at most {s['max_minutes']} minutes (early stop after {s['patience']} "
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
@@ -193,8 +215,8 @@ def data_scale_report(root) -> Path:
     lines += [f"- {m} trained in float32 on {d}: bfloat16 is not native there"
               for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off" and r["epochs"]
                                   and s.get("recipes", {}).get(r["model"], {}).get("amp") == "bf16"})] + [""]
-    body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", r["epochs"], r["stopped"],
-             f"{r['seconds']:.0f}", _num(r["rate"] if r["epochs"] else None, ",.0f"),
+    body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", _num(r["epochs"], "d"), r["stopped"],
+             _num(r["seconds"], ".0f"), _num(r["rate"] if r["epochs"] else None, ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
              f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
