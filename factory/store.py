@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +59,70 @@ def _sha256(*arrays: np.ndarray) -> str:
 
 def shard_checksum(c0: np.ndarray, c1: np.ndarray, occ: np.ndarray) -> str:
     return _sha256(c0, c1, occ)
+
+
+_EMPTY = 2**64 - 1  # a shard index's offset and size of an inner chunk never written
+
+
+def _row_layout(arr: zarr.Array) -> tuple[int, int] | None:
+    """``(rows a shard, rows an inner chunk)`` of an array laid out as :func:`create_store` lays
+    c0, c1 and occupancy: sharded along its rows alone, each inner chunk little-endian bytes
+    compressed by zstd, the index (offset and size of each, then its crc32c) at the shard's end.
+    :func:`_read_rows` decodes that layout itself; ``None`` for any other (Zarr reads it)."""
+    from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
+
+    codecs = arr.metadata.codecs
+    if len(codecs) != 1 or not isinstance(codecs[0], ShardingCodec) or arr.ndim != 2:
+        return None
+    sc = codecs[0]
+    if (sc.index_location.value != "end" or [type(c) for c in sc.codecs] != [BytesCodec, ZstdCodec]
+            or [type(c) for c in sc.index_codecs] != [BytesCodec, Crc32cCodec]
+            or sc.chunk_shape[1] != arr.shape[1] or arr.shards[1] != arr.shape[1]
+            or arr.shards[0] % sc.chunk_shape[0] or getattr(sc.codecs[0].endian, "value", "little") != "little"):
+        return None
+    return arr.shards[0], sc.chunk_shape[0]
+
+
+def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int) -> np.ndarray:
+    """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s layout (``lo`` on a shard's
+    start), every shard file read and its inner chunks decoded in a thread of a pool: Zarr's
+    codec pipeline costs ~1 ms an inner chunk (a 10M-sample store has 300,000), this ~0.1. Equal
+    to ``arr[lo:hi]``: a shard or inner chunk not written reads as the fill value; a shard that
+    does not decode raises (the caller reads it with Zarr to name it)."""
+    from numcodecs import Zstd
+
+    per, inner = _row_layout(arr)
+    out = np.full((hi - lo, arr.shape[1]), arr.metadata.fill_value, arr.dtype)
+    n, zstd, dtype = per // inner, Zstd(), np.dtype(arr.dtype).newbyteorder("<")
+
+    def shard(k: int) -> None:
+        try:
+            buf = (Path(root) / name / arr.metadata.encode_chunk_key((k, 0))).read_bytes()
+        except FileNotFoundError:
+            return
+        index = np.frombuffer(buf, "<u8", count=2 * n, offset=len(buf) - 4 - 16 * n).reshape(n, 2)
+        for i, (off, size) in enumerate(index.tolist()):
+            r0 = k * per + i * inner
+            r1 = min(r0 + inner, hi, arr.shape[0])
+            if off == _EMPTY or r1 <= max(r0, lo):
+                continue
+            rows = np.frombuffer(zstd.decode(buf[off:off + size]), dtype).reshape(inner, -1)
+            out[r0 - lo:r1 - lo] = rows[:r1 - r0]
+
+    _each(shard, range(lo // per, -(-hi // per)))
+    return out
+
+
+def _each(fn, items) -> list:
+    """``[fn(x) for x in items]``, in a thread pool where there is more than one."""
+    if len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(_threads()) as pool:
+        return list(pool.map(fn, items))
+
+
+def _threads() -> int:
+    return min(16, os.cpu_count() or 1)
 
 
 def _put_atomic(root: str, key: str, data: bytes) -> None:
@@ -128,6 +194,15 @@ class Dataset:
     def __len__(self) -> int:
         return self.spec.samples
 
+    def rows(self, name: str, lo: int, hi: int) -> np.ndarray:
+        """Rows ``[lo, hi)`` of array ``name`` (c0, c1 or occupancy), ``lo`` on a shard's start:
+        decoded here shard by shard in threads where the store is local and laid out as
+        :func:`create_store` writes it, else by Zarr. The same values either way."""
+        arr = self.group[name]
+        if _is_url(self.path) or _row_layout(arr) is None:
+            return arr[lo:hi]
+        return _read_rows(self.path, name, arr, lo, hi)
+
     def records(self) -> dict[int, dict]:
         return _list_records(self.path)
 
@@ -165,8 +240,7 @@ class Dataset:
             self.occupancy[start:stop] = packed
             self.group["shard_union"][k] = union
             digest = shard_checksum(c0, c1, packed)
-            back = shard_checksum(self.c0[start:stop], self.c1[start:stop],
-                                  self.occupancy[start:stop])
+            back = shard_checksum(*(self.rows(name, start, stop) for name in ("c0", "c1", "occupancy")))
         except OSError as exc:  # full disk, lost permissions, a vanished mount
             raise StoreError(f"{self.path}: writing shard {k} failed ({exc.strerror or exc}); it is "
                              "not marked complete, completed shards are kept: make room and rerun "
@@ -188,16 +262,20 @@ class Dataset:
             return np.zeros((0, d), np.float32), np.zeros((0, d), np.float32), np.zeros((0, n), np.uint8)
         k0, k1 = self.spec.shard_of(a), self.spec.shard_of(b - 1)
         lo, hi = self.spec.shard_range(k0)[0], self.spec.shard_range(k1)[1]
-        try:  # one read an array (Zarr reads the shards concurrently), then each shard's checksum
-            c0, c1, occ = self.c0[lo:hi], self.c1[lo:hi], self.occupancy[lo:hi]
+        try:  # one read an array (its shards concurrently), then every shard's checksum
+            c0, c1, occ = (self.rows(name, lo, hi) for name in ("c0", "c1", "occupancy"))
         except Exception:  # some shard too damaged to decode: read them one by one to name it
             c0 = None
         if c0 is not None:
-            for k in range(k0, k1 + 1):
+            def good(k: int) -> bool:
                 s0, s1 = (x - lo for x in self.spec.shard_range(k))
                 rec = records.get(k)
-                if rec is None or shard_checksum(c0[s0:s1], c1[s0:s1], occ[s0:s1]) != rec.get("sha256"):
-                    self._bad_shard(k, rec)
+                return rec is not None and shard_checksum(c0[s0:s1], c1[s0:s1], occ[s0:s1]) == rec.get("sha256")
+
+            shards = range(k0, k1 + 1)  # checked in threads: hashlib lets go of the GIL
+            bad = [k for k, ok in zip(shards, _each(good, shards)) if not ok]
+            if bad:
+                self._bad_shard(bad[0], records.get(bad[0]))
             return c0[a - lo:b - lo], c1[a - lo:b - lo], occ[a - lo:b - lo]
         parts = []
         for k in range(k0, k1 + 1):

@@ -133,6 +133,30 @@ def test_verified_rows_reads_whole_and_names_a_bad_shard(reference, tmp_path, da
         np.testing.assert_array_equal(got, full[8:12])
 
 
+def test_rows_decoded_here_equal_zarr_reads(tmp_path):
+    """``Dataset.rows`` decodes the shard files itself (c0, c1, occupancy; not the unions): the
+    same values as Zarr reads of the same rows, over an edge shard whose last inner chunk runs
+    past the array's end, and with a shard's file gone (the fill value, as Zarr reads it)."""
+    from factory.store import _row_layout
+
+    ds = build(_spec(samples=23, shard_size=6, chunk_size=3), str(tmp_path / "e.zarr"), device="cpu",
+               progress=False)
+    assert [_row_layout(ds.group[n]) for n in ("c0", "c1", "occupancy", "shard_union")] == [(6, 3)] * 3 + [None]
+
+    def same():
+        for name in ("c0", "c1", "occupancy"):
+            for lo, hi in ((0, 23), (6, 13), (18, 23), (12, 13), (0, 6)):
+                got, want = ds.rows(name, lo, hi), ds.group[name][lo:hi]
+                assert got.dtype == want.dtype
+                np.testing.assert_array_equal(got, want)
+
+    same()
+    assert ds.rows("occupancy", 18, 23).any()
+    (Path(ds.path) / "occupancy" / "c" / "2" / "0").unlink()
+    same()
+    assert not ds.rows("occupancy", 12, 18).any()
+
+
 def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
     other = build(_spec(shard_size=6, chunk_size=3), str(tmp_path / "b.zarr"), device="cpu",
                   workers=2, progress=False)
