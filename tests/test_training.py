@@ -704,10 +704,12 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
         ev = json.loads((out / f"paper-{n}" / "summary.json").read_text())
         assert ev["eval_samples"] == 8 and ev["dataset"] == str(out / "data" / "kuka10.zarr")
     text = (out / "report.md").read_text()
-    sizes = [r[1] for r in table_rows(text) if r[0] == "paper"]
+    training, operating = text.split("Conservative operating point")  # its table: a row a run too
+    sizes = [r[1] for r in table_rows(training) if r[0] == "paper"]
     assert sizes == ["8", "16"]
     # the rule takes no step: scored once, on the same eval rows, one row for every size
-    assert [r[1:4] for r in table_rows(text) if r[0] == "rule"] == [["any", "0", "untrained"]]
+    assert [r[1:4] for r in table_rows(training) if r[0] == "rule"] == [["any", "0", "untrained"]]
+    assert [r[:2] for r in table_rows(operating)[1:]] == [["paper", "8"], ["paper", "16"], ["rule", "any"]]
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["paper-16", "paper-8", "rule"]
     assert json.loads((out / "rule" / "summary.json").read_text())["eval_samples"] == 8
     assert (out / "f1_vs_size.png").stat().st_size > 5000
@@ -745,7 +747,8 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     assert len(big) == 40 and big.split()[1] == range(0, 8)
     np.testing.assert_array_equal(big.occupancy[:24], ds_rows)
     assert json.loads((out / "study.json").read_text())["sizes"] == [8, 16, 32]
-    assert [r[1] for r in table_rows((out / "report.md").read_text()) if r[0] == "paper"] == ["8", "16", "32"]
+    grown = (out / "report.md").read_text().split("Conservative operating point")[0]
+    assert [r[1] for r in table_rows(grown) if r[0] == "paper"] == ["8", "16", "32"]
 
 
 def test_kin_keypoints_are_the_link_box_corners_placed_by_yourdfpy():

@@ -218,17 +218,39 @@ def data_scale_report(root) -> Path:
     body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", _num(r["epochs"], "d"), r["stopped"],
              _num(r["seconds"], ".0f"), _num(r["rate"] if r["epochs"] else None, ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
-             f"{_num(r.get('fp_within1_pct'), '.0f')}/{_num(r.get('fn_within1_pct'), '.0f')}",
+             f"{_num(r.get('fp_within1_pct'), '.1f')}/{_num(r.get('fn_within1_pct'), '.1f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
     lines.append(markdown_table(body, ["model", "training samples", "epochs", "stopped", "training s",
                                        "training samples/s (median epoch)", "best F1 % (tau)", "tau_c",
                                        "FP/FN within 1 voxel %", "missed collisions % (best F1)"], "lrrlrrlrlr"))
+    if rows:
+        lines += ["", *_operating_lines(rows)]
     if rows:
         _plot(rows, root / "f1_vs_size.png", s["robot"], s["sizes"])
         lines += ["", "![F1 against training-set size](f1_vs_size.png)"]
     path = root / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def _operating_lines(rows: list[dict]) -> list[str]:
+    """The conservative operating point (the highest tau with FN <= 0.1 % of the true volume),
+    what it costs in false positives and what a planner's collision query gets there, and each
+    model's prediction speed on the evaluation's device."""
+    def speed(r: dict) -> list[str]:
+        dev = "cuda" if "latency_ms_cuda" in r else "cpu"
+        one = r.get(f"latency_ms_{dev}_graph", r.get(f"latency_ms_{dev}"))
+        return [dev, _num(one, ".2f"), _num(r.get(f"pairs_per_s_{dev}"), ",.0f")]
+
+    body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", _num(r.get("conservative_tau"), ".2f"),
+             _num(r.get("conservative_precision_pct"), ".1f"), _num(r.get("conservative_fn_pct"), ".3f"),
+             _num(r.get("collision_missed_pct_conservative"), ".3f"),
+             _num(r.get("collision_false_alarm_pct_conservative"), ".2f"), *speed(r)] for r in rows]
+    return ["Conservative operating point (FN <= 0.1 % of the true volume; '-': no tau reaches it) and "
+            "prediction speed (one pair: CUDA graph where captured; pairs/s: batched):", "",
+            markdown_table(body, ["model", "training samples", "conservative tau", "precision there %",
+                                  "FN there % (else the lowest)", "missed collisions there %",
+                                  "false alarms there %", "device", "1 pair ms", "pairs/s"], "lrrrrrrlrr")]
 
 
 def _num(v, spec: str) -> str:
