@@ -92,7 +92,9 @@ def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int) -> np.nd
     from numcodecs import Zstd
 
     per, inner = _row_layout(arr)
-    out = np.full((hi - lo, arr.shape[1]), arr.metadata.fill_value, arr.dtype)
+    fill = arr.metadata.fill_value  # zeros: calloc's pages, not written twice (a 10M split is 22 GB)
+    shape = (hi - lo, arr.shape[1])
+    out = np.zeros(shape, arr.dtype) if fill == 0 else np.full(shape, fill, arr.dtype)
     n, zstd, dtype = per // inner, Zstd(), np.dtype(arr.dtype).newbyteorder("<")
 
     def shard(k: int) -> None:
