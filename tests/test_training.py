@@ -216,6 +216,42 @@ def test_loss_falls(tiny_store, tmp_path, model, in_memory, device):
 
 
 
+def test_graphed_training_steps_equal_eager_ones_cuda(tiny_store, tmp_path):
+    """--cuda-graph: steps replayed from a CUDA graph (after the op-by-op warm-up, an epoch's last,
+    short batch op by op) train as op-by-op steps do: every epoch's losses and the last weights
+    equal, bit for bit; a run resumed from the graphed run's checkpoint steps on as before."""
+    import csv
+
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    base = dict(dataset=tiny_store, epochs=3, lr=3e-3, in_memory="yes", **{**SMALL, "batch": 7, "device": "cuda:0"})
+    runs = {g: train(TrainConfig(out=str(tmp_path / str(g)), cuda_graph=g, **base)) for g in (False, True)}
+    assert runs[True]["steps"] == runs[False]["steps"] == 3 * 7  # 6 of 7 samples, 1 of 6, an epoch
+    logs = [[(r["train_loss"], r["eval_loss"]) for r in csv.DictReader(open(tmp_path / str(g) / "log.csv"))]
+            for g in (False, True)]
+    assert logs[0] == logs[1]
+    states = [load_checkpoint(tmp_path / str(g) / "last.pt")["model_state"] for g in (False, True)]
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    more = {g: train(TrainConfig(out=str(tmp_path / str(g)), cuda_graph=g, resume=True, **{**base, "epochs": 5}))
+            for g in (False, True)}
+    assert more[True]["best_eval_loss"] == more[False]["best_eval_loss"]
+
+
+def test_graphable_says_why_a_run_steps_op_by_op(tiny_store):
+    """Where a CUDA graph cannot replay a run's steps, the line names why: no CUDA device, several
+    ranks, a changing learning rate, a model that draws per-step queries."""
+    from training.trainer import graphable
+
+    net = build_model("paper", 2, (12, 12, 8), (8, 8))
+    cfg = TrainConfig(dataset=tiny_store, cuda_graph=True)
+    assert graphable(cfg, net, "cpu", 1, None) == "it needs a CUDA device"
+    assert graphable(cfg, net, "cuda:0", 2, None) == "one process only"
+    assert graphable(cfg, net, "cuda:0", 1, lambda step: 1e-3) == "a constant learning rate"
+    assert graphable(TrainConfig(dataset=tiny_store, model="implicit"), net, "cuda:0", 1, None) == \
+        "implicit draws its queries or rows per step"
+    assert graphable(cfg, net, "cuda:0", 1, None) is None
+
+
 def test_best_checkpoint_holds_the_best_epochs_parameters(tiny_store, tmp_path):
     """best.pt is written with last.pt, not at each improvement: its parameters must still be the
     best epoch's, i.e. give the best evaluation loss when recomputed from the store."""

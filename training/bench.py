@@ -10,6 +10,7 @@ The ``x training`` column is a data path's samples/s over the training step's.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .options import VARIANTS
-from .trainer import TrainConfig, _autocast, _loss, _train_pair, make_optimizer
+from .trainer import EagerStep, GraphedStep, TrainConfig, graphable, make_optimizer
 
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
@@ -45,20 +46,17 @@ def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int,
 
 
 def step_rate(net, cfg: TrainConfig, *, dof: int, voxels: int, device: str, steps: int = 200) -> float:
-    """Samples/s of the trainer's step (forward, loss, backward, optimizer) on random batches,
-    after 10 warm-up steps."""
+    """Samples/s of the trainer's step (forward, loss, backward, optimizer; replayed from a CUDA
+    graph where ``cfg.cuda_graph``) on random batches, after 10 warm-up steps."""
     opt = make_optimizer(cfg, net, device)
+    step = (GraphedStep if cfg.cuda_graph else EagerStep)(cfg, net, opt)
     x = torch.rand(cfg.batch, 2 * dof, device=device)
     y = (torch.rand(cfg.batch, voxels, device=device) < 0.1).float()
     for i in range(steps + 10):
         if i == 10:
             _sync(device)
             t0 = time.perf_counter()
-        with _autocast(cfg, device):
-            loss = _loss(cfg, *_train_pair(cfg, net, x, y, None, i))  # implicit: its queries, as trained
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        step(x, y, None, i)  # implicit: its queries, as trained
     _sync(device)
     return steps * cfg.batch / (time.perf_counter() - t0)
 
@@ -91,6 +89,12 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     train = step_rate(net, cfg, dof=dof, voxels=voxels, device=device, steps=steps)
     rows = [{"figure": f"training step, {model} network, {robot}, batch {batch}", "value": train,
              "unit": "samples/s", **base}]
+    constant = None if cfg.schedule == "constant" and not cfg.warmup else "a schedule"
+    if graphable(cfg, net, device, 1, constant) is None:  # the same step replayed from a CUDA graph
+        graphed = step_rate(net, replace(cfg, cuda_graph=True), dof=dof, voxels=voxels, device=device, steps=steps)
+        rows.append({"figure": f"training step from a CUDA graph (--cuda-graph), {model} network, {robot}, "
+                               f"batch {batch} ({graphed / train:.2f}x op by op)", "value": graphed,
+                     "unit": "samples/s", **base})
     paths = []
     if DeviceSplit.fits(path, device):
         paths.append(("in-memory device split (shuffled, unpacked on the device)", _split_rate(path, device, batch)))

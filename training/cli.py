@@ -24,7 +24,7 @@ def _cmd_train(a):
                       patience=a.patience, seed=a.seed, device=a.device, workers=a.workers,
                       in_memory=a.in_memory, max_minutes=a.max_minutes,
                       pos_weight=a.pos_weight, hidden=a.hidden, save_every=a.save_every, resume=a.resume,
-                      overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32,
+                      overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32, cuda_graph=a.cuda_graph,
                       **{**recipe, **given, "model": model})
     summary = train(cfg)
     if summary["rank"] == 0:
@@ -214,6 +214,11 @@ def _add_train(sub) -> None:
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
     t.add_argument("--no-tf32", action="store_true",
                    help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
+    t.add_argument("--cuda-graph", action="store_true",
+                   help="CUDA: replay each full-size step from a CUDA graph (one launch a step instead of "
+                        "each kernel's; the same arithmetic). Needs a constant learning rate and a model "
+                        "that answers every voxel (not implicit); otherwise the steps run op by op and a "
+                        "line says why")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -108,6 +108,7 @@ class TrainConfig:
     decay_epochs: int | None = None  # cosine's horizon in epochs (None: `epochs`)
     amp: str = "off"                # off | bf16: forward and loss under bfloat16 autocast
     tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
+    cuda_graph: bool = False        # CUDA: each full-size step replayed from a CUDA graph (GraphedStep)
     resume: bool = False
     overwrite: bool = False         # replace a finished or partial run in ``out``
     progress: bool = True
@@ -185,10 +186,13 @@ def make_optimizer(cfg: TrainConfig, model: torch.nn.Module, device) -> torch.op
     cuda = torch.device(device).type == "cuda"
     if cuda:
         set_tf32(cfg.tf32)
+    # a graphed step captures the optimizer's too: its step counts stay on the device (the
+    # fused kernel's arithmetic is the same either way)
+    extra = {"capturable": True} if cuda and cfg.cuda_graph else {}
     if cfg.optimizer == "adamw":
         return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
-                                 weight_decay=cfg.weight_decay, fused=cuda)
-    return torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, fused=cuda)
+                                 weight_decay=cfg.weight_decay, fused=cuda, **extra)
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, fused=cuda, **extra)
 
 
 @dataclass
@@ -447,13 +451,15 @@ def near_surface_queries(y: torch.Tensor, grid_shape, count: int, generator: tor
 
 
 def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, step: int = 0,
-                deadline: float | None = None) -> tuple[float, int, int]:
+                deadline: float | None = None, stepper=None) -> tuple[float, int, int]:
     """One pass over the training batches: ``(mean loss over ranks, steps taken, samples seen
     here)``. ``lr``: a function of the global step (from ``step``) that sets the learning rate
     before each step. ``deadline`` (``time.perf_counter()``; one process only: ranks would have
-    to agree): no step starts after it, but the first."""
+    to agree): no step starts after it, but the first. ``stepper``: what takes a step
+    (:class:`EagerStep` unless given; a :class:`GraphedStep` lives across epochs)."""
     net.train()
     device = next(net.parameters()).device
+    stepper = stepper or EagerStep(cfg, net, opt)
     tot, steps, seen = torch.zeros((), device=device), 0, 0
     with _join(net, world):  # ranks may hold a few samples more or fewer
         for x, y, rows in batches:
@@ -462,15 +468,97 @@ def train_epoch(cfg: TrainConfig, net, opt, batches, world: int, *, lr=None, ste
             if lr is not None:
                 for group in opt.param_groups:
                     group["lr"] = lr(step + steps)
-            with _autocast(cfg, device):
-                loss = _loss(cfg, *_train_pair(cfg, net, x, y, rows, step + steps))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            loss = stepper(x, y, rows, step + steps)
             steps += 1
             seen += len(x)
-            tot += loss.detach() * len(x)
+            tot += loss * len(x)
     return _all_mean(tot, torch.tensor(float(seen), device=device), world), steps, seen
+
+
+class EagerStep:
+    """One training step, op by op: the loss of ``(x, y)``, its gradients, the optimizer's step;
+    returns the loss (detached)."""
+
+    def __init__(self, cfg: TrainConfig, net, opt):
+        self.cfg, self.net, self.opt = cfg, net, opt
+        self.device = next(net.parameters()).device
+
+    def __call__(self, x, y, rows, step: int) -> torch.Tensor:
+        with _autocast(self.cfg, self.device):
+            loss = _loss(self.cfg, *_train_pair(self.cfg, self.net, x, y, rows, step))
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return loss.detach()
+
+
+class GraphedStep(EagerStep):
+    """The same step, captured once into a CUDA graph and replayed for every batch of the
+    run's batch size (the host launches one graph, not each kernel: a small model's step is
+    otherwise bound by the host's launches). The first :data:`GRAPH_WARMUP` steps run op by op
+    on a side stream (as capture requires), a batch of another size (an epoch's last) op by op
+    too; replays compute what those would. Only where every step is the same work:
+    :func:`graphable`."""
+
+    def __init__(self, cfg: TrainConfig, net, opt):
+        super().__init__(cfg, net, opt)
+        self.graph, self.taken, self.side = None, 0, torch.cuda.Stream(self.device)
+
+    def __call__(self, x, y, rows, step: int) -> torch.Tensor:
+        if len(x) != self.cfg.batch:
+            return super().__call__(x, y, rows, step)
+        if self.graph is None and self.taken < GRAPH_WARMUP:
+            self.side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(self.side):
+                loss = super().__call__(x, y, rows, step)
+            torch.cuda.current_stream(self.device).wait_stream(self.side)
+            self.taken += 1
+            return loss
+        if self.graph is None:
+            self._capture(x, y)
+        self.x.copy_(x)
+        self.y.copy_(y)
+        self.graph.replay()
+        return self.loss.clone()
+
+    def _capture(self, x, y) -> None:
+        self.x, self.y = x.clone(), y.clone()
+        self.opt.zero_grad(set_to_none=True)  # the graph's backward makes the gradients it steps with
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph), torch.autocast(self.device.type, dtype=torch.bfloat16, cache_enabled=False,
+                                                           enabled=effective_amp(self.cfg, self.device) == "bf16"):
+            loss = _loss(self.cfg, self.net(self.x), self.y)
+            loss.backward()
+            self.opt.step()
+        self.loss = loss.detach()
+
+
+def _stepper(cfg: TrainConfig, net, opt, device, world: int, sched, *, main: bool):
+    """The run's :class:`GraphedStep` where ``cuda_graph`` is asked for and :func:`graphable`
+    allows it, else None (op by op; a line says why)."""
+    why = graphable(cfg, net, device, world, sched) if cfg.cuda_graph else "not asked"
+    if why is None:
+        return GraphedStep(cfg, net, opt)
+    if cfg.cuda_graph and main:
+        log.warning("--cuda-graph: the steps run op by op (%s)", why)
+    return None
+
+
+GRAPH_WARMUP = 3  # op-by-op steps before a GraphedStep captures (CUDA's and cuBLAS's lazy set-up)
+
+
+def graphable(cfg: TrainConfig, net, device, world: int, lr) -> str | None:
+    """Why a run's steps cannot be replayed from a CUDA graph, or None: they can on one CUDA
+    device, at a constant learning rate (a captured step keeps the one it was captured with), for a
+    model that answers every voxel from ``x`` alone (implicit's queries are drawn per step)."""
+    model = getattr(net, "module", net)
+    for why, bad in (("it needs a CUDA device", torch.device(device).type != "cuda"),
+                     ("one process only", world > 1), ("a constant learning rate", lr is not None),
+                     (f"{cfg.model} draws its queries or rows per step", bool(cfg.queries)
+                      or getattr(model, "takes_rows", False))):
+        if bad:
+            return why
+    return None
 
 
 @torch.no_grad()
@@ -554,6 +642,8 @@ def _start(cfg: TrainConfig, rank: int, device) -> tuple[_Parts, _State]:
     if ck is not None:
         model.load_state_dict(ck["model_state"])
         opt.load_state_dict(ck["optimizer_state"])
+        for group in opt.param_groups:  # the run's own choice, not the checkpoint's
+            group.update({k: v for k, v in opt.defaults.items() if k in ("capturable", "fused")})
         st = _State(ck["history"], ck["epoch"], ck["step"], ck["best_loss"], ck["best_epoch"])
     run.open_log(st.history)
     if cfg.amp != effective_amp(cfg, device) and run.is_main:
@@ -576,6 +666,7 @@ def train(cfg: TrainConfig) -> dict:
     # one process stops mid-epoch at the budget (the budget is the same for every model, whatever its epoch)
     deadline = (t_start + 60 * cfg.max_minutes - elapsed0) if cfg.max_minutes is not None and world <= 1 else None
     sched = Schedule.for_run(cfg, batches.n_train) if cfg.schedule != "constant" or cfg.warmup else None
+    stepper = _stepper(cfg, net, opt, device, world, sched, main=run.is_main)
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
     stopped = "epochs" if cfg.epochs else _untrained(parts, st, batches.eval(), world)
@@ -584,7 +675,7 @@ def train(cfg: TrainConfig) -> dict:
         lr = None if sched is None else functools.partial(sched, elapsed=_agreed(
             elapsed0 + time.perf_counter() - t_start, world))
         train_loss, steps, seen = train_epoch(cfg, net, opt, batches.train(st.epoch), world, lr=lr, step=st.step,
-                                              deadline=deadline)
+                                              deadline=deadline, stepper=stepper)
         loss = eval_loss(cfg, model, batches.eval(), world)
         st.step += steps
         secs = time.perf_counter() - t0
