@@ -201,28 +201,34 @@ def _add_train(sub) -> None:
     t.add_argument("--amp", choices=AMPS, default=None,
                    help="bf16: forward and loss under bfloat16 autocast (default: off)")
     t.add_argument("--seed", type=int, default=0, help="initial weights and batch order (default: 0)")
-    t.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto, a GPU if present)")
-    t.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming (default: 0)")
-    t.add_argument("--in-memory", choices=("auto", "yes", "no"), default="auto",
-                   help="load the packed split onto the device once (auto: when it fits)")
     t.add_argument("--max-minutes", type=float, default=None,
                    help="wall-clock budget: no step starts after it, then the epoch is scored (under "
                         "torchrun: stops after the epoch that passes it; default: none)")
     t.add_argument("--pos-weight", type=float, default=20.0,
                    help="--loss conservative: weight of occupied voxels (default: 20)")
     _add_model_shape(t)
+    _add_device(t)
     t.add_argument("--save-every", type=int, default=1, help="write last.pt every N epochs (default: 1)")
-    t.add_argument("--no-tf32", action="store_true",
-                   help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
-    t.add_argument("--cuda-graph", action="store_true",
-                   help="CUDA: replay each full-size step from a CUDA graph (one launch a step instead of "
-                        "each kernel's; the same arithmetic). Needs a constant learning rate and a model "
-                        "that answers every voxel (not implicit); otherwise the steps run op by op and a "
-                        "line says why")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
+
+
+def _add_device(t) -> None:
+    """``factory train``'s options of where it runs and how fast."""
+    g = t.add_argument_group("device and speed")
+    g.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto, a GPU if present)")
+    g.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming (default: 0)")
+    g.add_argument("--in-memory", choices=("auto", "yes", "no"), default="auto",
+                   help="load the packed split onto the device once (auto: when it fits)")
+    g.add_argument("--no-tf32", action="store_true",
+                   help="CUDA: strict FP32 matmuls (default: TF32 tensor cores, as torch allows)")
+    g.add_argument("--cuda-graph", action="store_true",
+                   help="CUDA: replay each full-size step from a CUDA graph (one launch a step instead of "
+                        "each kernel's; the same arithmetic). Needs a constant learning rate and a model "
+                        "that answers every voxel (not implicit); otherwise the steps run op by op and a "
+                        "line says why")
 
 
 def _add_model_shape(t) -> None:
