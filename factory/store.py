@@ -69,18 +69,23 @@ def _row_layout(arr: zarr.Array) -> tuple[int, int] | None:
     c0, c1 and occupancy: sharded along its rows alone, each inner chunk little-endian bytes
     compressed by zstd, the index (offset and size of each, then its crc32c) at the shard's end.
     :func:`_read_rows` decodes that layout itself; ``None`` for any other (Zarr reads it)."""
-    from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
+    try:  # the metadata as Zarr 3.1-3.4 spell it; any other spelling: Zarr reads the array
+        from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 
-    codecs = arr.metadata.codecs
-    if len(codecs) != 1 or not isinstance(codecs[0], ShardingCodec) or arr.ndim != 2:
+        codecs = arr.metadata.codecs
+        if len(codecs) != 1 or not isinstance(codecs[0], ShardingCodec) or arr.ndim != 2:
+            return None
+        sc = codecs[0]
+        if (str(getattr(sc.index_location, "value", sc.index_location)) != "end"
+                or [type(c) for c in sc.codecs] != [BytesCodec, ZstdCodec]
+                or [type(c) for c in sc.index_codecs] != [BytesCodec, Crc32cCodec]
+                or sc.chunk_shape[1] != arr.shape[1] or arr.shards[1] != arr.shape[1]
+                or arr.shards[0] % sc.chunk_shape[0]
+                or str(getattr(sc.codecs[0].endian, "value", "little")) != "little"):
+            return None
+        return int(arr.shards[0]), int(sc.chunk_shape[0])
+    except (ImportError, AttributeError, TypeError, IndexError):
         return None
-    sc = codecs[0]
-    if (sc.index_location.value != "end" or [type(c) for c in sc.codecs] != [BytesCodec, ZstdCodec]
-            or [type(c) for c in sc.index_codecs] != [BytesCodec, Crc32cCodec]
-            or sc.chunk_shape[1] != arr.shape[1] or arr.shards[1] != arr.shape[1]
-            or arr.shards[0] % sc.chunk_shape[0] or getattr(sc.codecs[0].endian, "value", "little") != "little"):
-        return None
-    return arr.shards[0], sc.chunk_shape[0]
 
 
 def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int) -> np.ndarray:
