@@ -109,12 +109,14 @@ def test_persistent_workers_follow_the_epoch(tiny_store):
 
 @pytest.mark.parametrize("workers", [0, 2])
 def test_bench_streams_a_whole_epoch(tiny_store, workers):
-    """The data-path benchmark times every training sample of an epoch, once."""
+    """The data-path benchmark times every training sample of an epoch (or of its first
+    ``limit``), once."""
     from training.bench import stream_rates
 
     n, first, later = stream_rates(tiny_store, "cpu", 5, workers)
     assert n == 48
     assert 0 < first < float("inf") and 0 < later < float("inf")
+    assert stream_rates(tiny_store, "cpu", 5, workers, limit=20)[0] == 20  # a large split: its first rows
 
 
 def test_bench_train_rows_and_json(tiny_store, tmp_path):

@@ -27,11 +27,15 @@ from .trainer import EagerStep, GraphedStep, TrainConfig, graphable, make_optimi
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
 
-def stream_rates(path: str, device: str, batch: int, workers: int) -> tuple[int, float, float]:
-    """Two training epochs streamed from the store, as the trainer sees them: ``(samples per
-    epoch, samples/s of the first (the workers start in it), samples/s of the second (the
-    workers kept))``."""
-    stream = StoreStream(path, "train")
+STREAM_ROWS = 200_000  # of a larger train split, the rows the stream is timed over (a 10M one: 3 min an epoch)
+
+
+def stream_rates(path: str, device: str, batch: int, workers: int, *, limit: int | None = None
+                 ) -> tuple[int, float, float]:
+    """Two training epochs streamed from the store, as the trainer sees them (of its first
+    ``limit`` train rows, as a training of that size does): ``(samples per epoch, samples/s of
+    the first (the workers start in it), samples/s of the second (the workers kept))``."""
+    stream = StoreStream(path, "train", limit=limit)
     rates = []
     for epoch in (0, 1):
         stream.set_epoch(epoch)
@@ -98,10 +102,13 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     paths = []
     if DeviceSplit.fits(path, device):
         paths.append(("in-memory device split (shuffled, unpacked on the device)", _split_rate(path, device, batch)))
+    n_train = len(ds.split()[0])
+    limit = STREAM_ROWS if n_train > STREAM_ROWS else None
+    rows_of = "" if limit is None else f" of {limit:,} rows"
     for w in sorted({0, workers}):
-        _n, first, later = stream_rates(path, device, batch, w)
-        paths += [(f"Zarr stream, {w} DataLoader workers, first epoch", first),
-                  (f"Zarr stream, {w} DataLoader workers, later epochs", later)]
+        _n, first, later = stream_rates(path, device, batch, w, limit=limit)
+        paths += [(f"Zarr stream, {w} DataLoader workers, first epoch{rows_of}", first),
+                  (f"Zarr stream, {w} DataLoader workers, later epochs{rows_of}", later)]
     rows += [{"figure": f"{what}, {robot}, batch {batch}", "value": rate, "unit": "samples/s",
               "x_training": rate / train, **base} for what, rate in paths]
     timing = prediction_timing(net.eval(), dof, voxels, device)
