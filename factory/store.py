@@ -362,11 +362,19 @@ class Dataset:
 
     def space_usage(self) -> float:
         """Percent of the grid on in at least one sample of the complete shards (Table I)."""
-        from kernels import unpack_bits
-
         records = self.records()
         if not any(0 <= k < self.spec.num_shards for k in records):
             return 0.0
+        # the records' checksums vouch for every shard's samples and union: the same store answers
+        # once a process (an evaluation of each run of a study reads a 10M store's 10,000 unions)
+        key = (str(self.path), tuple(sorted((k, r.get("sha256"), r.get("union_sha256")) for k, r in records.items())))
+        if key not in _SPACE_USAGE:
+            _SPACE_USAGE[key] = self._space_usage(records)
+        return _SPACE_USAGE[key]
+
+    def _space_usage(self, records: dict) -> float:
+        from kernels import unpack_bits
+
         union = np.zeros(self.occupancy.shape[1], np.uint8)
         for k, row in self._unions(records):
             if row is None:  # damaged, or a store from before the union's checksum: from the shard
@@ -382,6 +390,7 @@ def _zarr_store(path: str):
 
 _ARRAYS = ("c0", "c1", "occupancy", "shard_union")
 UNION_READ_BYTES = 64 << 20  # the most of ``shard_union`` that space usage reads at once
+_SPACE_USAGE: dict = {}  # (store, its records' checksums) -> space usage %
 _ATTRS = ("spec", "robot", "split")
 
 

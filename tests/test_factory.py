@@ -349,6 +349,7 @@ def test_space_usage_reads_unions_in_blocks(reference, tmp_path, monkeypatch, ro
     from kernels import unpack_bits
 
     monkeypatch.setattr(store, "UNION_READ_BYTES", rows_a_read * reference.occupancy.shape[1])
+    monkeypatch.setattr(store, "_SPACE_USAGE", {})  # read the unions again, in these blocks
     ds = open_dataset(reference.path)
     truth = lambda rows: 100 * unpack_bits(np.bitwise_or.reduce(rows, 0)[None], ds.grid_shape).mean()  # noqa: E731
     assert ds.space_usage() == pytest.approx(truth(ds.occupancy[:]), abs=1e-12)
@@ -356,6 +357,25 @@ def test_space_usage_reads_unions_in_blocks(reference, tmp_path, monkeypatch, ro
     (part / "records" / "000001.json").unlink()
     occ = ds.occupancy[:]
     assert open_dataset(str(part)).space_usage() == pytest.approx(truth(np.concatenate([occ[:4], occ[8:]])), abs=1e-12)
+
+
+def test_space_usage_of_a_store_rebuilt_in_place_is_its_own(tmp_path):
+    """Space usage answers once a process for one store and its records' checksums: a store
+    built again at the same path with other samples (another seed) has its own, the OR of its
+    samples, not the first one's."""
+    import shutil
+
+    from kernels import unpack_bits
+
+    path = str(tmp_path / "s.zarr")
+    got = []
+    for seed in (0, 7):
+        shutil.rmtree(path, ignore_errors=True)
+        ds = build(_spec(seed=seed), path, device="cpu", progress=False)
+        truth = 100 * unpack_bits(np.bitwise_or.reduce(ds.occupancy[:], 0)[None], ds.grid_shape).mean()
+        assert ds.space_usage() == pytest.approx(truth, abs=1e-12) == open_dataset(path).space_usage()
+        got.append(truth)
+    assert got[0] != got[1]
 
 
 def test_space_usage_by_center_semantics_equals_a_center_store(tmp_path):
