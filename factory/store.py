@@ -88,15 +88,15 @@ def _row_layout(arr: zarr.Array) -> tuple[int, int] | None:
         return None
 
 
-def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int) -> np.ndarray:
-    """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s layout (``lo`` on a shard's
+def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layout: tuple[int, int]) -> np.ndarray:
+    """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s ``layout`` (``lo`` on a shard's
     start), every shard file read and its inner chunks decoded in a thread of a pool: Zarr's
     codec pipeline costs ~1 ms an inner chunk (a 10M-sample store has 300,000), this ~0.1. Equal
     to ``arr[lo:hi]``: a shard or inner chunk not written reads as the fill value; a shard that
     does not decode raises (the caller reads it with Zarr to name it)."""
     from numcodecs import Zstd
 
-    per, inner = _row_layout(arr)
+    per, inner = layout
     fill = arr.metadata.fill_value  # zeros: calloc's pages, not written twice (a 10M split is 22 GB)
     shape = (hi - lo, arr.shape[1])
     out = np.zeros(shape, arr.dtype) if fill == 0 else np.full(shape, fill, arr.dtype)
@@ -130,6 +130,11 @@ def _each(fn, items) -> list:
 
 def _threads() -> int:
     return min(16, os.cpu_count() or 1)
+
+
+def _vouched(union: np.ndarray, record: dict) -> np.ndarray | None:
+    """A shard's stored union if it is the one its completion record vouches for, else None."""
+    return union if _sha256(union) == record.get("union_sha256") else None
 
 
 def _put_atomic(root: str, key: str, data: bytes) -> None:
@@ -206,9 +211,10 @@ class Dataset:
         decoded here shard by shard in threads where the store is local and laid out as
         :func:`create_store` writes it, else by Zarr. The same values either way."""
         arr = self.group[name]
-        if _is_url(self.path) or _row_layout(arr) is None:
+        layout = None if _is_url(self.path) else _row_layout(arr)
+        if layout is None:
             return arr[lo:hi]
-        return _read_rows(self.path, name, arr, lo, hi)
+        return _read_rows(self.path, name, arr, lo, hi, layout=layout)
 
     def records(self) -> dict[int, dict]:
         return _list_records(self.path)
@@ -324,7 +330,7 @@ class Dataset:
             row = self.group["shard_union"][k]
         except Exception:
             return None
-        return row if _sha256(row) == record.get("union_sha256") else None
+        return _vouched(row, record)
 
     def _unions(self, records: dict):
         """``(k, union)`` of each recorded shard ``k``, ``union`` None where the stored row is
@@ -345,8 +351,7 @@ class Dataset:
                 yield from ((k, self._union(k, records[k])) for k in part)
                 continue
             for k in part:
-                row = rows[k - lo]
-                yield k, row if _sha256(row) == records[k].get("union_sha256") else None
+                yield k, _vouched(rows[k - lo], records[k])
 
     def union_ok(self, k: int, record: dict) -> bool:
         return self._union(k, record) is not None

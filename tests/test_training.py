@@ -246,12 +246,13 @@ def test_graphable_says_why_a_run_steps_op_by_op(tiny_store):
 
     net = build_model("paper", 2, (12, 12, 8), (8, 8))
     cfg = TrainConfig(dataset=tiny_store, cuda_graph=True)
-    assert graphable(cfg, net, "cpu", 1, None) == "it needs a CUDA device"
-    assert graphable(cfg, net, "cuda:0", 2, None) == "one process only"
-    assert graphable(cfg, net, "cuda:0", 1, lambda step: 1e-3) == "a constant learning rate"
-    assert graphable(TrainConfig(dataset=tiny_store, model="implicit"), net, "cuda:0", 1, None) == \
+    assert graphable(cfg, net, "cpu", 1) == "it needs a CUDA device"
+    assert graphable(cfg, net, "cuda:0", 2) == "one process only"
+    for sched in (dict(schedule="cosine"), dict(warmup=100)):
+        assert graphable(TrainConfig(dataset=tiny_store, **sched), net, "cuda:0", 1) == "a constant learning rate"
+    assert graphable(TrainConfig(dataset=tiny_store, model="implicit"), net, "cuda:0", 1) == \
         "implicit draws its queries or rows per step"
-    assert graphable(cfg, net, "cuda:0", 1, None) is None
+    assert graphable(cfg, net, "cuda:0", 1) is None
 
 
 def test_best_checkpoint_holds_the_best_epochs_parameters(tiny_store, tmp_path):

@@ -93,8 +93,7 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     train = step_rate(net, cfg, dof=dof, voxels=voxels, device=device, steps=steps)
     rows = [{"figure": f"training step, {model} network, {robot}, batch {batch}", "value": train,
              "unit": "samples/s", **base}]
-    constant = None if cfg.schedule == "constant" and not cfg.warmup else "a schedule"
-    if graphable(cfg, net, device, 1, constant) is None:  # the same step replayed from a CUDA graph
+    if graphable(cfg, net, device) is None:  # the same step replayed from a CUDA graph
         graphed = step_rate(net, replace(cfg, cuda_graph=True), dof=dof, voxels=voxels, device=device, steps=steps)
         rows.append({"figure": f"training step from a CUDA graph (--cuda-graph), {model} network, {robot}, "
                                f"batch {batch} ({graphed / train:.2f}x op by op)", "value": graphed,

@@ -163,22 +163,29 @@ def _recipe(model: str) -> dict:
 def _keep_training(root: Path, tag: str) -> None:
     """Copy the run's training facts (its ``summary.json`` and median epoch rate) into its report
     folder as ``training.json``: the report needs no ``runs/`` (checkpoints, logs) to be rebuilt."""
-    t, kept = root / "runs" / tag / "summary.json", root / tag / "training.json"
-    if t.exists() and not kept.exists():
-        record = {**json.loads(t.read_text()), "rate": _training_rate(root / "runs" / tag / "log.csv")}
+    kept = root / tag / "training.json"
+    record = None if kept.exists() else _run_training(root, tag)
+    if record is not None:
         atomic_write_text(kept, json.dumps(record, indent=1) + "\n")
+
+
+def _run_training(root: Path, tag: str) -> dict | None:
+    """``runs/<tag>``'s summary and median epoch rate, or None where the run folder has none."""
+    t = root / "runs" / tag / "summary.json"
+    if not t.exists():
+        return None
+    return {**json.loads(t.read_text()), "rate": _training_rate(root / "runs" / tag / "log.csv")}
 
 
 def _training(root: Path, tag: str, evaluation: dict) -> dict:
     """What the run's report row needs of its training: ``<tag>/training.json``, else ``runs/<tag>``;
     a folder with neither (committed before training.json was kept) has the evaluation's
     training seconds alone."""
-    kept, t = root / tag / "training.json", root / "runs" / tag / "summary.json"
+    kept = root / tag / "training.json"
     if kept.exists():
         return json.loads(kept.read_text())
-    if t.exists():
-        return {**json.loads(t.read_text()), "rate": _training_rate(root / "runs" / tag / "log.csv")}
-    return {"epochs": None, "stopped": "-", "seconds": evaluation.get("training_seconds"), "rate": None}
+    return _run_training(root, tag) or {"epochs": None, "stopped": "-", "rate": None,
+                                        "seconds": evaluation.get("training_seconds")}
 
 
 def _training_rate(log: Path) -> float | None:
@@ -225,7 +232,6 @@ def data_scale_report(root) -> Path:
                                        "FP/FN within 1 voxel %", "missed collisions % (best F1)"], "lrrlrrlrlr"))
     if rows:
         lines += ["", *_operating_lines(rows)]
-    if rows:
         _plot(rows, root / "f1_vs_size.png", s["robot"], s["sizes"])
         lines += ["", "![F1 against training-set size](f1_vs_size.png)"]
     path = root / "report.md"

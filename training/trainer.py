@@ -229,8 +229,10 @@ def effective_amp(cfg: TrainConfig, device) -> str:
     return "bf16" if cfg.amp == "bf16" and bf16_native(device) else "off"
 
 
-def _autocast(cfg: TrainConfig, device):
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=effective_amp(cfg, device) == "bf16")
+def _autocast(cfg: TrainConfig, device, cache: bool = True):
+    """The run's autocast; ``cache=False`` inside a CUDA graph's capture (no weight-cast cache)."""
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, cache_enabled=cache,
+                          enabled=effective_amp(cfg, device) == "bf16")
 
 
 def _loss(cfg: TrainConfig, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -525,21 +527,22 @@ class GraphedStep(EagerStep):
         self.x, self.y = x.clone(), y.clone()
         self.opt.zero_grad(set_to_none=True)  # the graph's backward makes the gradients it steps with
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph), torch.autocast(self.device.type, dtype=torch.bfloat16, cache_enabled=False,
-                                                           enabled=effective_amp(self.cfg, self.device) == "bf16"):
+        with torch.cuda.graph(self.graph), _autocast(self.cfg, self.device, cache=False):
             loss = _loss(self.cfg, self.net(self.x), self.y)
             loss.backward()
             self.opt.step()
         self.loss = loss.detach()
 
 
-def _stepper(cfg: TrainConfig, net, opt, device, world: int, sched, *, main: bool):
+def _stepper(cfg: TrainConfig, net, opt, device, world: int, *, main: bool):
     """The run's :class:`GraphedStep` where ``cuda_graph`` is asked for and :func:`graphable`
-    allows it, else None (op by op; a line says why)."""
-    why = graphable(cfg, net, device, world, sched) if cfg.cuda_graph else "not asked"
+    allows it, else None (op by op; where it was asked for, a line says why)."""
+    if not cfg.cuda_graph:
+        return None
+    why = graphable(cfg, net, device, world)
     if why is None:
         return GraphedStep(cfg, net, opt)
-    if cfg.cuda_graph and main:
+    if main:
         log.warning("--cuda-graph: the steps run op by op (%s)", why)
     return None
 
@@ -547,13 +550,18 @@ def _stepper(cfg: TrainConfig, net, opt, device, world: int, sched, *, main: boo
 GRAPH_WARMUP = 3  # op-by-op steps before a GraphedStep captures (CUDA's and cuBLAS's lazy set-up)
 
 
-def graphable(cfg: TrainConfig, net, device, world: int, lr) -> str | None:
+def scheduled(cfg: TrainConfig) -> bool:
+    """Whether the run's learning rate changes from step to step (a warm-up or a decay)."""
+    return cfg.schedule != "constant" or bool(cfg.warmup)
+
+
+def graphable(cfg: TrainConfig, net, device, world: int = 1) -> str | None:
     """Why a run's steps cannot be replayed from a CUDA graph, or None: they can on one CUDA
     device, at a constant learning rate (a captured step keeps the one it was captured with), for a
     model that answers every voxel from ``x`` alone (implicit's queries are drawn per step)."""
     model = getattr(net, "module", net)
     for why, bad in (("it needs a CUDA device", torch.device(device).type != "cuda"),
-                     ("one process only", world > 1), ("a constant learning rate", lr is not None),
+                     ("one process only", world > 1), ("a constant learning rate", scheduled(cfg)),
                      (f"{cfg.model} draws its queries or rows per step", bool(cfg.queries)
                       or getattr(model, "takes_rows", False))):
         if bad:
@@ -665,8 +673,8 @@ def train(cfg: TrainConfig) -> dict:
     first = st.epoch + 1
     # one process stops mid-epoch at the budget (the budget is the same for every model, whatever its epoch)
     deadline = (t_start + 60 * cfg.max_minutes - elapsed0) if cfg.max_minutes is not None and world <= 1 else None
-    sched = Schedule.for_run(cfg, batches.n_train) if cfg.schedule != "constant" or cfg.warmup else None
-    stepper = _stepper(cfg, net, opt, device, world, sched, main=run.is_main)
+    sched = Schedule.for_run(cfg, batches.n_train) if scheduled(cfg) else None
+    stepper = _stepper(cfg, net, opt, device, world, main=run.is_main)
     bar = tqdm(total=cfg.epochs, unit="epoch", disable=not (cfg.progress and run.is_main), desc="train",
                initial=first)
     stopped = "epochs" if cfg.epochs else _untrained(parts, st, batches.eval(), world)
