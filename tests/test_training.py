@@ -623,7 +623,8 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
 
 def test_study_jobs_and_settings_refusal(tmp_path):
     """Two robots at once (``--jobs 2``) give what one robot at a time gives; a rerun over the
-    folder with other settings is refused in one line naming the difference, changing nothing."""
+    folder with other settings is refused in one line naming the difference, changing nothing; one
+    asking for ``--cuda-graph`` (how the steps run) is not another setting."""
     import subprocess
     import sys
 
@@ -644,6 +645,11 @@ def test_study_jobs_and_settings_refusal(tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("Warp", " "))]
         assert r.returncode != 0 and len(lines) == 1 and word in lines[0], r.stderr
     assert stamp == {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
+    # --cuda-graph changes how steps run, not what they compute: a resume with it is no other setting
+    summaries = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("summary.json")}
+    r = study(tmp_path / "two", "--cuda-graph")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert summaries == {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("summary.json")}
 
 
 def test_study_trains_ours_beside_for_as_long(tmp_path):

@@ -62,7 +62,7 @@ def _cmd_study(a):
     run_study(StudyConfig(a.study, samples=a.samples, out=a.out, device=a.device, robots=a.robot,
                           steps=a.steps, max_minutes=a.max_minutes, patience=a.patience,
                           epochs=a.epochs, hidden=a.hidden, model=a.model, ours=a.ours, workers=a.workers,
-                          jobs=a.jobs, command=command, progress=not a.no_progress))
+                          jobs=a.jobs, cuda_graph=a.cuda_graph, command=command, progress=not a.no_progress))
     print(f"{a.out or 'reports/' + a.study}/report.md")
 
 
@@ -336,6 +336,9 @@ def _add_study(sub) -> None:
     s.add_argument("--jobs", type=int, default=1,
                    help="robots built, trained and evaluated at once, each in its own process; on "
                         "one GPU several paper networks train faster together (default: 1)")
+    s.add_argument("--cuda-graph", action="store_true",
+                   help="robot sets, CUDA: replay each training step from a CUDA graph where the recipe allows "
+                        "(factory train --cuda-graph; the same arithmetic, so not a setting a resume must match)")
     s.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="data: training-set sizes (default 10000 100000 1000000)")
     s.add_argument("--models", nargs="+", choices=list(VARIANTS), default=None,

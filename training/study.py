@@ -37,7 +37,7 @@ __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "
 @dataclass(frozen=True)
 class StudyConfig:
     """One study's settings. Everything but ``robots``, ``device``, ``workers``, ``jobs``,
-    ``command`` and ``progress`` decides its results and is recorded in ``<out>/study.json``: a
+    ``cuda_graph``, ``command`` and ``progress`` decides its results and is recorded in ``<out>/study.json``: a
     rerun over the folder with other settings is refused (nothing finished is touched)."""
 
     study: str
@@ -55,6 +55,7 @@ class StudyConfig:
     device: str = "auto"
     workers: int = 1               # CPU build processes per robot
     jobs: int = 1                  # robots built, trained and evaluated at once
+    cuda_graph: bool = False       # training steps replayed from CUDA graphs where they can be (the same arithmetic)
     command: str = ""
     progress: bool = True
 
@@ -140,7 +141,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device,
                           patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
                           hidden=cfg.hidden, resume=(run / "last.pt").exists(), save_every=10,
-                          progress=cfg.progress, **VARIANTS[cfg.model]))
+                          progress=cfg.progress, cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.model]))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
@@ -162,7 +163,7 @@ def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, patience=cfg.patience,
                           epochs=cfg.epochs, max_minutes=seconds / 60, hidden=cfg.hidden,
                           resume=(run / "last.pt").exists(), save_every=10, progress=cfg.progress,
-                          **VARIANTS[cfg.ours]))
+                          cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.ours]))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
