@@ -246,12 +246,12 @@ def test_graphable_says_why_a_run_steps_op_by_op(tiny_store):
 
     net = build_model("paper", 2, (12, 12, 8), (8, 8))
     cfg = TrainConfig(dataset=tiny_store, cuda_graph=True)
-    assert graphable(cfg, net, "cpu", 1) == "it needs a CUDA device"
-    assert graphable(cfg, net, "cuda:0", 2) == "one process only"
+    assert graphable(cfg, net, "cpu", 1) == "a CUDA device"
+    assert graphable(cfg, net, "cuda:0", 2) == "one process"
     for sched in (dict(schedule="cosine"), dict(warmup=100)):
         assert graphable(TrainConfig(dataset=tiny_store, **sched), net, "cuda:0", 1) == "a constant learning rate"
     assert graphable(TrainConfig(dataset=tiny_store, model="implicit"), net, "cuda:0", 1) == \
-        "implicit draws its queries or rows per step"
+        "fixed inputs (implicit draws its queries or rows per step)"
     assert graphable(cfg, net, "cuda:0", 1) is None
 
 
@@ -639,6 +639,12 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     a, b = (json.loads((tmp_path / d / "kuka10" / "summary.json").read_text()) for d in ("one", "two"))
     assert a["best_f1_pct"] == b["best_f1_pct"] and a["space_usage_pct"] == b["space_usage_pct"]
     assert ["kuka15"] in [r[:1] for r in table_rows((tmp_path / "two" / "report.md").read_text())]
+    # jobs sharing the device: each network timed again alone afterwards, and the report shows that timing
+    assert not (tmp_path / "one" / "kuka10" / "timing.json").exists()
+    timing = json.loads((tmp_path / "two" / "kuka10" / "timing.json").read_text())
+    assert timing["alone"] and timing["latency_ms_cpu"] > 0
+    row = next(r for r in table_rows((tmp_path / "two" / "report.md").read_text()) if r[0] == "kuka10")
+    assert row[-1].startswith(f"{timing['latency_ms_cpu']:.3f}"), row
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):

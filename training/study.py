@@ -222,8 +222,38 @@ def run_study(cfg: StudyConfig) -> dict:
                        disable=not cfg.progress)
             for f in bar:
                 bar.set_postfix_str(f"{f.result()} done")
+        time_alone(cfg, names)
     study_report(cfg.root)
     return {n: json.loads((cfg.root / n / "summary.json").read_text()) for n in names}
+
+
+TIMED = ("latency_ms_cuda", "latency_ms_cuda_graph", "pairs_per_s_cuda", "batch_cuda", "latency_ms_cpu",
+         "pairs_per_s_cpu", "batch_cpu")  # the prediction figures of an evaluation's summary
+
+
+def time_alone(cfg: StudyConfig, names) -> None:
+    """Time each evaluated network's prediction again, one at a time once the study's jobs are
+    done, into ``<robot>/timing.json`` (what the reports show): an evaluation beside other jobs
+    timed a shared card. The network is the robot's architecture under the study's model (and
+    ours) with fresh weights, on which its timing does not depend, so robots evaluated on an
+    earlier machine are timed too; one timed already is not timed again."""
+    import torch
+
+    from factory.pipeline import robot_for
+
+    from .evaluate import device_name, prediction_timing
+    from .models import build_model
+
+    for name in names:
+        spec = cfg.spec(name)
+        for folder, variant in ((cfg.root / name, cfg.model), (cfg.root / f"{name}-{cfg.ours}", cfg.ours)):
+            if variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists():
+                continue
+            robot, _ = robot_for(spec, "cpu"), torch.manual_seed(0)
+            net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
+            timing = prediction_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape), cfg.device)
+            atomic_write_text(folder / "timing.json", json.dumps(
+                {**timing, "card": device_name(cfg.device), "commit": git_commit(), "alone": True}, indent=1) + "\n")
 
 
 def _f1_against_size(rows: dict) -> str | None:
@@ -345,7 +375,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
         for f in sorted(d.glob("*/summary.json")):
             name = f.parent.name
             if name in paper.TABLE_I and name not in rows:
-                rows[name], source[name], samples[name] = json.loads(f.read_text()), d.name, settings.get("samples")
+                rows[name], source[name], samples[name] = _evaluation(f.parent), d.name, settings.get("samples")
                 training[name] = _read(d / "runs" / name / "summary.json")
     if not rows:
         raise ValueError(f"no robot summaries under {', '.join(dirs)}")
@@ -414,6 +444,13 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _evaluation(folder: Path) -> dict:
+    """An evaluation's summary, its prediction figures replaced by those of ``timing.json``
+    (:func:`time_alone`) where the network was timed again alone on the card."""
+    row = _read(folder / "summary.json")
+    return {**row, **{k: v for k, v in _read(folder / "timing.json").items() if k in TIMED}} if row else row
+
+
 def _study_settings(folder: Path) -> dict:
     """A study folder's ``study.json``; a folder without one is refused."""
     settings = _read(folder / "study.json")
@@ -431,7 +468,7 @@ def study_report(root) -> Path:
     settings = _study_settings(root)
     study = settings["study"]
     names = [n for n in STUDIES[study] if (root / n / "summary.json").exists()]
-    rows = {n: _read(root / n / "summary.json") for n in names}
+    rows = {n: _evaluation(root / n) for n in names}
     metrics = {}
     for n in names:
         m = np.genfromtxt(root / n / "metrics.csv", delimiter=",", names=True)

@@ -543,7 +543,7 @@ def _stepper(cfg: TrainConfig, net, opt, device, world: int, *, main: bool):
     if why is None:
         return GraphedStep(cfg, net, opt)
     if main:
-        log.warning("--cuda-graph: the steps run op by op (%s)", why)
+        log.warning("--cuda-graph: the steps run op by op (a graph needs %s)", why)
     return None
 
 
@@ -556,13 +556,13 @@ def scheduled(cfg: TrainConfig) -> bool:
 
 
 def graphable(cfg: TrainConfig, net, device, world: int = 1) -> str | None:
-    """Why a run's steps cannot be replayed from a CUDA graph, or None: they can on one CUDA
+    """What replaying a run's steps from a CUDA graph needs and the run lacks, or None: they can on one CUDA
     device, at a constant learning rate (a captured step keeps the one it was captured with), for a
     model that answers every voxel from ``x`` alone (implicit's queries are drawn per step)."""
     model = getattr(net, "module", net)
-    for why, bad in (("it needs a CUDA device", torch.device(device).type != "cuda"),
-                     ("one process only", world > 1), ("a constant learning rate", scheduled(cfg)),
-                     (f"{cfg.model} draws its queries or rows per step", bool(cfg.queries)
+    for why, bad in (("a CUDA device", torch.device(device).type != "cuda"),
+                     ("one process", world > 1), ("a constant learning rate", scheduled(cfg)),
+                     (f"fixed inputs ({cfg.model} draws its queries or rows per step)", bool(cfg.queries)
                       or getattr(model, "takes_rows", False))):
         if bad:
             return why
