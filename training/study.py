@@ -216,6 +216,7 @@ def run_study(cfg: StudyConfig) -> dict:
         from tqdm import tqdm
 
         quiet = replace(cfg, progress=False)
+        time_alone(cfg, names)  # those an earlier run evaluated, while the card is still idle
         with ProcessPoolExecutor(min(cfg.jobs, len(names)), mp_context=mp.get_context("spawn")) as pool:
             futs = [pool.submit(_run_robot_quiet, quiet, n) for n in names]
             bar = tqdm(as_completed(futs), total=len(futs), unit="robot", desc=cfg.study,
@@ -232,9 +233,9 @@ TIMED = ("latency_ms_cuda", "latency_ms_cuda_graph", "pairs_per_s_cuda", "batch_
 
 
 def time_alone(cfg: StudyConfig, names) -> None:
-    """Time each evaluated network's prediction again, one at a time once the study's jobs are
-    done, into ``<robot>/timing.json`` (what the reports show): an evaluation beside other jobs
-    timed a shared card. The network is the robot's architecture under the study's model (and
+    """Time each evaluated network's prediction again, one at a time before the study's jobs start
+    and once they are done, into ``<robot>/timing.json`` (what the reports show): an evaluation
+    beside other jobs timed a shared card. The network is the robot's architecture under the study's model (and
     ours) with fresh weights, on which its timing does not depend, so robots evaluated on an
     earlier machine are timed too; one timed already is not timed again."""
     import torch
