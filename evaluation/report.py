@@ -18,7 +18,7 @@ from . import paper
 from .metrics import best_f1, conservative, tau_balance
 
 __all__ = ["latency_text", "plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "plot_points",
-           "summary_row", "write_report", "comparison_table"]
+           "summary_row", "write_report", "retime_report", "comparison_table", "TIMING_KEYS"]
 
 
 def _plt():
@@ -291,8 +291,38 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
                          ["operating point", "tau", "missed collisions % of hits", "false alarms % of free"],
                          "lrrr"), ""]
     if timing:
-        lines += ["## Timing", "", _table([[k, _fmt(v, ".4g")] for k, v in timing.items()],
-                                          ["measure", "value"], "lr"), ""]
+        lines += _timing_section(timing)
     lines += ["## Figures", ""] + [f"![{k}]({k})" for k in figs] + [""]
     (folder / "report.md").write_text("\n".join(lines))
     return row
+
+
+# the timing figures of a summary row, in the order an evaluation measures them
+TIMING_KEYS = ("latency_ms_cuda", "pairs_per_s_cuda", "batch_cuda", "latency_ms_cuda_graph", "latency_ms_cpu",
+               "pairs_per_s_cpu", "batch_cpu", "generation_ms_per_sample", "evaluation_seconds",
+               "training_seconds_to_best", "training_seconds")
+
+
+def _timing_section(timing: dict, note: str = "") -> list[str]:
+    return ["## Timing", "", *([note, ""] if note else []),
+            _table([[k, _fmt(v, ".4g")] for k, v in timing.items()], ["measure", "value"], "lr"), ""]
+
+
+def retime_report(folder, row: dict, note: str) -> None:
+    """Rewrite the ``report.md`` that :func:`write_report` wrote into ``folder`` with the
+    prediction figures of ``row`` (its summary row, timed again): the comparison table and the
+    Timing section, which starts with ``note`` (where the figures come from); the rest unchanged."""
+    path = Path(folder) / "report.md"
+    text = _section(path.read_text(), "Ours beside the paper", ["", comparison_table([row]), ""])
+    timing = {k: row[k] for k in TIMING_KEYS if row.get(k) is not None}
+    path.write_text(_section(text, "Timing", _timing_section(timing, note)[1:]))
+
+
+def _section(text: str, title: str, body: list[str]) -> str:
+    """``text`` with the lines after its ``## title`` heading, up to the next heading, replaced by ``body``."""
+    lines = text.split("\n")
+    if f"## {title}" not in lines:
+        raise ValueError(f"Expected a '## {title}' section in the report")
+    start = lines.index(f"## {title}") + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[:start] + body + lines[end:])

@@ -645,6 +645,9 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     assert timing["alone"] and timing["latency_ms_cpu"] > 0
     row = next(r for r in table_rows((tmp_path / "two" / "report.md").read_text()) if r[0] == "kuka10")
     assert row[-1].startswith(f"{timing['latency_ms_cpu']:.3f}"), row
+    page = (tmp_path / "two" / "kuka10" / "report.md").read_text()  # the robot's own page says the same
+    assert next(r for r in table_rows(page) if r[0] == "kuka10") == row and "Prediction timed again alone" in page
+    assert [r[1] for r in table_rows(page) if r[0] == "latency_ms_cpu"] == [f"{timing['latency_ms_cpu']:.4g}"]
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):

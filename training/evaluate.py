@@ -29,7 +29,7 @@ from .models import Refined, build_model, probabilities, refinement
 from .trainer import CheckpointError, _stored_key, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
-           "training_times", "tf32_matmuls"]
+           "device_and_cpu_timing", "training_times", "tf32_matmuls"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -229,7 +229,8 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
         counts, dists, shown, seconds, hits = _score(model, path, ds, device, cfg)
-        timings = _timings(model, ck, device) if cfg.timing else {}
+        dof, voxels = int(ck["config"]["dof"]), getattr(model, "voxels", math.prod(ck["config"]["grid_shape"]))
+        timings = device_and_cpu_timing(model, dof, voxels, device) if cfg.timing else {}
         header = _header(ck, checkpoint, path, ds, device)
     rec = ds.records()
     per = [rec[k]["per_sample_seconds"] for k in ds.complete_shards()]
@@ -339,9 +340,8 @@ def _score(model, path, ds, device, cfg: EvalConfig):
     return counts, dists, shown, time.perf_counter() - t0, hits
 
 
-def _timings(model, ck: dict, device) -> dict:
+def device_and_cpu_timing(model, dof: int, voxels: int, device) -> dict:
     """Prediction time of one pair and batched on ``device``, and on the CPU beside it."""
-    dof, voxels = int(ck["config"]["dof"]), getattr(model, "voxels", math.prod(ck["config"]["grid_shape"]))
     timings = prediction_timing(model, dof, voxels, device)
     if torch.device(device).type != "cpu":
         timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import stats
 
 from evaluation import paper
-from evaluation.report import comparison_table, plot_curves, plot_fp_fn, plot_points
+from evaluation.report import TIMING_KEYS, comparison_table, plot_curves, plot_fp_fn, plot_points
 from factory.devices import git_commit, resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
@@ -228,8 +228,8 @@ def run_study(cfg: StudyConfig) -> dict:
     return {n: json.loads((cfg.root / n / "summary.json").read_text()) for n in names}
 
 
-TIMED = ("latency_ms_cuda", "latency_ms_cuda_graph", "pairs_per_s_cuda", "batch_cuda", "latency_ms_cpu",
-         "pairs_per_s_cpu", "batch_cpu")  # the prediction figures of an evaluation's summary
+RETIMED = ("Prediction timed again alone, outside the study's jobs (`timing.json`: this network's architecture, "
+           "fresh weights); the evaluation ran beside other jobs on a shared card.")
 
 
 def time_alone(cfg: StudyConfig, names) -> None:
@@ -240,9 +240,10 @@ def time_alone(cfg: StudyConfig, names) -> None:
     earlier machine are timed too; one timed already is not timed again."""
     import torch
 
+    from evaluation.report import retime_report
     from factory.pipeline import robot_for
 
-    from .evaluate import device_name, prediction_timing
+    from .evaluate import device_and_cpu_timing, device_name
     from .models import build_model
 
     for name in names:
@@ -252,9 +253,11 @@ def time_alone(cfg: StudyConfig, names) -> None:
                 continue
             robot, _ = robot_for(spec, "cpu"), torch.manual_seed(0)
             net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
-            timing = prediction_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape), cfg.device)
+            timing = device_and_cpu_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape),
+                                           cfg.device)
             atomic_write_text(folder / "timing.json", json.dumps(
                 {**timing, "card": device_name(cfg.device), "commit": git_commit(), "alone": True}, indent=1) + "\n")
+            retime_report(folder, _evaluation(folder), RETIMED)
 
 
 def _f1_against_size(rows: dict) -> str | None:
@@ -449,7 +452,7 @@ def _evaluation(folder: Path) -> dict:
     """An evaluation's summary, its prediction figures replaced by those of ``timing.json``
     (:func:`time_alone`) where the network was timed again alone on the card."""
     row = _read(folder / "summary.json")
-    return {**row, **{k: v for k, v in _read(folder / "timing.json").items() if k in TIMED}} if row else row
+    return {**row, **{k: v for k, v in _read(folder / "timing.json").items() if k in TIMING_KEYS}} if row else row
 
 
 def _study_settings(folder: Path) -> dict:
