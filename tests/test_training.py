@@ -640,6 +640,7 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     assert a["best_f1_pct"] == b["best_f1_pct"] and a["space_usage_pct"] == b["space_usage_pct"]
     assert ["kuka15"] in [r[:1] for r in table_rows((tmp_path / "two" / "report.md").read_text())]
     # jobs sharing the device: each network timed again alone afterwards, and the report shows that timing
+    assert [json.loads((tmp_path / d / "kuka10" / "run.json").read_text())["jobs"] for d in ("one", "two")] == [1, 2]
     assert not (tmp_path / "one" / "kuka10" / "timing.json").exists()
     timing = json.loads((tmp_path / "two" / "kuka10" / "timing.json").read_text())
     assert timing["alone"] and timing["latency_ms_cpu"] > 0

@@ -144,7 +144,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
                           progress=cfg.progress, cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.model]))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
-        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
+        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
     if cfg.ours is not None:
         _run_ours(cfg, name, store)
     return name
@@ -166,7 +166,7 @@ def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
                           cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.ours]))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
-        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}")
+        write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
 
 
 def ensure_store(store: Path, spec, *, device: str, workers: int = 1, progress: bool = True) -> None:
@@ -182,12 +182,13 @@ def ensure_store(store: Path, spec, *, device: str, workers: int = 1, progress: 
         build(spec, str(store), device=device, workers=workers, progress=progress)
 
 
-def write_run_record(report: Path, device: str, command: str) -> None:
-    """``<report>/run.json``: the card, commit and command that produced an evaluation."""
+def write_run_record(report: Path, device: str, command: str, jobs: int = 1) -> None:
+    """``<report>/run.json``: the card, commit and command that produced an evaluation, and how
+    many jobs shared the card then (a study's ``--jobs``)."""
     from .evaluate import device_name
 
     atomic_write_text(report / "run.json", json.dumps(
-        {"card": device_name(device), "commit": git_commit(), "command": command}, indent=1) + "\n")
+        {"card": device_name(device), "commit": git_commit(), "command": command, "jobs": jobs}, indent=1) + "\n")
 
 
 def _run_robot_quiet(cfg: StudyConfig, name: str) -> str:
@@ -200,12 +201,15 @@ def _run_robot_quiet(cfg: StudyConfig, name: str) -> str:
 def run_study(cfg: StudyConfig) -> dict:
     """Run (or resume) one study. Returns ``{robot: summary row}`` and writes the report.
 
-    ``jobs > 1`` runs that many robots at once, each in its own process (on one GPU the
-    paper's network at batch 100 leaves most of it idle)."""
+    ``jobs > 1`` runs that many robots at once, each in its own process: op by op the paper's
+    network at batch 100 leaves most of a GPU idle, but replayed from CUDA graphs one
+    sawyer-sized training nearly fills it, and jobs sharing a card stretch the seconds each
+    training reports (``--ours`` trains for those seconds)."""
     cfg = replace(cfg, device=resolve_device(cfg.device))
     _check_settings(cfg)
     names = list(cfg.robots or STUDIES[cfg.study])
     (cfg.root / "data").mkdir(parents=True, exist_ok=True)
+    time_alone(cfg, names)  # those an earlier run evaluated beside other jobs, while the card is idle
     if cfg.jobs == 1:
         for name in names:
             run_robot(cfg, name)
@@ -216,7 +220,6 @@ def run_study(cfg: StudyConfig) -> dict:
         from tqdm import tqdm
 
         quiet = replace(cfg, progress=False)
-        time_alone(cfg, names)  # those an earlier run evaluated, while the card is still idle
         with ProcessPoolExecutor(min(cfg.jobs, len(names)), mp_context=mp.get_context("spawn")) as pool:
             futs = [pool.submit(_run_robot_quiet, quiet, n) for n in names]
             bar = tqdm(as_completed(futs), total=len(futs), unit="robot", desc=cfg.study,
@@ -233,11 +236,11 @@ RETIMED = ("Prediction timed again alone, outside the study's jobs (`timing.json
 
 
 def time_alone(cfg: StudyConfig, names) -> None:
-    """Time each evaluated network's prediction again, one at a time before the study's jobs start
-    and once they are done, into ``<robot>/timing.json`` (what the reports show): an evaluation
-    beside other jobs timed a shared card. The network is the robot's architecture under the study's model (and
-    ours) with fresh weights, on which its timing does not depend, so robots evaluated on an
-    earlier machine are timed too; one timed already is not timed again."""
+    """Time again each network evaluated beside other jobs (its ``run.json`` says ``jobs`` > 1: they
+    shared the card), one at a time before the study's jobs start and once they are done, into
+    ``<robot>/timing.json`` (what the reports show). The network is the robot's architecture under
+    the study's model (and ours) with fresh weights, on which its timing does not depend, so robots
+    evaluated on an earlier machine are timed too; one timed already is not timed again."""
     import torch
 
     from evaluation.report import retime_report
@@ -249,7 +252,8 @@ def time_alone(cfg: StudyConfig, names) -> None:
     for name in names:
         spec = cfg.spec(name)
         for folder, variant in ((cfg.root / name, cfg.model), (cfg.root / f"{name}-{cfg.ours}", cfg.ours)):
-            if variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists():
+            if (variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists()
+                    or _read(folder / "run.json").get("jobs", 1) == 1):
                 continue
             robot, _ = robot_for(spec, "cpu"), torch.manual_seed(0)
             net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
