@@ -17,8 +17,8 @@ from tabulate import tabulate
 from . import paper
 from .metrics import best_f1, conservative, tau_balance
 
-__all__ = ["latency_text", "plot_curves", "plot_fp_fn", "plot_error_hist", "plot_examples", "plot_points",
-           "summary_row", "write_report", "retime_report", "comparison_table", "TIMING_KEYS"]
+__all__ = ["latency_text", "plot_curves", "plot_learning_curves", "plot_fp_fn", "plot_error_hist", "plot_examples",
+           "plot_points", "summary_row", "write_report", "retime_report", "comparison_table", "TIMING_KEYS"]
 
 
 def _plt():
@@ -37,6 +37,23 @@ def plot_curves(results: dict[str, dict], key: str, out, ylabel: str, title: str
     for name, m in results.items():
         ax.plot(m["tau"], 100 * np.asarray(m[key]), label=name)
     return _save_tau_axes(fig, ax, out, ylabel=ylabel, title=title, ncol=2)
+
+
+def plot_learning_curves(curves: dict[str, tuple], out, title: str = "") -> str:
+    """Evaluation loss against epoch for several robots, ``curves``: name -> (epochs, losses),
+    each run's lowest (the epoch it keeps) marked (Fig. 3)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+    for name, (epoch, loss) in curves.items():
+        epoch, loss = np.asarray(epoch), np.asarray(loss)
+        (line,) = ax.plot(epoch, loss, lw=1, label=name)
+        ax.plot(epoch[np.argmin(loss)], loss.min(), "o", ms=4, color=line.get_color())
+    ax.set(xlabel="epoch", ylabel="evaluation loss", yscale="log", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return str(out)
 
 
 def _save_tau_axes(fig, ax, out, *, ylabel: str, title: str, ncol: int = 1) -> str:

@@ -543,6 +543,12 @@ def test_study_runs_end_to_end_and_resumes(tiny_studies, study):
         assert [name] in firsts and (out / name / "report.md").exists()
         assert json.loads((out / name / "run.json").read_text())["card"].startswith("cpu")
     assert (out / "f1.png").stat().st_size > 1000
+    # Fig. 3 from every run's log, whose lowest evaluation loss is the epoch its summary kept
+    assert (out / "eval_loss.png").stat().st_size > 1000 and "![eval_loss.png](eval_loss.png)" in text
+    for name in STUDIES[study]:
+        log = np.genfromtxt(out / "runs" / name / "log.csv", delimiter=",", names=True)
+        best = json.loads((out / "runs" / name / "summary.json").read_text())["best_epoch"]
+        assert np.atleast_1d(log["epoch"])[np.argmin(np.atleast_1d(log["eval_loss"]))] == best
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
     shutil.rmtree(out / "data")  # finished robots need no store (folders copied without data/)
     cmd = [sys.executable, "-m", "factory", "study", study, "--out", str(out), *STUDY_ARGS]

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import stats
 
 from evaluation import paper
-from evaluation.report import TIMING_KEYS, comparison_table, plot_curves, plot_fp_fn, plot_points
+from evaluation.report import TIMING_KEYS, comparison_table, plot_curves, plot_fp_fn, plot_learning_curves, plot_points
 from factory.devices import git_commit, resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
@@ -557,6 +557,12 @@ def _study_figures(study: str, root: Path, metrics: dict) -> list[str]:
     which = "8" if study == "resolution" else "5"
     plot_curves(metrics, "f1", root / "f1.png", "F1 (%)", f"F1 against tau (Fig. {which})")
     figs = ["accuracy.png", "f1.png"]
+    logs = {n: np.genfromtxt(root / "runs" / n / "log.csv", delimiter=",", names=True) for n in metrics
+            if (root / "runs" / n / "log.csv").exists()}
+    if logs:
+        plot_learning_curves({n: (np.atleast_1d(g["epoch"]), np.atleast_1d(g["eval_loss"])) for n, g in logs.items()},
+                             root / "eval_loss.png", "evaluation loss against epochs (Fig. 3); dot: the epoch kept")
+        figs.insert(0, "eval_loss.png")
     for n in ("pr", "mico"):
         if n in metrics:
             plot_fp_fn(metrics[n], root / f"fp_fn_{n}.png", f"{n}: FP / FN (Fig. 6)")
