@@ -335,7 +335,7 @@ def _add_study(sub) -> None:
     s.add_argument("--workers", type=int, default=1, help="CPU build processes per robot (default: 1)")
     s.add_argument("--jobs", type=int, default=1,
                    help="robots built, trained and evaluated at once, each in its own process; on one GPU "
-                        "several paper networks op by op train faster together, graphed ones hardly (default: 1)")
+                        "several paper networks op by op train faster together (default: 1)")
     s.add_argument("--cuda-graph", action="store_true",
                    help="robot sets, CUDA: replay each training step from a CUDA graph where the recipe allows "
                         "(factory train --cuda-graph; the same arithmetic, so not a setting a resume must match)")
