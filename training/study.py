@@ -499,9 +499,9 @@ def study_report(root) -> Path:
         commit = runs[n].get("commit", "-")
         body.append([n, settings.get("model"), t.get("epochs"), t.get("best_epoch"), t.get("stopped"),
                      f"{t.get('seconds', math.nan):.0f} ({p2})", "-" if rate is None else f"{rate:,.0f}",
-                     runs[n].get("card", "-"), f"`{commit[:12]}{commit[40:]}`"])
+                     runs[n].get("card", "-"), runs[n].get("jobs", "-"), f"`{commit[:12]}{commit[40:]}`"])
     lines.append(markdown_table(body, ["robot", "model", "epochs", "best epoch", "stopped", "training s (paper)",
-                                       "batched pairs/s", "card", "commit"], "llrrlrrll"))
+                                       "batched pairs/s", "card", "--jobs", "commit"], "llrrlrrlrl"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
     lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")), training)
