@@ -255,7 +255,8 @@ def time_alone(cfg: StudyConfig, names) -> None:
             if (variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists()
                     or _read(folder / "run.json").get("jobs", 1) == 1):
                 continue
-            robot, _ = robot_for(spec, "cpu"), torch.manual_seed(0)
+            robot = robot_for(spec, "cpu")
+            torch.manual_seed(0)
             net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
             timing = device_and_cpu_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape),
                                            cfg.device)
