@@ -279,7 +279,7 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
         figs["examples.png"] = plot_examples(prob, truth, tau, folder / "examples.png", name)
     cons = conservative(m, fn_max)
     lines = [f"# Evaluation: {name}", "", header, "",
-             "## Ours beside the paper", "", comparison_table([row]), "",
+             "## Ours beside the paper", *_comparison_body(row),
              "## Operating points", "",
              f"- best F1 {row['best_f1_pct']:.2f} % at tau {row['tau_best_f1']:.2f}; best accuracy "
              f"{row['best_accuracy_pct']:.2f} % at tau {row['tau_best_accuracy']:.2f}",
@@ -308,7 +308,7 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
                          ["operating point", "tau", "missed collisions % of hits", "false alarms % of free"],
                          "lrrr"), ""]
     if timing:
-        lines += _timing_section(timing)
+        lines += ["## Timing", *_timing_body(timing)]
     lines += ["## Figures", ""] + [f"![{k}]({k})" for k in figs] + [""]
     (folder / "report.md").write_text("\n".join(lines))
     return row
@@ -320,8 +320,12 @@ TIMING_KEYS = ("latency_ms_cuda", "pairs_per_s_cuda", "batch_cuda", "latency_ms_
                "training_seconds_to_best", "training_seconds")
 
 
-def _timing_section(timing: dict, note: str = "") -> list[str]:
-    return ["## Timing", "", *([note, ""] if note else []),
+def _comparison_body(row: dict) -> list[str]:
+    return ["", comparison_table([row]), ""]
+
+
+def _timing_body(timing: dict, note: str = "") -> list[str]:
+    return ["", *([note, ""] if note else []),
             _table([[k, _fmt(v, ".4g")] for k, v in timing.items()], ["measure", "value"], "lr"), ""]
 
 
@@ -330,9 +334,9 @@ def retime_report(folder, row: dict, note: str) -> None:
     prediction figures of ``row`` (its summary row, timed again): the comparison table and the
     Timing section, which starts with ``note`` (where the figures come from); the rest unchanged."""
     path = Path(folder) / "report.md"
-    text = _section(path.read_text(), "Ours beside the paper", ["", comparison_table([row]), ""])
+    text = _section(path.read_text(), "Ours beside the paper", _comparison_body(row))
     timing = {k: row[k] for k in TIMING_KEYS if row.get(k) is not None}
-    path.write_text(_section(text, "Timing", _timing_section(timing, note)[1:]))
+    path.write_text(_section(text, "Timing", _timing_body(timing, note)))
 
 
 def _section(text: str, title: str, body: list[str]) -> str:

@@ -250,12 +250,12 @@ def time_alone(cfg: StudyConfig, names) -> None:
     from .models import build_model
 
     for name in names:
-        spec = cfg.spec(name)
+        spec, robot = cfg.spec(name), None
         for folder, variant in ((cfg.root / name, cfg.model), (cfg.root / f"{name}-{cfg.ours}", cfg.ours)):
             if (variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists()
                     or _read(folder / "run.json").get("jobs", 1) == 1):
                 continue
-            robot = robot_for(spec, "cpu")
+            robot = robot or robot_for(spec, "cpu")  # loaded once for the model and ours
             torch.manual_seed(0)
             net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
             timing = device_and_cpu_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape),
