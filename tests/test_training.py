@@ -655,6 +655,16 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     page = (tmp_path / "two" / "kuka10" / "report.md").read_text()  # the robot's own page says the same
     assert next(r for r in table_rows(page) if r[0] == "kuka10") == row and "Prediction timed again alone" in page
     assert [r[1] for r in table_rows(page) if r[0] == "latency_ms_cpu"] == [f"{timing['latency_ms_cpu']:.4g}"]
+    # a report over evaluations timed beside other jobs and not yet again alone names them in a line
+    import shutil
+
+    from training.study import study_report
+
+    assert "shared the card" not in (tmp_path / "two" / "report.md").read_text()
+    shutil.copytree(tmp_path / "two", tmp_path / "shared")
+    (tmp_path / "shared" / "kuka10" / "timing.json").unlink()
+    said = [ln for ln in study_report(tmp_path / "shared").read_text().splitlines() if "shared the card" in ln]
+    assert len(said) == 1 and " of kuka10: " in said[0] and "--jobs 2)" in said[0], said
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):

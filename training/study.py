@@ -376,7 +376,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
     hold in Table I's order, the paper's three trends checked on the set each is about (F1
     against grid size on the resolution set, F1 against space usage on the base set, error
     distances on all), and two figures. A robot in several folders is taken from the first."""
-    rows, source, samples, training = {}, {}, {}, {}
+    rows, source, samples, training, where = {}, {}, {}, {}, {}
     headers = []
     for d in map(Path, dirs):
         settings = _study_settings(d)
@@ -385,7 +385,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
             name = f.parent.name
             if name in paper.TABLE_I and name not in rows:
                 rows[name], source[name], samples[name] = _evaluation(f.parent), d.name, settings.get("samples")
-                training[name] = _read(d / "runs" / name / "summary.json")
+                training[name], where[name] = _read(d / "runs" / name / "summary.json"), f.parent
     if not rows:
         raise ValueError(f"no robot summaries under {', '.join(dirs)}")
     rows = {n: rows[n] for n in paper.TABLE_I if n in rows}
@@ -414,6 +414,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
               comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
               + (f" Missing: {', '.join(missing)}." if missing else ""), ""]
+    lines += shared_timing_line({n: where[n] for n in rows})
     for d in map(Path, dirs):
         mine = {n: r for n, r in rows.items() if source[n] == d.name}
         lines += _ours_lines(d, _study_settings(d), mine, os.path.relpath(d, root) + "/")
@@ -453,6 +454,20 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def shared_timing_line(folders: dict) -> list[str]:
+    """A line naming the robots (``folders``: robot -> its evaluation folder) whose prediction
+    figures were measured beside other jobs on the card (``run.json`` says ``jobs`` > 1) and not
+    yet timed again alone (no ``timing.json``, :func:`time_alone`): they are not one network's
+    latency. None such: no line."""
+    shared = {n: _read(f / "run.json").get("jobs", 1) for n, f in folders.items() if not (f / "timing.json").exists()}
+    shared = {n: j for n, j in shared.items() if j > 1}
+    if not shared:
+        return []
+    return [f"Prediction figures (1 pair ms, batched pairs/s) of {', '.join(shared)}: measured while other trainings "
+            "shared the card (their study's --jobs " + "/".join(map(str, sorted(set(shared.values()))))
+            + "), not one network's alone; the next `factory study` run over the folder times them again alone.", ""]
+
+
 def _evaluation(folder: Path) -> dict:
     """An evaluation's summary, its prediction figures replaced by those of ``timing.json``
     (:func:`time_alone`) where the network was timed again alone on the card."""
@@ -490,6 +505,7 @@ def study_report(root) -> Path:
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
     lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), ""]
+    lines += shared_timing_line({n: root / n for n in rows})
     lines += _ours_lines(root, settings, rows)
     lines += ["## Training", ""]
     body = []
