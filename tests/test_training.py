@@ -665,6 +665,10 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     (tmp_path / "shared" / "kuka10" / "timing.json").unlink()
     said = [ln for ln in study_report(tmp_path / "shared").read_text().splitlines() if "shared the card" in ln]
     assert len(said) == 1 and " of kuka10: " in said[0] and "--jobs 2)" in said[0], said
+    r = study(tmp_path / "shared", robots=("kuka15",))  # kuka10 not asked for: timed again alone all the same
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((tmp_path / "shared" / "kuka10" / "timing.json").read_text())["alone"]
+    assert "shared the card" not in (tmp_path / "shared" / "report.md").read_text()
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):

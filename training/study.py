@@ -209,7 +209,8 @@ def run_study(cfg: StudyConfig) -> dict:
     _check_settings(cfg)
     names = list(cfg.robots or STUDIES[cfg.study])
     (cfg.root / "data").mkdir(parents=True, exist_ok=True)
-    time_alone(cfg, names)  # those an earlier run evaluated beside other jobs, while the card is idle
+    # each robot of the folder evaluated earlier beside other jobs (asked for now or not), while the card is idle
+    time_alone(cfg, list(dict.fromkeys([*STUDIES[cfg.study], *names])))
     if cfg.jobs == 1:
         for name in names:
             run_robot(cfg, name)
