@@ -415,7 +415,7 @@ def combined_report(dirs: list[str], out: str) -> Path:
               comparison_table([{**r, "robot": n} for n, r in rows.items()]), "",
               "Robots from: " + ", ".join(f"{n} ({source[n]})" for n in rows) + "."
               + (f" Missing: {', '.join(missing)}." if missing else ""), ""]
-    lines += shared_timing_line({n: where[n] for n in rows})
+    lines += _shared_timing_line({n: where[n] for n in rows})
     for d in map(Path, dirs):
         mine = {n: r for n, r in rows.items() if source[n] == d.name}
         lines += _ours_lines(d, _study_settings(d), mine, os.path.relpath(d, root) + "/")
@@ -455,7 +455,7 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def shared_timing_line(folders: dict) -> list[str]:
+def _shared_timing_line(folders: dict) -> list[str]:
     """A line naming the robots (``folders``: robot -> its evaluation folder) whose prediction
     figures were measured beside other jobs on the card (``run.json`` says ``jobs`` > 1) and not
     yet timed again alone (no ``timing.json``, :func:`time_alone`): they are not one network's
@@ -506,7 +506,7 @@ def study_report(root) -> Path:
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
     lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), ""]
-    lines += shared_timing_line({n: root / n for n in rows})
+    lines += _shared_timing_line({n: root / n for n in rows})
     lines += _ours_lines(root, settings, rows)
     lines += ["## Training", ""]
     body = []
