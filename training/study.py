@@ -253,8 +253,7 @@ def time_alone(cfg: StudyConfig, names) -> None:
     for name in names:
         spec, robot = cfg.spec(name), None
         for folder, variant in ((cfg.root / name, cfg.model), (cfg.root / f"{name}-{cfg.ours}", cfg.ours)):
-            if (variant is None or not (folder / "summary.json").exists() or (folder / "timing.json").exists()
-                    or _read(folder / "run.json").get("jobs", 1) == 1):
+            if variant is None or not (folder / "summary.json").exists() or _shared_jobs(folder) == 1:
                 continue
             robot = robot or robot_for(spec, "cpu")  # loaded once for the model and ours
             torch.manual_seed(0)
@@ -455,13 +454,19 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _shared_jobs(folder: Path) -> int:
+    """How many jobs shared the card when the evaluation in ``folder`` timed its network (its
+    ``run.json``), where those figures still stand; 1 once :func:`time_alone` timed it again alone
+    (``timing.json``)."""
+    return 1 if (folder / "timing.json").exists() else _read(folder / "run.json").get("jobs", 1)
+
+
 def _shared_timing_line(folders: dict) -> list[str]:
     """A line naming the robots (``folders``: robot -> its evaluation folder) whose prediction
     figures were measured beside other jobs on the card (``run.json`` says ``jobs`` > 1) and not
     yet timed again alone (no ``timing.json``, :func:`time_alone`): they are not one network's
     latency. None such: no line."""
-    shared = {n: _read(f / "run.json").get("jobs", 1) for n, f in folders.items() if not (f / "timing.json").exists()}
-    shared = {n: j for n, j in shared.items() if j > 1}
+    shared = {n: j for n, f in folders.items() if (j := _shared_jobs(f)) > 1}
     if not shared:
         return []
     return [f"Prediction figures (1 pair ms, batched pairs/s) of {', '.join(shared)}: measured while other trainings "
