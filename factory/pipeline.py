@@ -17,8 +17,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from kernels import Grid, LinkMeshes, pack_bits, swept_occupancy
-from robots import Robot, UserRobot, link_poses, load_robot, sample_pairs
+from kernels import Chain, Grid, LinkMeshes, chain_poses, pack_bits, swept_occupancy
+from robots import Robot, UserRobot, chain_arrays, joint_values, link_poses, load_robot, sample_pairs
 
 from .devices import resolve_device
 from .spec import GENERATOR, BuildSpec
@@ -79,6 +79,8 @@ class Generator:
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
         self.meshes = LinkMeshes(self.link_geometry(), device=self.device, boxes=self.boxes)
+        a = chain_arrays(self.robot)
+        self.chain = Chain(a.offsets, a.joint, a.kind, a.parent, a.order, a.axes, a.links, device=self.device)
         self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float64,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3
@@ -96,9 +98,25 @@ class Generator:
         """Link poses ``(B, T, L, 4, 4)`` float32 (and the certified pads) of the motions
         ``c0 -> c1`` (numpy arrays or tensors of joint values)."""
         q = self.robot.interpolate(torch.as_tensor(c0), torch.as_tensor(c1), self.steps)
-        P = link_poses(self.robot, q).float().contiguous()  # (B, T, L, 4, 4)
+        P = self.link_poses(q)
         pad = certified_pad(q, self.levers).float().contiguous() if self.spec.certified else None
         return P, pad
+
+    def link_poses(self, q: torch.Tensor) -> torch.Tensor:
+        """``robots.link_poses(robot, q).float()`` bit for bit, ``(B, T, L, 4, 4)`` float32: the
+        chain's FK in one Warp kernel (``kernels.chain_poses``) on the cosines and sines PyTorch
+        computes. Every array is PyTorch's and the kernel runs on PyTorch's current CUDA stream
+        (the poses thread's in ``compute_runs``), so its memory is freed and reused in order."""
+        B, T, _ = q.shape
+        theta = joint_values(self.robot, q).contiguous()
+        cos, sin = torch.cos(theta), torch.sin(theta)
+        P = torch.empty((B, T, len(self.chain), 4, 4), dtype=torch.float32, device=theta.device)
+        world = torch.empty((B * T, self.chain.frames, 4, 4), dtype=torch.float64, device=theta.device)
+        stream = wp.stream_from_torch(torch.cuda.current_stream(theta.device)) if theta.is_cuda else None
+        chain_poses(self.chain, *(wp.from_torch(x) for x in (theta, cos, sin)),
+                    out=wp.from_torch(P.view(B * T, -1, 4, 4), dtype=wp.mat44f),
+                    world=wp.from_torch(world, dtype=wp.mat44d), stream=stream)
+        return P
 
     def occupancy(self, c0, c1) -> wp.array:
         """Unpacked ``(B, X, Y, Z)`` uint8 on the device for one batch."""

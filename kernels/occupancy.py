@@ -929,10 +929,11 @@ _PRELOADS: dict[str, subprocess.Popen | None] = {}  # None: the cache holds it, 
 
 
 def preload(device: str = "auto") -> str | None:
-    """Compile this module for ``device`` into Warp's kernel cache in a process of its own, so
-    that a command's start-up (its imports, the robot's meshes) hides the compile: seconds on a
-    machine whose cache is empty (where the cache holds it, the process only loads it). The
-    first launch on that device waits for that process and loads the cached module. ``auto``:
+    """Compile this module and the chain's (``PRELOADED``) for ``device`` into Warp's kernel
+    cache in a process of its own, so that a command's start-up (its imports, the robot's
+    meshes) hides the compile: seconds on a machine whose cache is empty (where the cache holds
+    them, the process only loads them). The first launch on that device waits for that process
+    and loads the cached modules. ``auto``:
     the first CUDA device where Warp sees one, else the CPU; a device Warp does not know
     preloads nothing (the command reports it). Returns the device, or None.
 
@@ -958,17 +959,27 @@ def preload(device: str = "auto") -> str | None:
             _ = wp.get_device(dev).context
         root = str(Path(__file__).resolve().parents[1])  # this package, wherever it is imported from
         code = (f"import sys; sys.path.insert(0, {root!r}); import warp as wp; import {__name__}; "
-                f"wp.load_module({__name__!r}, device={dev!r})")
+                f"[wp.load_module(m, device={dev!r}) for m in {PRELOADED!r}]")
         _PRELOADS[dev] = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return dev
 
 
+#: the kernel modules a build launches, which :func:`preload` compiles: this one and the chain's FK
+PRELOADED = (__name__, "kernels.chain")
+
+
 def _cached(dev: str) -> bool:
-    """Whether Warp's kernel cache holds this module's binary for ``dev`` (no process to start).
-    Reads the cache's layout (a folder per module variant, a binary per target); where that
-    layout differs, answers False and the preload loads what the cache holds."""
-    module = wp.get_module(__name__)
+    """Whether Warp's kernel cache holds the binaries of every ``PRELOADED`` module for ``dev``
+    (no process to start)."""
+    return all(_module_cached(name, dev) for name in PRELOADED)
+
+
+def _module_cached(name: str, dev: str) -> bool:
+    """Whether Warp's kernel cache holds module ``name``'s binary for ``dev``. Reads the cache's
+    layout (a folder per module variant, a binary per target); where that layout differs,
+    answers False and the preload loads what the cache holds."""
+    module = wp.get_module(name)
     block = 1 if dev == "cpu" else module.options["block_dim"]
     try:
         folder = Path(wp.config.kernel_cache_dir or "", module.get_module_identifier(block))

@@ -9,13 +9,23 @@ This package knows no other project package (kernels, factory, training, evaluat
 """
 
 from .assets import AssetError, asset_root, cache_dir
-from .model import GridSpec, Robot, RobotSpec, build_robot, link_poses, steps_for_dt
+from .model import (
+    ChainArrays,
+    GridSpec,
+    Robot,
+    RobotSpec,
+    build_robot,
+    chain_arrays,
+    joint_values,
+    link_poses,
+    steps_for_dt,
+)
 from .presets import PRESETS, TABLE_I_DOF, UserRobot, load_robot
 from .sampling import sample_pairs, uniform
 from .urdf import URDFError
 
 __all__ = [
-    "AssetError", "GridSpec", "PRESETS", "TABLE_I_DOF", "Robot", "RobotSpec", "URDFError", "UserRobot",
-    "asset_root", "build_robot", "cache_dir", "link_poses", "load_robot", "sample_pairs",
-    "steps_for_dt", "uniform",
+    "AssetError", "ChainArrays", "GridSpec", "PRESETS", "TABLE_I_DOF", "Robot", "RobotSpec", "URDFError", "UserRobot",
+    "asset_root", "build_robot", "cache_dir", "chain_arrays", "joint_values", "link_poses", "load_robot",
+    "sample_pairs", "steps_for_dt", "uniform",
 ]

@@ -23,7 +23,8 @@ import trimesh
 
 from .urdf import MOVABLE, Tree, URDFError, link_geometry, read_tree
 
-__all__ = ["GridSpec", "RobotSpec", "Robot", "build_robot", "link_poses", "steps_for_dt"]
+__all__ = ["ChainArrays", "GridSpec", "RobotSpec", "Robot", "build_robot", "chain_arrays", "joint_values", "link_poses",
+           "steps_for_dt"]
 
 
 def _parse_positive(name: str, value, kind=float):
@@ -170,12 +171,49 @@ def link_poses(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     if q.ndim != 3 or q.shape[-1] != robot.dof:
         raise ValueError(f"Expected q of shape (B, T, {robot.dof}). Got {tuple(q.shape)}")
     B, T, _ = q.shape
-    theta = q.reshape(B * T, robot.dof) @ robot.mimic + robot.mimic_offset  # (B*T, n_pk)
+    theta = joint_values(robot, q)  # (B*T, n_pk)
     # every frame at once as one tensor, then the links' (no per-frame objects, and no host
     # synchronisation per frame on a GPU, which the dict of Transform3d costs)
     frames = robot.chain.forward_kinematics_tensor(theta)  # (frames, B*T, 4, 4)
     mats = frames[robot.frame_indices].transpose(0, 1)  # (B*T, L, 4, 4), in link_names order
     return mats.reshape(B, T, len(robot.link_names), 4, 4)
+
+
+def joint_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """The chain's joint values at the user joints ``q: (B, T, dof)``: ``(B*T, n_pk)``, mimic
+    joints included (``theta = q @ mimic + offset``); what :func:`link_poses` runs FK on."""
+    B, T, _ = q.shape
+    return q.reshape(B * T, robot.dof) @ robot.mimic + robot.mimic_offset
+
+
+@dataclass(frozen=True)
+class ChainArrays:
+    """The FK chain as plain arrays, as pytorch-kinematics' batched FK walks it (``kernels.Chain``
+    takes them): ``offsets (F, 4, 4)`` float64, each frame's fixed transform from its parent;
+    ``joint (F,)`` the chain joint that moves it; ``kind (F,)`` 0 fixed, 1 revolute, 2
+    prismatic; ``parent (F,)`` -1 at the root; ``order (F,)`` the frames level by level from
+    the root; ``axes (n_pk, 3)`` float64; ``links (L,)`` the geometry links' frames."""
+
+    offsets: np.ndarray
+    joint: np.ndarray
+    kind: np.ndarray
+    parent: np.ndarray
+    order: np.ndarray
+    axes: np.ndarray
+    links: np.ndarray
+
+
+def chain_arrays(robot: Robot) -> ChainArrays:
+    """``robot``'s chain as :class:`ChainArrays` (from pytorch-kinematics' own tensors)."""
+    c = robot.chain
+
+    def ints(t):
+        return t.detach().cpu().numpy().astype(np.int32)
+
+    return ChainArrays(offsets=c._static_offsets.detach().cpu().double().numpy(), joint=ints(c._joint_indices_clamped),
+                       kind=ints(c.joint_type_indices), parent=ints(c._direct_parent_idx),
+                       order=np.concatenate([ints(level) for level in c._bfs_levels]),
+                       axes=c.axes.detach().cpu().double().numpy(), links=ints(robot.frame_indices))
 
 
 def _joint_limits(tree: Tree, name: str) -> tuple[float, float, str]:

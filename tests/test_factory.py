@@ -36,6 +36,37 @@ def _cli(*args, env=None, **kw):
                           text=True, env={**os.environ, **(env or {})}, **kw)
 
 
+
+@pytest.mark.parametrize("name", ["kuka20", "kuka80", "baxter", "sawyer", "ur3", "ur5", "ur10", "mico", "planar",
+                                  "pr", "cl"])
+def test_generator_poses_are_pytorch_kinematics_bit_for_bit(name, device):
+    """The build's FK (one Warp kernel, ``Generator.link_poses``) gives the float32 poses
+    ``robots.link_poses`` (pytorch-kinematics) gives on the CPU, every bit, on every preset
+    family (mimic joints: baxter's grippers; prismatic: pr; the closed loop's IK path: cl), on
+    each device."""
+    gen = Generator(BuildSpec(robot=name, samples=24), device)
+    c0, c1 = sample_pairs(gen.robot, 3, 0, 24)
+    q = gen.robot.interpolate(torch.as_tensor(c0), torch.as_tensor(c1), gen.steps)
+    want = link_poses(gen.robot.to("cpu"), q.cpu()).float().numpy()
+    got = gen.link_poses(q).cpu().numpy()
+    assert got.shape == want.shape == (24, gen.steps, len(gen.robot.link_names), 4, 4)
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_chain_kernel_refuses_bad_chains_and_values():
+    from kernels import Chain, chain_poses
+
+    eye = np.eye(4)[None].repeat(2, 0)
+    with pytest.raises(ValueError, match="after its parent"):
+        Chain(eye, [0, 0], [1, 1], [1, -1], [0, 1], [[0, 0, 1]], [1])
+    chain = Chain(eye, [0, 0], [1, 1], [-1, 0], [0, 1], [[0, 0, 1]], [1])
+    with pytest.raises(ValueError, match="float64 of shape"):
+        chain_poses(chain, np.zeros((3, 1), np.float32), np.ones((3, 1)), np.zeros((3, 1)))
+    theta = np.array([[0.5], [-1.0]])
+    P = chain_poses(chain, theta, np.cos(theta), np.sin(theta)).numpy()  # two turns of 0.5 and -1 about z
+    np.testing.assert_allclose(P[:, 0, :2, :2], [[[np.cos(1), -np.sin(1)], [np.sin(1), np.cos(1)]],
+                                                 [[np.cos(2), np.sin(2)], [-np.sin(2), np.cos(2)]]], atol=1e-6)
+
 def _store_files(root) -> dict:
     """Every file of a store but its completion records (they hold timings) and the lock."""
     return {p.relative_to(root): p.read_bytes() for p in Path(root).rglob("*")

@@ -257,13 +257,14 @@ def test_kernels_the_build_does_not_launch_on_its_device_are_modules_of_their_ow
     module of its own, so a build compiles none of it; the lookups, computed on the build's
     device, are in the sweeps' module, so a build compiles one module, for its device alone.
     Every module rounds alike (no FMA contraction), which the bit-for-bit tests rely on."""
-    from kernels import dense, occupancy
+    from kernels import chain, dense, occupancy
     from kernels._warp import MODULE_OPTIONS
 
-    modules = {m.__name__: wp.get_module(m.__name__) for m in (occupancy, dense)}
+    modules = {m.__name__: wp.get_module(m.__name__) for m in (occupancy, dense, chain)}
     sweeps = set(modules["kernels.occupancy"].kernels)
     assert {"sweep_sparse", "lookup_cells"} <= sweeps and "sweep_dense" not in sweeps
     assert list(modules["kernels.dense"].kernels) == ["sweep_dense"]
+    assert list(modules["kernels.chain"].kernels) == ["_chain_fk"]  # the build's FK: preloaded beside the sweeps
     for name, module in modules.items():
         for key, value in MODULE_OPTIONS.items():
             assert module.options[key] == value, (name, key)
@@ -286,10 +287,10 @@ def test_every_launch_takes_the_module_block_size():
 
 
 def test_preload_compiles_the_variant_the_sweeps_launch(device, tmp_path):
-    """``kernels.preload`` compiles into Warp's kernel cache the very module variant (block
+    """``kernels.preload`` compiles into Warp's kernel cache the very module variants (block
     size, options) that the launches use: in a fresh process over an empty cache, the sweep
-    (which waits for the preload) loads the module from the cache instead of compiling it,
-    the cache holds that one variant, and a preload now would find it there."""
+    and the chain's FK (which wait for the preload) load their modules from the cache instead
+    of compiling them, the cache holds one variant of each, and a preload now would find them."""
     import os
     import subprocess
     import sys
@@ -306,17 +307,22 @@ f = np.array([[0,1,3],[0,3,2],[4,6,7],[4,7,5],[0,4,5],[0,5,1],[2,3,7],[2,7,6],[0
 lm = LinkMeshes([(v, f)], device=dev)
 occ = swept_occupancy(lm, np.eye(4, dtype=np.float32).reshape(1, 1, 1, 4, 4), Grid((4, 4, 4), 0.1, (-.2, -.2, -.2)))
 print("voxels", dev, int(occ.numpy().sum()))
+from kernels import Chain, chain_poses
+chain = Chain(np.eye(4)[None], [0], [1], [-1], [0], [[0., 0., 1.]], [0], device=dev)
+print("turn %.6f" % chain_poses(chain, *(np.array([[x]]) for x in (0.5, np.cos(0.5), np.sin(0.5)))).numpy()[0, 0, 1, 0])
 print("cached after", _cached(dev))
 """
     env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path), FACTORY_VERBOSE="1")
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900)
     assert res.returncode == 0, res.stderr
-    loads = [line for line in res.stdout.splitlines() if line.startswith("Module kernels.occupancy")]
-    assert len(loads) == 1 and loads[0].endswith("(cached)"), res.stdout
+    for module in ("kernels.occupancy", "kernels.chain"):  # the sweep's, and the build's FK
+        loads = [line for line in res.stdout.splitlines() if line.startswith(f"Module {module} ")]
+        assert len(loads) == 1 and loads[0].endswith("(cached)"), res.stdout
+        assert len([p for p in tmp_path.rglob(f"wp_{module}_*") if p.is_dir()]) == 1
     # the 0.1 m cube at the centre of the 4x4x4 grid of 0.1 m cells meets its 2x2x2 centre cells
     assert f"voxels {device} 8" in res.stdout
+    assert "turn 0.479426" in res.stdout  # R[1, 0] of a turn of 0.5 about z: sin(0.5)
     assert "cached before False" in res.stdout and "cached after True" in res.stdout
-    assert len([p for p in tmp_path.rglob("wp_kernels.occupancy_*") if p.is_dir()]) == 1
 
 
 def test_lookups_are_distances_and_signs_and_agree_across_devices(device, rng):
