@@ -9,6 +9,7 @@ The one place where robots (torch, pytorch-kinematics) meet kernels (Warp).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -79,8 +80,7 @@ class Generator:
         self.grid = kernel_grid(self.robot)
         self.steps = spec.resolve_steps(self.robot.dt)
         self.meshes = LinkMeshes(self.link_geometry(), device=self.device, boxes=self.boxes)
-        a = chain_arrays(self.robot)
-        self.chain = Chain(a.offsets, a.joint, a.kind, a.parent, a.order, a.axes, a.links, device=self.device)
+        self.chain = Chain(**dataclasses.asdict(chain_arrays(self.robot)), device=self.device)
         self.levers = torch.as_tensor(self.robot.levers, dtype=torch.float64,
                                       device=self.robot.device)
         per_sample = self.grid.size + self.steps * len(self.meshes) * 64 * 3

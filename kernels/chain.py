@@ -1,7 +1,7 @@
 """Forward kinematics of a kinematic tree as one Warp kernel: every frame's world transform,
 in float64, and the geometry links' rounded to float32.
 
-    chain = Chain(offsets, joint, kind, parent, order, axes, links, device="cuda")
+    chain = Chain(offsets, axes, joint=..., kind=..., parent=..., order=..., links=..., device="cuda")
     P = chain_poses(chain, theta, cos, sin)        # (N, J) float64 each -> (N, L) wp.mat44f
 
 It is pytorch-kinematics' batched FK (``Chain.forward_kinematics_tensor``) operation for
@@ -97,12 +97,13 @@ class Chain:
     """A kinematic tree on one device, as pytorch-kinematics holds it.
 
     ``offsets (F, 4, 4)``: each frame's fixed transform from its parent (link offset @ joint
-    offset); ``joint (F,)``: the joint value that moves it (any for a fixed frame); ``kind
-    (F,)``: ``FIXED``, ``REVOLUTE`` or ``PRISMATIC``; ``parent (F,)``: its parent frame, -1 at
-    the root; ``order (F,)``: the frames, each after its parent; ``axes (J, 3)``: each joint's
-    axis; ``links (L,)``: the frames whose poses are wanted, in their order."""
+    offset); ``axes (J, 3)``: each joint's axis; ``joint (F,)``: the joint value that moves a
+    frame (any for a fixed one); ``kind (F,)``: ``FIXED``, ``REVOLUTE`` or ``PRISMATIC``;
+    ``parent (F,)``: its parent frame, -1 at the root; ``order (F,)``: the frames, each after
+    its parent; ``links (L,)``: the frames whose poses are wanted, in their order
+    (``robots.chain_arrays`` gives them all)."""
 
-    def __init__(self, offsets, joint, kind, parent, order, axes, links, device: str = "cpu"):
+    def __init__(self, offsets, axes, *, joint, kind, parent, order, links, device: str = "cpu"):
         offsets = np.asarray(offsets, np.float64)
         axes = np.asarray(axes, np.float64).reshape(-1, 3)
         F = len(offsets)

@@ -308,7 +308,7 @@ lm = LinkMeshes([(v, f)], device=dev)
 occ = swept_occupancy(lm, np.eye(4, dtype=np.float32).reshape(1, 1, 1, 4, 4), Grid((4, 4, 4), 0.1, (-.2, -.2, -.2)))
 print("voxels", dev, int(occ.numpy().sum()))
 from kernels import Chain, chain_poses
-chain = Chain(np.eye(4)[None], [0], [1], [-1], [0], [[0., 0., 1.]], [0], device=dev)
+chain = Chain(np.eye(4)[None], [[0., 0., 1.]], joint=[0], kind=[1], parent=[-1], order=[0], links=[0], device=dev)
 print("turn %.6f" % chain_poses(chain, *(np.array([[x]]) for x in (0.5, np.cos(0.5), np.sin(0.5)))).numpy()[0, 0, 1, 0])
 print("cached after", _cached(dev))
 """
