@@ -1,5 +1,6 @@
 """The dataset factory: round trip, determinism, kill-and-resume, verify, CLI errors."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -42,14 +43,33 @@ def _cli(*args, env=None, **kw):
 def test_generator_poses_are_pytorch_kinematics_bit_for_bit(name, device):
     """The build's FK (one Warp kernel, ``Generator.link_poses``) gives the float32 poses
     ``robots.link_poses`` (pytorch-kinematics) gives on the CPU, every bit, on every preset
-    family (mimic joints: baxter's grippers; prismatic: pr; the closed loop's IK path: cl), on
-    each device."""
+    family (prismatic joints: pr; fixed frames between links: baxter; the closed loop's IK
+    path: cl), on each device."""
     gen = Generator(BuildSpec(robot=name, samples=24), device)
     c0, c1 = sample_pairs(gen.robot, 3, 0, 24)
     q = gen.robot.interpolate(torch.as_tensor(c0), torch.as_tensor(c1), gen.steps)
     want = link_poses(gen.robot.to("cpu"), q.cpu()).float().numpy()
     got = gen.link_poses(q).cpu().numpy()
     assert got.shape == want.shape == (24, gen.steps, len(gen.robot.link_names), 4, 4)
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_chain_kernel_follows_mimic_and_prismatic_joints_bit_for_bit(tmp_path):
+    """A user URDF whose second joint mimics a prismatic first one (``theta = q @ mimic +
+    offset`` feeds both): the kernel's float32 poses are pytorch-kinematics' every bit."""
+    from test_robots import _mini
+
+    from kernels import Chain, chain_poses
+    from robots import UserRobot, chain_arrays, joint_values, load_robot
+
+    path = _mini(tmp_path, kind="prismatic", mimic='<mimic joint="j1" multiplier="-2" offset="0.1"/>')
+    robot = load_robot(UserRobot(str(path), "base", "b", (8, 8, 8), 0.05)).to("cpu", torch.float64)
+    q = torch.linspace(-1, 1, 301, dtype=torch.float64).reshape(1, 301, 1)
+    theta = joint_values(robot, q)
+    got = chain_poses(Chain(**dataclasses.asdict(chain_arrays(robot))), theta.numpy(), theta.cos().numpy(),
+                      theta.sin().numpy()).numpy()
+    want = link_poses(robot, q).float().numpy()[0]
+    assert sorted(set(chain_arrays(robot).kind.tolist())) == [0, 1, 2]
     np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
 
 
