@@ -48,7 +48,7 @@ def _product(a: wp.mat44d, b: wp.mat44d) -> wp.mat44d:
 
 @wp.func
 def _joint(kind: int, value: wp.float64, c: wp.float64, s: wp.float64, axis: wp.vec3d) -> wp.mat44d:
-    """A frame's joint transform (pytorch-kinematics' ``axis_and_angle_to_matrix_44`` and
+    """A moving frame's joint transform (pytorch-kinematics' ``axis_and_angle_to_matrix_44`` and
     ``axis_and_d_to_pris_matrix``, the same expressions in the same order)."""
     one = wp.float64(1.0)
     zero = wp.float64(0.0)
@@ -61,10 +61,8 @@ def _joint(kind: int, value: wp.float64, c: wp.float64, s: wp.float64, axis: wp.
                          ky * kx * omc + kz * s, c + ky * ky * omc, ky * kz * omc - kx * s, zero,
                          kz * kx * omc - ky * s, kz * ky * omc + kx * s, c + kz * kz * omc, zero,
                          zero, zero, zero, one)
-    if kind == 2:
-        return wp.mat44d(one, zero, zero, kx * value, zero, one, zero, ky * value, zero, zero, one, kz * value,
-                         zero, zero, zero, one)
-    return wp.identity(n=4, dtype=wp.float64)
+    return wp.mat44d(one, zero, zero, kx * value, zero, one, zero, ky * value, zero, zero, one, kz * value,
+                     zero, zero, zero, one)
 
 
 @wp.kernel
@@ -76,8 +74,12 @@ def _chain_fk(theta: wp.array2d(dtype=wp.float64), cos: wp.array2d(dtype=wp.floa
     n = wp.tid()
     for o in range(order.shape[0]):
         f = order[o]
-        j = joint[f]
-        local = _product(offsets[f], _joint(kind[f], theta[n, j], cos[n, j], sin[n, j], axes[j]))
+        k = kind[f]
+        moved = wp.identity(n=4, dtype=wp.float64)
+        if k != 0:  # a fixed frame reads no joint (a chain may have none)
+            j = joint[f]
+            moved = _joint(k, theta[n, j], cos[n, j], sin[n, j], axes[j])
+        local = _product(offsets[f], moved)
         p = parent[f]
         if p >= 0:
             local = _product(world[n, p], local)
@@ -107,7 +109,7 @@ class Chain:
         offsets = np.asarray(offsets, np.float64)
         axes = np.asarray(axes, np.float64).reshape(-1, 3)
         F = len(offsets)
-        if offsets.shape != (F, 4, 4):
+        if F == 0 or offsets.shape != (F, 4, 4):
             raise ValueError(f"Expected offsets of shape (F, 4, 4). Got {offsets.shape}")
         self.device = str(wp.get_device(device))
         arrays = [_ints(x, n, self.device) for x, n in ((joint, "joint"), (kind, "kind"), (parent, "parent"),
@@ -120,8 +122,14 @@ class Chain:
             if p[f] >= 0 and not seen[p[f]]:
                 raise ValueError(f"Expected every frame after its parent in order. Frame {f} comes before {p[f]}")
             seen[f] = True
-        if np.any(np.asarray(joint)[np.asarray(kind) != FIXED] >= len(axes)):
-            raise ValueError(f"Expected joint indices below the {len(axes)} axes")
+        kinds, links_ = np.asarray(kind), np.asarray(links)
+        if not np.isin(kinds, (FIXED, REVOLUTE, PRISMATIC)).all():
+            raise ValueError(f"Expected joint kinds {FIXED} (fixed), {REVOLUTE} (revolute), {PRISMATIC} (prismatic)")
+        if not ((p >= -1) & (p < F)).all() or not ((links_ >= 0) & (links_ < F)).all():
+            raise ValueError(f"Expected parents in [-1, {F}) and links in [0, {F})")
+        moving = np.asarray(joint)[kinds != FIXED]
+        if not ((moving >= 0) & (moving < len(axes))).all():
+            raise ValueError(f"Expected the moving frames' joints in [0, {len(axes)})")
         self.joint, self.kind, self.parent, self.order, self.links = arrays
         self.offsets = wp.array(offsets, dtype=wp.mat44d, device=self.device)
         self.axes = wp.array(axes, dtype=wp.vec3d, device=self.device)

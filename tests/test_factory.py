@@ -79,7 +79,13 @@ def test_chain_kernel_refuses_bad_chains_and_values():
     eye = np.eye(4)[None].repeat(2, 0)
     with pytest.raises(ValueError, match="after its parent"):
         Chain(eye, [[0, 0, 1]], joint=[0, 0], kind=[1, 1], parent=[1, -1], order=[0, 1], links=[1])
+    with pytest.raises(ValueError, match="joint kinds"):
+        Chain(eye, [[0, 0, 1]], joint=[0, 0], kind=[1, 3], parent=[-1, 0], order=[0, 1], links=[1])
+    with pytest.raises(ValueError, match="moving frames' joints"):
+        Chain(eye, [[0, 0, 1]], joint=[0, 1], kind=[1, 1], parent=[-1, 0], order=[0, 1], links=[1])
     chain = Chain(eye, [[0, 0, 1]], joint=[0, 0], kind=[1, 1], parent=[-1, 0], order=[0, 1], links=[1])
+    fixed = Chain(eye * 2, np.zeros((0, 3)), joint=[0, 0], kind=[0, 0], parent=[-1, 0], order=[0, 1], links=[1])
+    assert (chain_poses(fixed, *(np.zeros((2, 0)),) * 3).numpy() == np.diag([4, 4, 4, 4])).all()  # no joint read
     with pytest.raises(ValueError, match="float64 of shape"):
         chain_poses(chain, np.zeros((3, 1), np.float32), np.ones((3, 1)), np.zeros((3, 1)))
     theta = np.array([[0.5], [-1.0]])
