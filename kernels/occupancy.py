@@ -933,9 +933,9 @@ def preload(device: str = "auto") -> str | None:
     cache in a process of its own, so that a command's start-up (its imports, the robot's
     meshes) hides the compile: seconds on a machine whose cache is empty (where the cache holds
     them, the process only loads them). The first launch on that device waits for that process
-    and loads the cached modules. ``auto``:
-    the first CUDA device where Warp sees one, else the CPU; a device Warp does not know
-    preloads nothing (the command reports it). Returns the device, or None.
+    and loads the cached modules. ``auto``: the first CUDA device where Warp sees one, else the
+    CPU; a device Warp does not know preloads nothing (the command reports it). Returns the
+    device, or None.
 
     A process, not a thread: a command that stops early (bad input, Ctrl-C, which reaches the
     process too) returns at once, and nothing but Warp's own cache sees the compile."""

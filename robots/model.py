@@ -168,10 +168,8 @@ class Robot:
 def link_poses(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """World poses of the geometry links. ``q: (B, T, dof)`` -> ``(B, T, L, 4, 4)``."""
     q = torch.as_tensor(q, dtype=robot.dtype, device=robot.device)
-    if q.ndim != 3 or q.shape[-1] != robot.dof:
-        raise ValueError(f"Expected q of shape (B, T, {robot.dof}). Got {tuple(q.shape)}")
-    B, T, _ = q.shape
-    theta = joint_values(robot, q)  # (B*T, n_pk)
+    theta = joint_values(robot, q)  # (B*T, n_pk); checks q's shape
+    B, T = q.shape[:2]
     # every frame at once as one tensor, then the links' (no per-frame objects, and no host
     # synchronisation per frame on a GPU, which the dict of Transform3d costs)
     frames = robot.chain.forward_kinematics_tensor(theta)  # (frames, B*T, 4, 4)
@@ -182,6 +180,9 @@ def link_poses(robot: Robot, q: torch.Tensor) -> torch.Tensor:
 def joint_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """The chain's joint values at the user joints ``q: (B, T, dof)``: ``(B*T, n_pk)``, mimic
     joints included (``theta = q @ mimic + offset``); what :func:`link_poses` runs FK on."""
+    q = torch.as_tensor(q, dtype=robot.dtype, device=robot.device)
+    if q.ndim != 3 or q.shape[-1] != robot.dof:
+        raise ValueError(f"Expected q of shape (B, T, {robot.dof}). Got {tuple(q.shape)}")
     B, T, _ = q.shape
     return q.reshape(B * T, robot.dof) @ robot.mimic + robot.mimic_offset
 
