@@ -1,5 +1,6 @@
 """The dataset factory: round trip, determinism, kill-and-resume, verify, CLI errors."""
 
+import copy
 import dataclasses
 import json
 import os
@@ -44,14 +45,21 @@ def test_generator_poses_are_pytorch_kinematics_bit_for_bit(name, device):
     """The build's FK (one Warp kernel, ``Generator.link_poses``) gives the float32 poses
     ``robots.link_poses`` (pytorch-kinematics) gives on the CPU, every bit, on every preset
     family (prismatic joints: pr; fixed frames between links: baxter; the closed loop's IK
-    path: cl), on each device."""
+    path: cl). On CUDA the kernel takes CUDA's float64 cosines and sines, which differ from
+    the CPU's in their last bit at times: there a float32 value may differ by one unit in the
+    last place, and few do (H100: sawyer 37 of 349,056, the other families none); the voxels
+    are the CPU's (tests/test_golden.py on CUDA)."""
     gen = Generator(BuildSpec(robot=name, samples=24), device)
     c0, c1 = sample_pairs(gen.robot, 3, 0, 24)
     q = gen.robot.interpolate(torch.as_tensor(c0), torch.as_tensor(c1), gen.steps)
-    want = link_poses(gen.robot.to("cpu"), q.cpu()).float().numpy()
     got = gen.link_poses(q).cpu().numpy()
+    want = link_poses(copy.copy(gen.robot).to("cpu"), q.cpu()).float().numpy()  # .to is in place: a copy
     assert got.shape == want.shape == (24, gen.steps, len(gen.robot.link_names), 4, 4)
-    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+    if device == "cpu":
+        np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+        return
+    ulps = np.abs(got.view(np.int32).astype(np.int64) - want.view(np.int32).astype(np.int64))
+    assert ulps.max() <= 1 and (ulps > 0).mean() <= 1e-3, (ulps.max(), (ulps > 0).sum())
 
 
 def test_chain_kernel_follows_mimic_and_prismatic_joints_bit_for_bit(tmp_path):
