@@ -225,18 +225,24 @@ def _reach_arrays(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor
 
 @torch.no_grad()
 def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, fields: Fields,
-                travel: torch.Tensor | None = None):
+                travel: torch.Tensor | None = None, cap: float | None = None):
     """:func:`box_reach` to the links' meshes: ``(B, Q, L)`` float32, each link's least signed
     distance over the poses from each point, by its distance field (``fields``: one a link,
     :meth:`BoxPoses.fields`; :func:`kernels.field_reach`). With ``travel`` (:func:`box_travel`,
     ``(B, K - 1, L)``) also a lower bound of that distance over the whole motion, between the
-    poses too: ``(reach, bound)``."""
+    poses too: ``(reach, bound)``; with ``cap`` as well, both exact below ``cap`` and each point's
+    least over the links exact, the poses that cannot matter skipped (``kernels.field_reach``)."""
     c, a, p, out, stream = _reach_arrays(centre, axes, points)
     bound = None if travel is None else torch.empty_like(out)
+    if cap is not None and travel is None:
+        raise ValueError("Expected travel with cap (the skips follow the travel)")
     if out.numel():
         extra = {} if travel is None else {
             "travel": wp.from_torch(travel.detach().float().contiguous().view(-1)),
             "bound": wp.from_torch(bound.view(-1))}
+        if cap is not None:
+            ceiling = torch.empty(out.shape[:2], dtype=out.dtype, device=out.device)
+            extra.update(cap=cap, ceiling=wp.from_torch(ceiling.view(-1)))
         _field_reach(c, a, p, wp.from_torch(out.view(-1)), fields, poses=centre.shape[1], per_motion=points.ndim == 3,
                      stream=stream, **extra)
     return out if travel is None else (out, bound)

@@ -3,6 +3,7 @@
     box_reach(centre, axes, half, points, out, poses=K, links=L)      # Warp arrays
     field_reach(centre, axes, points, out, Fields(grids), poses=K)    # to the meshes
     field_reach(..., travel=t, bound=lb)                              # and a bound between the poses
+    field_reach(..., travel=t, bound=lb, cap=8.0, ceiling=c)          # exact below 8 (and each point's least)
     d = signed_distance(LinkMeshes(links), link, points)              # numpy, the link's frame
 
 For B motions of ``poses`` poses and ``links`` boxes (a pose's box: its centre, its three unit
@@ -16,10 +17,15 @@ on a node grid in the frame ``axes * (p - centre)`` puts a point in, trilinear, 
 grid the nearest grid point's value plus the way there), such as a mesh's signed distances
 from :func:`signed_distance` (negative inside by the generalized winding number, the sweeps'
 inside test); given how far each link moves between consecutive poses it also bounds the least
-distance over the whole motion from below. Its own Warp module, with the package's module options.
+distance over the whole motion from below; capped (fields of distances to links inside the
+boxes that travel is measured by), it skips the poses whose field provably stays above the cap,
+by the 1-Lipschitz motion of a distance, and keeps each point's least over the links exact.
+Its own Warp module, with the package's module options.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import warp as wp
@@ -84,6 +90,26 @@ def _field_at(values: wp.array(dtype=float), start: int, dims: wp.vec3i, lo: wp.
     return v + wp.length(r - c)
 
 
+@wp.func
+def _outside(lo: wp.vec3, step: wp.vec3, dims: wp.vec3i, r: wp.vec3):
+    """How far ``r`` lies outside a field's box (0 inside)."""
+    s = float(0.0)
+    for a in range(3):
+        e = r[a] - wp.clamp(r[a], lo[a], lo[a] + step[a] * float(dims[a] - 1))
+        s += e * e
+    return wp.sqrt(s)
+
+
+@wp.func
+def _skippable(lb: float, above: float, diag: float, deep: float, edge: float):
+    """Whether the field at a pose is above ``above`` (by a margin of 1e-3, relative beyond 1)
+    where the distance there is at least ``lb``: the field lies within ``diag`` of the distance
+    where its nodes are positive, which they are wherever the distance exceeds ``deep + diag``;
+    outside its box the nodes of its outer cells are at least ``-edge`` (hence ``2 * edge``)."""
+    spare = 1.0e-3 * (1.0 + wp.abs(lb))
+    return lb > deep + diag + spare and lb - diag - 2.0 * edge >= above + spare
+
+
 @wp.kernel
 def least_field_distance(
     centre: wp.array(dtype=wp.vec3),
@@ -98,28 +124,102 @@ def least_field_distance(
     dims: wp.array(dtype=wp.vec3i),
     lo: wp.array(dtype=wp.vec3),
     step: wp.array(dtype=wp.vec3),
+    bounds: wp.array(dtype=wp.vec4),
     travel: wp.array(dtype=float),
     bounded: int,
+    cap: float,
+    ceiling: wp.array(dtype=float),
+    counted: int,
     out: wp.array(dtype=float),
     bound: wp.array(dtype=float),
+    evaluated: wp.array(dtype=int),
 ):
+    # a warp's threads: one link, consecutive points (their distances, hence their skips, agree)
     tid = wp.tid()
-    link = tid % links
     b = tid / (links * count)
-    p = points[b * stride + (tid / links) % count]
+    link = (tid / count) % links
+    q = tid % count
+    p = points[b * stride + q]
     best = float(1.0e30)
     lower = float(1.0e30)
     prev = float(0.0)
+    had = int(0)  # whether the pose before this one was evaluated
+    lb = float(-1.0e30)  # a lower bound of the link's distance from p at this pose
+    inner = bounds[link]  # diagonal of a cell, deepest node, deepest node of the outer cells, shell
+    before = float(0.0)
+    n = int(0)
+    capped = cap < 1.0e30
+    limit = cap
+    if capped:  # the point's least over its links stays exact: no link is capped below what one reaches
+        limit = wp.max(cap, ceiling[b * count + q])
     for k in range(poses):
         i = (b * poses + k) * links + link
-        d = _field_at(values, start[link], dims[link], lo[link], step[link], axes[i] * (p - centre[i]))
-        best = wp.min(best, d)
-        if bounded != 0 and k > 0:  # the link moves at most travel between the two poses: 1-Lipschitz
-            lower = wp.min(lower, 0.5 * (prev + d - travel[(b * (poses - 1) + k - 1) * links + link]))
-        prev = d
-    out[tid] = best
+        after = float(0.0)
+        if bounded != 0 and k + 1 < poses:
+            after = travel[(b * (poses - 1) + k) * links + link]
+        # capped: a pose whose field is provably at least cap, and so every bound with its neighbours,
+        # is not looked up: by the distance at the last pose looked up less the travel since, else
+        # by how far the point lies outside the field's box at this pose
+        wide = wp.max(before, after)
+        if capped and _skippable(lb - wide, limit, inner[0], inner[1], inner[2]):
+            had = 0
+        else:
+            r = axes[i] * (p - centre[i])
+            out_by = float(0.0)
+            if capped:
+                out_by = _outside(lo[link], step[link], dims[link], r)
+            if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, limit, inner[0], inner[1], inner[2]):
+                had = 0
+                lb = wp.max(lb, out_by + inner[3])
+            else:
+                d = _field_at(values, start[link], dims[link], lo[link], step[link], r)
+                best = wp.min(best, d)
+                if bounded != 0 and had != 0:  # the link moves at most travel between the two poses: 1-Lipschitz
+                    lower = wp.min(lower, 0.5 * (prev + d - before))
+                prev = d
+                had = 1
+                n += 1
+                if capped:
+                    lb = wp.max(lb, wp.where(out_by > 0.0, out_by + inner[3], d - inner[0]))
+        lb -= after  # no point of the link moves farther than travel from one pose to the next
+        before = after
+    o = (b * count + q) * links + link
+    out[o] = wp.min(best, limit)
     if bounded != 0:
-        bound[tid] = wp.min(lower, best)
+        bound[o] = wp.min(wp.min(lower, best), limit)
+    if counted != 0:
+        wp.atomic_add(evaluated, 0, n)
+
+
+@wp.kernel
+def field_ceiling(
+    centre: wp.array(dtype=wp.vec3),
+    axes: wp.array(dtype=wp.mat33),
+    points: wp.array(dtype=wp.vec3),
+    count: int,
+    stride: int,
+    poses: int,
+    links: int,
+    values: wp.array(dtype=float),
+    start: wp.array(dtype=int),
+    dims: wp.array(dtype=wp.vec3i),
+    lo: wp.array(dtype=wp.vec3),
+    step: wp.array(dtype=wp.vec3),
+    ceiling: wp.array(dtype=float),
+):
+    # per (motion, point): the least field over its links at the first, middle and last poses, at
+    # least the least over every pose (what a capped reach keeps exact beside its cap)
+    tid = wp.tid()
+    b = tid / count
+    p = points[b * stride + tid % count]
+    best = float(1.0e30)
+    for link in range(links):
+        for j in range(3):
+            k = (j * (poses - 1)) / 2
+            i = (b * poses + k) * links + link
+            r = axes[i] * (p - centre[i])
+            best = wp.min(best, _field_at(values, start[link], dims[link], lo[link], step[link], r))
+    ceiling[tid] = best
 
 
 def box_reach(centre: wp.array, axes: wp.array, half: wp.array, points: wp.array, out: wp.array, *,
@@ -181,10 +281,15 @@ def signed_distance(meshes: LinkMeshes, link: int, points) -> np.ndarray:
 class Fields:
     """Links' distance fields on a device: link l's values on a node grid ``dims[l]`` from
     ``lo[l]`` to ``hi[l]`` (its frame; C order), from ``grids``: ``(lo (3,), hi (3,), values (D, H, W))``
-    a link, at least 2 nodes an axis. What :func:`field_reach` samples."""
+    a link, at least 2 nodes an axis. What :func:`field_reach` samples.
+
+    ``bounds`` (a ``vec4`` a link) holds what a capped :func:`field_reach` needs to bound a
+    distance field from its nodes: a cell's diagonal, the deepest node (0 if none is negative),
+    the deepest node of the cells along the box's faces, and the least distance on the box's
+    faces by their nodes (less a diagonal; 0 at least)."""
 
     def __init__(self, grids, device: str = "cpu"):
-        lo, step, dims, start, flat, n = [], [], [], [], [], 0
+        lo, step, dims, start, flat, bounds, n = [], [], [], [], [], [], 0
         for a, b, v in grids:
             v = np.asarray(v, np.float32)
             if v.ndim != 3 or min(v.shape) < 2:
@@ -195,6 +300,7 @@ class Fields:
             dims.append(v.shape)
             start.append(n)
             flat.append(v.reshape(-1))
+            bounds.append(_field_bounds(v, float(np.linalg.norm(step[-1]))))
             n += v.size
         self.links, self.device = len(grids), str(wp.get_device(device))
         self.values = wp.array(np.concatenate(flat), dtype=float, device=self.device)
@@ -202,10 +308,34 @@ class Fields:
         self.dims = wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=self.device)
         self.lo = wp.array(np.array(lo, np.float32), dtype=wp.vec3, device=self.device)
         self.step = wp.array(np.array(step, np.float32), dtype=wp.vec3, device=self.device)
+        self.bounds = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=self.device)
+
+
+@functools.cache
+def _no_counter(device: str) -> wp.array:
+    """The unread stand-in for ``evaluated``, one a device: made once, so that a launch inside a CUDA
+    graph's capture allocates nothing."""
+    return wp.zeros(1, dtype=int, device=device)
+
+
+def _field_bounds(v: np.ndarray, diag: float) -> tuple[float, float, float, float]:
+    """A field's ``(diagonal, deepest, deepest by the faces, shell)`` (:class:`Fields`' ``bounds``),
+    rounded outwards to float32."""
+    rim = np.zeros(v.shape, bool)
+    for axis in range(3):
+        idx = [slice(None)] * 3
+        idx[axis] = [0, 1, -2, -1]
+        rim[tuple(idx)] = True
+    faces = np.concatenate([np.moveaxis(v, axis, 0)[[0, -1]].ravel() for axis in range(3)])
+    up = lambda x: float(np.nextafter(np.float32(x), np.float32(np.inf)))  # noqa: E731
+    down = lambda x: float(np.nextafter(np.float32(x), np.float32(-np.inf)))  # noqa: E731
+    return (up(diag), up(max(0.0, -float(v.min()))), up(max(0.0, -float(v[rim].min()))),
+            max(0.0, down(float(np.abs(faces).min()) - up(diag))))
 
 
 def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.array, fields: Fields, *,
                 poses: int, per_motion: bool = False, travel: wp.array | None = None, bound: wp.array | None = None,
+                cap: float | None = None, ceiling: wp.array | None = None, evaluated: wp.array | None = None,
                 stream=None) -> wp.array:
     """:func:`box_reach` with each link's distance field (``fields``, one a link, in the frame
     ``axes[i] * (p - centre[i])`` puts a point in) instead of its box's distance: ``out[b, q, l]``
@@ -214,7 +344,16 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
     fills ``bound`` (as ``out``) with a lower bound of that least distance over the whole motion:
     between two poses whose distances are a and b the link's distance is 1-Lipschitz in its
     travel t, so at least ``min(a, b, (a + b - t) / 2)`` (exact for straight travel; an arc
-    travels a little more than its chord)."""
+    travels a little more than its chord).
+
+    ``cap`` (with ``travel``, for fields of distances to links that lie within the boxes
+    ``travel`` is measured by, as :meth:`factory.kinematics.BoxPoses.fields`) and ``ceiling`` (B *
+    Q floats, filled with each point's least field over the links at the first, middle and last
+    poses): ``out`` and ``bound`` are ``min(value, max(cap, ceiling))``, the same floats as without
+    a cap below it, and each point's least over the links is exact; a pose is not looked up where
+    its field, and its bounds with the neighbouring poses, are provably above that (from the
+    distance at the last pose looked up less the travel since, or from how far the point lies
+    outside the field's box). ``evaluated`` (one int) counts the lookups of ``out``."""
     links = fields.links
     n = centre.shape[0]
     if n % (poses * links) or axes.shape[0] != n:
@@ -227,11 +366,27 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
     if bounded and (travel.shape[0] != n // poses * (poses - 1) or bound.shape[0] != out.shape[0]):
         raise ValueError(f"Expected travel of B * {poses - 1} * {links} floats and bound as out. Got "
                          f"{travel.shape[0]}, {bound.shape[0]}")
+    if (cap is None) != (ceiling is None):
+        raise ValueError("Expected cap and ceiling both or neither")
+    if cap is not None:
+        if not bounded:
+            raise ValueError("Expected travel and bound with a cap (the skips follow the travel)")
+        if not cap > 0:
+            raise ValueError(f"Expected a cap above 0. Got {cap}")
+        if ceiling.shape[0] != dim // max(links, 1):
+            raise ValueError(f"Expected a ceiling of {dim // max(links, 1)} floats. Got {ceiling.shape[0]}")
     if dim:
         f = fields
+        grid = [f.values, f.start, f.dims, f.lo, f.step]
+        if cap is not None:
+            launch(field_ceiling, dim=dim // links, inputs=[centre, axes, points, count, stride, poses, links, *grid],
+                      outputs=[ceiling], device=centre.device, stream=stream)
         spare = out if not bounded else None  # an unread stand-in for the arrays a plain launch lacks
         launch(least_field_distance, dim=dim,
-                  inputs=[centre, axes, points, count, stride, poses, links, f.values, f.start, f.dims, f.lo, f.step,
-                          travel if bounded else spare, int(bounded)],
-                  outputs=[out, bound if bounded else spare], device=centre.device, stream=stream)
+                  inputs=[centre, axes, points, count, stride, poses, links, *grid, f.bounds,
+                          travel if bounded else spare, int(bounded), float(cap) if cap is not None else 1.0e30,
+                          ceiling if cap is not None else out, int(evaluated is not None)],
+                  outputs=[out, bound if bounded else spare,
+                           evaluated if evaluated is not None else _no_counter(str(centre.device))],
+                  device=centre.device, stream=stream)
     return out

@@ -1017,6 +1017,7 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
 
     ds = open_dataset(tiny_store)
     model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4)
+    model.reach_cap = None  # every distance computed (the capped reach: the next test)
     x = torch.rand(3, 2 * ds.robot.dof, generator=torch.Generator().manual_seed(2)) * 2 - 1
     with torch.autocast("cpu", dtype=torch.bfloat16):  # as trained: the geometry stays float32
         boxes = model.boxes(x)
@@ -1050,6 +1051,109 @@ def test_implicit_reach_is_each_links_least_mesh_distance_over_the_motion(tiny_s
     assert (bound <= got).all() and (bound < got - 0.05).any()
     near = dense < 1.0
     assert (dense < want - 0.05).any() and (bound[near] <= dense[near] + 0.15).all()
+
+
+def _capped_reach_case(tiny_store, device="cpu"):
+    """The tiny arm's implicit model on ``device``, three motions' boxes and travel, and the
+    voxel centres: shared by all, and each motion's own 500 (about the grid's, jittered)."""
+    ds = open_dataset(tiny_store)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=4).to(device)
+    g = torch.Generator().manual_seed(5)
+    x = (torch.rand(3, 2 * ds.robot.dof, generator=g) * 2 - 1).to(device)
+    boxes = model.boxes(x)
+    shared = model.points * model.to_voxels
+    own = shared[torch.randint(0, len(shared), (3, 500), generator=g).to(device)]
+    own = own + (torch.rand(3, 500, 3, generator=g).to(device) - 0.5) * 4
+    return model, x, boxes, box_travel(*boxes), (shared, own)
+
+
+def _capped_reach_agrees(model, boxes, travel, points, cap) -> float:
+    """Asserts what a capped field_reach promises against the uncapped one (below the cap the
+    same floats, above it at most the distance and at least the cap, each point's least over the
+    links the same); returns the share of (point, link, pose) lookups it made."""
+    import warp as wp
+
+    from factory.kinematics import field_reach
+
+    fields = model.boxes.fields(points.device)
+    full, full_bound = field_reach(boxes[0], boxes[1], points, fields, travel)
+    got, bound = field_reach(boxes[0], boxes[1], points, fields, travel, cap=cap)
+    for a, b in ((got, full), (bound, full_bound)):
+        assert torch.equal(a.clamp(max=cap), b.clamp(max=cap))
+        assert (a <= b).all() and (a >= b.clamp(max=cap)).all()
+    assert torch.equal(got.amin(-1), full.amin(-1))
+    assert (full > cap).float().mean() > 0.2  # there is something to skip
+    # the count of lookups, through the kernel's own interface
+    from factory.kinematics import _reach_arrays
+    from kernels import field_reach as kernel_reach
+
+    c, a, p, out, stream = _reach_arrays(*boxes[:2], points)
+    looked = wp.zeros(1, dtype=int, device=str(points.device))
+    flat = [wp.from_torch(t.contiguous().view(-1)) for t in (out, travel, torch.empty_like(out),
+                                                             torch.empty(out.shape[:2], device=points.device))]
+    kernel_reach(c, a, p, flat[0], fields, poses=boxes[0].shape[1], per_motion=points.ndim == 3, travel=flat[1],
+                 bound=flat[2], cap=cap, ceiling=flat[3], evaluated=looked, stream=stream)
+    assert torch.equal(out, got)
+    return int(looked.numpy()[0]) / (out.numel() * boxes[0].shape[1])
+
+
+def test_capped_reach_is_exact_where_it_matters_and_skips_the_rest(tiny_store):
+    """kernels.field_reach with a cap: below it each link's reach and its bound are the uncapped
+    floats, above it between the cap and the distance, and each voxel's least over the links (the
+    geometry rule's) is exact; the poses that cannot come under the cap are not looked up (from
+    the distance at the last pose looked up less the travel since, or from how far the voxel lies
+    outside the field's box). The implicit model (its reach capped at REACH_CAP, where its inputs
+    saturate) answers every voxel and every query bit for bit as with every distance computed."""
+    import warp as wp
+
+    from training.models import REACH_CAP
+
+    model, x, boxes, travel, (shared, own) = _capped_reach_case(tiny_store)
+    for points in (shared, own):
+        assert _capped_reach_agrees(model, boxes, travel, points, 1.0) < 0.75  # 0.70 and 0.69 (9 poses, 3 links)
+        assert _capped_reach_agrees(model, boxes, travel, points, 3.0) < 0.85  # 0.78
+    with torch.no_grad():
+        for layer in model.decoder:  # an untrained decoder's last layer is zero: give it weights
+            if isinstance(layer, torch.nn.Linear):
+                torch.nn.init.normal_(layer.weight, std=0.3)
+        capped = model(x), model(x, torch.arange(0, model.voxels, 7))
+        model.reach_cap = None
+        full = model(x), model(x, torch.arange(0, model.voxels, 7))
+    assert REACH_CAP == 8.0 and capped[0].std() > 0.1
+    for a, b in zip(capped, full):
+        assert torch.equal(a, b)
+    from kernels import Fields, field_reach
+
+    arr = [wp.zeros(2 * 4 * 2, dtype=t) for t in (wp.vec3, wp.mat33)]
+    out, pts, fields = wp.zeros(2 * 5 * 2, dtype=float), wp.zeros(5, dtype=wp.vec3), Fields([(-np.ones(3), np.ones(3),
+                                                                                              np.ones((2, 2, 2)))] * 2)
+    moving = dict(travel=wp.zeros(2 * 3 * 2, dtype=float), bound=wp.zeros_like(out))
+    for kw, msg in ((dict(cap=1.0), "cap and ceiling both or neither"),
+                    (dict(cap=1.0, ceiling=wp.zeros(10, dtype=float)), "travel and bound with a cap"),
+                    (dict(cap=0.0, ceiling=wp.zeros(10, dtype=float), **moving), "a cap above 0. Got 0.0"),
+                    (dict(cap=1.0, ceiling=wp.zeros(9, dtype=float), **moving), "a ceiling of 10 floats. Got 9")):
+        with pytest.raises(ValueError, match=msg):
+            field_reach(*arr, pts, out, fields, poses=4, **kw)
+
+
+def test_capped_reach_on_cuda_is_the_uncapped_below_the_cap(tiny_store, monkeypatch):
+    """The capped reach's promises on CUDA, and implicit's answers there bit for bit with its
+    reach capped (not its default on CUDA yet: ``CAPPED_REACH_DEVICES``) and uncapped."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    import training.models
+
+    model, x, boxes, travel, (shared, own) = _capped_reach_case(tiny_store, "cuda")
+    for points in (shared, own):
+        assert _capped_reach_agrees(model, boxes, travel, points, 1.0) < 0.75
+    monkeypatch.setattr(training.models, "CAPPED_REACH_DEVICES", ("cpu", "cuda"))
+    with torch.no_grad():
+        for layer in model.decoder:
+            if isinstance(layer, torch.nn.Linear):
+                torch.nn.init.normal_(layer.weight, std=0.3)
+        capped = model(x)
+        model.reach_cap = None
+        assert torch.equal(capped, model(x))
 
 
 def test_untrained_implicit_answers_its_geometry_rule(tiny_store):

@@ -72,6 +72,10 @@ IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
+REACH_CAP = 2.0 * REACH_SCALE  # reach that enters as 2 at least: what kernels.field_reach need not compute exactly
+# where implicit's reach is capped by default: where the cap is measured faster (CPU, sawyer: a pair's
+# prediction 370 -> 300 ms, a 64 x 1024-query training step 1.70 -> 1.34 s); CUDA is not yet timed
+CAPPED_REACH_DEVICES = ("cpu",)
 IMPLICIT_REACH_POSES = 65  # poses a motion implicit measures its reach at, at most the store's (keypoints: --poses)
 PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
 PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
@@ -227,6 +231,10 @@ class Implicit(nn.Module):
         self.register_buffer("octaves", _octaves(shape), persistent=False)
         self.point_in = nn.Linear(3 * (1 + 2 * self.octaves.shape[1]), width)
         self.links = boxes.boxes
+        #: reach above this enters as its clamp (2): kernels.field_reach skips the poses that cannot come
+        #: under it and keeps each voxel's least over the links exact (the prior's): the same answers;
+        #: on CAPPED_REACH_DEVICES; None computes every distance
+        self.reach_cap = REACH_CAP
         self.reach_in = nn.Linear(2 * self.links, width)  # each link's reach and its bound between the poses
         layers = [nn.ReLU()]
         for _ in range(depth):
@@ -265,10 +273,13 @@ class Implicit(nn.Module):
         (:class:`factory.kinematics.BoxPoses` of the motions), by the links' distance fields, and
         a lower bound of it between the poses too, from how far the links move (``travel``,
         :func:`factory.kinematics.box_travel`): the truth lies between
-        (:func:`factory.kinematics.field_reach`, a Warp kernel, float32)."""
+        (:func:`factory.kinematics.field_reach`, a Warp kernel, float32). With ``reach_cap`` both
+        are exact below it and at least it above (the inputs clamp there), each voxel's least over
+        the links exact."""
         from factory.kinematics import field_reach
 
-        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device), travel)
+        cap = self.reach_cap if u.device.type in CAPPED_REACH_DEVICES else None
+        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device), travel, cap=cap)
 
     def forward(self, x, queries=None):
         from factory.kinematics import box_travel
