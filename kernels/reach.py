@@ -157,18 +157,19 @@ def least_field_distance(
         after = float(0.0)
         if bounded != 0 and k + 1 < poses:
             after = travel[(b * (poses - 1) + k) * links + link]
-        # capped: a pose whose field is provably at least cap, and so every bound with its neighbours,
-        # is not looked up: by the distance at the last pose looked up less the travel since, else
-        # by how far the point lies outside the field's box at this pose
+        # capped: a pose whose field is provably above the cap or the least so far, and so is every
+        # bound with its neighbours, is not looked up: by the distance at the last pose looked up
+        # less the travel since, else by how far the point lies outside the field's box at this pose
         wide = wp.max(before, after)
-        if capped and _skippable(lb - wide, limit, inner[0], inner[1], inner[2]):
+        above = wp.min(limit, best)
+        if capped and _skippable(lb - wide, above, inner[0], inner[1], inner[2]):
             had = 0
         else:
             r = axes[i] * (p - centre[i])
             out_by = float(0.0)
             if capped:
                 out_by = _outside(lo[link], step[link], dims[link], r)
-            if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, limit, inner[0], inner[1], inner[2]):
+            if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, above, inner[0], inner[1], inner[2]):
                 had = 0
                 lb = wp.max(lb, out_by + inner[3])
             else:
@@ -351,9 +352,10 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
     Q floats, filled with each point's least field over the links at the first, middle and last
     poses): ``out`` and ``bound`` are ``min(value, max(cap, ceiling))``, the same floats as without
     a cap below it, and each point's least over the links is exact; a pose is not looked up where
-    its field, and its bounds with the neighbouring poses, are provably above that (from the
-    distance at the last pose looked up less the travel since, or from how far the point lies
-    outside the field's box). ``evaluated`` (one int) counts the lookups of ``out``."""
+    its field, and its bounds with the neighbouring poses, are provably above that or above the
+    least so far (from the distance at the last pose looked up less the travel since, or from how
+    far the point lies outside the field's box). ``evaluated`` (one int) counts the lookups of
+    ``out``."""
     links = fields.links
     n = centre.shape[0]
     if n % (poses * links) or axes.shape[0] != n:
