@@ -66,33 +66,60 @@ def least_box_distance(
     out[tid] = best
 
 
+@wp.struct
+class FieldSet:
+    """Every link's distance field (:class:`Fields`' arrays, flat), as the kernels read them."""
+
+    values: wp.array(dtype=float)    # every link's nodes, C order, a link after another
+    start: wp.array(dtype=int)       # (L,) link l's first node
+    dims: wp.array(dtype=wp.vec3i)   # (L,) its nodes an axis
+    lo: wp.array(dtype=wp.vec3)      # (L,) its box's low corner, its frame
+    step: wp.array(dtype=wp.vec3)    # (L,) between its nodes
+    bounds: wp.array(dtype=wp.vec4)  # (L,) Fields.bounds
+
+
+@wp.struct
+class Motions:
+    """B motions' placed links and the points asked of them (:func:`field_reach`'s arguments)."""
+
+    centre: wp.array(dtype=wp.vec3)  # (B * poses * links,) a link's box centre at a pose
+    axes: wp.array(dtype=wp.mat33)   # its unit axes, as rows
+    points: wp.array(dtype=wp.vec3)  # Q shared, or B * Q (each motion's own)
+    count: int                       # Q
+    stride: int                      # 0 (shared points) or Q (each motion's own)
+    poses: int
+    links: int
+
+
 @wp.func
-def _field_at(values: wp.array(dtype=float), start: int, dims: wp.vec3i, lo: wp.vec3, step: wp.vec3, r: wp.vec3):
-    """A link's distance field at ``r`` (its frame): trilinear between its nodes within its box,
-    the nearest box point's value plus the way there outside it."""
+def _field_at(f: FieldSet, link: int, r: wp.vec3):
+    """Link ``link``'s distance field at ``r`` (its frame): trilinear between its nodes within its
+    box, the nearest box point's value plus the way there outside it."""
+    lo, step, dims, start = f.lo[link], f.step[link], f.dims[link], f.start[link]
     c = wp.vec3(0.0, 0.0, 0.0)
-    f = wp.vec3(0.0, 0.0, 0.0)
+    w3 = wp.vec3(0.0, 0.0, 0.0)
     i = wp.vec3i(0, 0, 0)
     for a in range(3):
         hi = lo[a] + step[a] * float(dims[a] - 1)
         c[a] = wp.clamp(r[a], lo[a], hi)
         t = (c[a] - lo[a]) / step[a]
         i[a] = wp.clamp(int(wp.floor(t)), 0, dims[a] - 2)
-        f[a] = t - float(i[a])
+        w3[a] = t - float(i[a])
     v = float(0.0)
     for corner in range(8):
         di = corner / 4
         dj = (corner / 2) % 2
         dk = corner % 2
-        w = wp.where(di == 1, f[0], 1.0 - f[0]) * wp.where(dj == 1, f[1], 1.0 - f[1])
-        w *= wp.where(dk == 1, f[2], 1.0 - f[2])
-        v += w * values[start + ((i[0] + di) * dims[1] + i[1] + dj) * dims[2] + i[2] + dk]
+        w = wp.where(di == 1, w3[0], 1.0 - w3[0]) * wp.where(dj == 1, w3[1], 1.0 - w3[1])
+        w *= wp.where(dk == 1, w3[2], 1.0 - w3[2])
+        v += w * f.values[start + ((i[0] + di) * dims[1] + i[1] + dj) * dims[2] + i[2] + dk]
     return v + wp.length(r - c)
 
 
 @wp.func
-def _outside(lo: wp.vec3, step: wp.vec3, dims: wp.vec3i, r: wp.vec3):
-    """How far ``r`` lies outside a field's box (0 inside)."""
+def _outside(f: FieldSet, link: int, r: wp.vec3):
+    """How far ``r`` lies outside link ``link``'s field box (0 inside)."""
+    lo, step, dims = f.lo[link], f.step[link], f.dims[link]
     s = float(0.0)
     for a in range(3):
         e = r[a] - wp.clamp(r[a], lo[a], lo[a] + step[a] * float(dims[a] - 1))
@@ -101,30 +128,28 @@ def _outside(lo: wp.vec3, step: wp.vec3, dims: wp.vec3i, r: wp.vec3):
 
 
 @wp.func
-def _skippable(lb: float, above: float, diag: float, deep: float, edge: float):
+def _skippable(lb: float, above: float, bounds: wp.vec4):
     """Whether the field at a pose is above ``above`` (by a margin of 1e-3, relative beyond 1)
-    where the distance there is at least ``lb``: the field lies within ``diag`` of the distance
-    where its nodes are positive, which they are wherever the distance exceeds ``deep + diag``;
-    outside its box the nodes of its outer cells are at least ``-edge`` (hence ``2 * edge``)."""
+    where the distance there is at least ``lb``; ``bounds``: the field's (diagonal, deepest,
+    deepest by the faces, shell). The field lies within a diagonal of the distance where its
+    nodes are positive, which they are wherever the distance exceeds the deepest node plus a
+    diagonal; outside its box the nodes of its outer cells are at least minus the deepest there
+    (hence twice that)."""
     spare = 1.0e-3 * (1.0 + wp.abs(lb))
-    return lb > deep + diag + spare and lb - diag - 2.0 * edge >= above + spare
+    return lb > bounds[1] + bounds[0] + spare and lb - bounds[0] - 2.0 * bounds[2] >= above + spare
+
+
+@wp.func
+def _local(m: Motions, b: int, k: int, link: int, q: int):
+    """Point ``q`` of motion ``b`` in link ``link``'s box frame at pose ``k``."""
+    i = (b * m.poses + k) * m.links + link
+    return m.axes[i] * (m.points[b * m.stride + q] - m.centre[i])
 
 
 @wp.kernel
 def least_field_distance(
-    centre: wp.array(dtype=wp.vec3),
-    axes: wp.array(dtype=wp.mat33),
-    points: wp.array(dtype=wp.vec3),
-    count: int,
-    stride: int,
-    poses: int,
-    links: int,
-    values: wp.array(dtype=float),
-    start: wp.array(dtype=int),
-    dims: wp.array(dtype=wp.vec3i),
-    lo: wp.array(dtype=wp.vec3),
-    step: wp.array(dtype=wp.vec3),
-    bounds: wp.array(dtype=wp.vec4),
+    m: Motions,
+    f: FieldSet,
     travel: wp.array(dtype=float),
     bounded: int,
     cap: float,
@@ -136,44 +161,42 @@ def least_field_distance(
 ):
     # a warp's threads: one link, consecutive points (their distances, hence their skips, agree)
     tid = wp.tid()
-    b = tid / (links * count)
-    link = (tid / count) % links
-    q = tid % count
-    p = points[b * stride + q]
+    b = tid / (m.links * m.count)
+    link = (tid / m.count) % m.links
+    q = tid % m.count
     best = float(1.0e30)
     lower = float(1.0e30)
     prev = float(0.0)
-    had = int(0)  # whether the pose before this one was evaluated
-    lb = float(-1.0e30)  # a lower bound of the link's distance from p at this pose
-    inner = bounds[link]  # diagonal of a cell, deepest node, deepest node of the outer cells, shell
+    had = int(0)  # whether the pose before this one was looked up
+    lb = float(-1.0e30)  # a lower bound of the link's distance from the point at this pose
+    inner = f.bounds[link]
     before = float(0.0)
     n = int(0)
     capped = cap < 1.0e30
     limit = cap
     if capped:  # the point's least over its links stays exact: no link is capped below what one reaches
-        limit = wp.max(cap, ceiling[b * count + q])
-    for k in range(poses):
-        i = (b * poses + k) * links + link
+        limit = wp.max(cap, ceiling[b * m.count + q])
+    for k in range(m.poses):
         after = float(0.0)
-        if bounded != 0 and k + 1 < poses:
-            after = travel[(b * (poses - 1) + k) * links + link]
+        if bounded != 0 and k + 1 < m.poses:
+            after = travel[(b * (m.poses - 1) + k) * m.links + link]
         # capped: a pose whose field is provably above the cap or the least so far, and so is every
         # bound with its neighbours, is not looked up: by the distance at the last pose looked up
         # less the travel since, else by how far the point lies outside the field's box at this pose
         wide = wp.max(before, after)
         above = wp.min(limit, best)
-        if capped and _skippable(lb - wide, above, inner[0], inner[1], inner[2]):
+        if capped and _skippable(lb - wide, above, inner):
             had = 0
         else:
-            r = axes[i] * (p - centre[i])
+            r = _local(m, b, k, link, q)
             out_by = float(0.0)
             if capped:
-                out_by = _outside(lo[link], step[link], dims[link], r)
-            if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, above, inner[0], inner[1], inner[2]):
+                out_by = _outside(f, link, r)
+            if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, above, inner):
                 had = 0
                 lb = wp.max(lb, out_by + inner[3])
             else:
-                d = _field_at(values, start[link], dims[link], lo[link], step[link], r)
+                d = _field_at(f, link, r)
                 best = wp.min(best, d)
                 if bounded != 0 and had != 0:  # the link moves at most travel between the two poses: 1-Lipschitz
                     lower = wp.min(lower, 0.5 * (prev + d - before))
@@ -184,7 +207,7 @@ def least_field_distance(
                     lb = wp.max(lb, wp.where(out_by > 0.0, out_by + inner[3], d - inner[0]))
         lb -= after  # no point of the link moves farther than travel from one pose to the next
         before = after
-    o = (b * count + q) * links + link
+    o = (b * m.count + q) * m.links + link
     out[o] = wp.min(best, limit)
     if bounded != 0:
         bound[o] = wp.min(wp.min(lower, best), limit)
@@ -193,33 +216,15 @@ def least_field_distance(
 
 
 @wp.kernel
-def field_ceiling(
-    centre: wp.array(dtype=wp.vec3),
-    axes: wp.array(dtype=wp.mat33),
-    points: wp.array(dtype=wp.vec3),
-    count: int,
-    stride: int,
-    poses: int,
-    links: int,
-    values: wp.array(dtype=float),
-    start: wp.array(dtype=int),
-    dims: wp.array(dtype=wp.vec3i),
-    lo: wp.array(dtype=wp.vec3),
-    step: wp.array(dtype=wp.vec3),
-    ceiling: wp.array(dtype=float),
-):
+def field_ceiling(m: Motions, f: FieldSet, ceiling: wp.array(dtype=float)):
     # per (motion, point): the least field over its links at the first, middle and last poses, at
     # least the least over every pose (what a capped reach keeps exact beside its cap)
     tid = wp.tid()
-    b = tid / count
-    p = points[b * stride + tid % count]
+    b = tid / m.count
     best = float(1.0e30)
-    for link in range(links):
+    for link in range(m.links):
         for j in range(3):
-            k = (j * (poses - 1)) / 2
-            i = (b * poses + k) * links + link
-            r = axes[i] * (p - centre[i])
-            best = wp.min(best, _field_at(values, start[link], dims[link], lo[link], step[link], r))
+            best = wp.min(best, _field_at(f, link, _local(m, b, (j * (m.poses - 1)) / 2, link, tid % m.count)))
     ceiling[tid] = best
 
 
@@ -310,6 +315,9 @@ class Fields:
         self.lo = wp.array(np.array(lo, np.float32), dtype=wp.vec3, device=self.device)
         self.step = wp.array(np.array(step, np.float32), dtype=wp.vec3, device=self.device)
         self.bounds = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=self.device)
+        self.arrays = FieldSet()
+        for name in ("values", "start", "dims", "lo", "step", "bounds"):
+            setattr(self.arrays, name, getattr(self, name))
 
 
 @functools.cache
@@ -378,16 +386,17 @@ def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.arra
         if ceiling.shape[0] != dim // max(links, 1):
             raise ValueError(f"Expected a ceiling of {dim // max(links, 1)} floats. Got {ceiling.shape[0]}")
     if dim:
-        f = fields
-        grid = [f.values, f.start, f.dims, f.lo, f.step]
+        m = Motions()
+        m.centre, m.axes, m.points = centre, axes, points
+        m.count, m.stride, m.poses, m.links = count, stride, poses, links
         if cap is not None:
-            launch(field_ceiling, dim=dim // links, inputs=[centre, axes, points, count, stride, poses, links, *grid],
-                      outputs=[ceiling], device=centre.device, stream=stream)
+            launch(field_ceiling, dim=dim // links, inputs=[m, fields.arrays], outputs=[ceiling], device=centre.device,
+                      stream=stream)
         spare = out if not bounded else None  # an unread stand-in for the arrays a plain launch lacks
         launch(least_field_distance, dim=dim,
-                  inputs=[centre, axes, points, count, stride, poses, links, *grid, f.bounds,
-                          travel if bounded else spare, int(bounded), float(cap) if cap is not None else 1.0e30,
-                          ceiling if cap is not None else out, int(evaluated is not None)],
+                  inputs=[m, fields.arrays, travel if bounded else spare, int(bounded),
+                          float(cap) if cap is not None else 1.0e30, ceiling if cap is not None else out,
+                          int(evaluated is not None)],
                   outputs=[out, bound if bounded else spare,
                            evaluated if evaluated is not None else _no_counter(str(centre.device))],
                   device=centre.device, stream=stream)
