@@ -1094,6 +1094,8 @@ def _capped_reach_agrees(model, boxes, travel, points, cap) -> float:
     kernel_reach(c, a, p, flat[0], fields, poses=boxes[0].shape[1], per_motion=points.ndim == 3, travel=flat[1],
                  bound=flat[2], cap=cap, ceiling=flat[3], evaluated=looked, stream=stream)
     assert torch.equal(out, got)
+    if points.is_cuda:  # the count is Warp's array, written on PyTorch's stream
+        torch.cuda.synchronize(points.device)
     return int(looked.numpy()[0]) / (out.numel() * boxes[0].shape[1])
 
 
