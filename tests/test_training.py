@@ -1105,7 +1105,8 @@ def test_capped_reach_is_exact_where_it_matters_and_skips_the_rest(tiny_store):
     geometry rule's) is exact; the poses that cannot come under the cap are not looked up (from
     the distance at the last pose looked up less the travel since, or from how far the voxel lies
     outside the field's box). The implicit model (its reach capped at REACH_CAP, where its inputs
-    saturate) answers every voxel and every query bit for bit as with every distance computed."""
+    saturate) answers every voxel and every query bit for bit as with every distance computed,
+    each sample's own queries too (their reach asked in grid order and put back)."""
     import warp as wp
 
     from training.models import REACH_CAP
@@ -1118,9 +1119,10 @@ def test_capped_reach_is_exact_where_it_matters_and_skips_the_rest(tiny_store):
         for layer in model.decoder:  # an untrained decoder's last layer is zero: give it weights
             if isinstance(layer, torch.nn.Linear):
                 torch.nn.init.normal_(layer.weight, std=0.3)
-        capped = model(x), model(x, torch.arange(0, model.voxels, 7))
+        own = torch.randint(0, model.voxels, (len(x), 300), generator=torch.Generator().manual_seed(6))
+        capped = model(x), model(x, torch.arange(0, model.voxels, 7)), model(x, own)
         model.reach_cap = None
-        full = model(x), model(x, torch.arange(0, model.voxels, 7))
+        full = model(x), model(x, torch.arange(0, model.voxels, 7)), model(x, own)
     assert REACH_CAP == 8.0 and capped[0].std() > 0.1
     for a, b in zip(capped, full):
         assert torch.equal(a, b)

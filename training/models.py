@@ -279,7 +279,17 @@ class Implicit(nn.Module):
         from factory.kinematics import field_reach
 
         cap = self.reach_cap if u.device.type in CAPPED_REACH_DEVICES else None
-        return field_reach(boxes[0], boxes[1], u.float() * self.to_voxels, self.boxes.fields(u.device), travel, cap=cap)
+        points, fields = u.float() * self.to_voxels, self.boxes.fields(u.device)
+        if cap is None or u.ndim == 2:  # shared points: the grid's, in its order
+            return field_reach(boxes[0], boxes[1], points, fields, travel, cap=cap)
+        # each motion's own points in grid order (a 64^3 lattice over the box), so that the kernel's
+        # warps (one link, consecutive points) skip alike; the answers go back to the points' order
+        cell = ((u.detach().float() + 1) * 32).floor().clamp(0, 63).long()
+        order = ((cell[..., 0] * 64 + cell[..., 1]) * 64 + cell[..., 2]).argsort(dim=1)
+        near = points.gather(1, order[..., None].expand(-1, -1, 3))
+        back = order[..., None].expand(-1, -1, boxes[0].shape[2])
+        return tuple(torch.empty_like(r).scatter_(1, back, r) for r in field_reach(boxes[0], boxes[1], near, fields,
+                                                                                    travel, cap=cap))
 
     def forward(self, x, queries=None):
         from factory.kinematics import box_travel
