@@ -336,10 +336,20 @@ def _field_bounds(v: np.ndarray, diag: float) -> tuple[float, float, float, floa
         idx[axis] = [0, 1, -2, -1]
         rim[tuple(idx)] = True
     faces = np.concatenate([np.moveaxis(v, axis, 0)[[0, -1]].ravel() for axis in range(3)])
-    up = lambda x: float(np.nextafter(np.float32(x), np.float32(np.inf)))  # noqa: E731
-    down = lambda x: float(np.nextafter(np.float32(x), np.float32(-np.inf)))  # noqa: E731
-    return (up(diag), up(max(0.0, -float(v.min()))), up(max(0.0, -float(v[rim].min()))),
-            max(0.0, down(float(np.abs(faces).min()) - up(diag))))
+    return (_float32_up(diag), _float32_up(max(0.0, -float(v.min()))), _float32_up(max(0.0, -float(v[rim].min()))),
+            max(0.0, _float32_down(float(np.abs(faces).min()) - _float32_up(diag))))
+
+
+def _float32_up(x: float) -> float:
+    """The least float32 at or above ``x``."""
+    f = np.float32(x)
+    return float(f if f >= x else np.nextafter(f, np.float32(np.inf)))
+
+
+def _float32_down(x: float) -> float:
+    """The greatest float32 at or below ``x``."""
+    f = np.float32(x)
+    return float(f if f <= x else np.nextafter(f, np.float32(-np.inf)))
 
 
 def field_reach(centre: wp.array, axes: wp.array, points: wp.array, out: wp.array, fields: Fields, *,

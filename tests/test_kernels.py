@@ -593,6 +593,25 @@ def test_field_reach_bounds_the_distance_between_poses():
         field_reach(*arr, wp.zeros(5, dtype=wp.vec3), out, Fields(grids), poses=4, travel=wp.zeros(12, dtype=float))
 
 
+def test_field_bounds_of_a_sphere_and_of_a_field_negative_by_its_faces():
+    """Fields.bounds, what a capped field_reach bounds a field by: a cell's diagonal, the deepest
+    node, the deepest node of the cells along the faces, and the least distance on the faces by
+    their nodes less a diagonal; for the distance to a sphere of radius 0.5 in [-1, 1]^3 (21
+    nodes an axis: the centre node 0.5 deep, every outer node outside, the faces' nearest node at
+    0.5), and for a field whose faces are negative (the shell is then 0)."""
+    from kernels import Fields
+
+    axis = np.linspace(-1, 1, 21)
+    r = np.linalg.norm(np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1), axis=-1)
+    diag = 0.1 * np.sqrt(3)
+    inside_out = np.ones((3, 3, 3))
+    inside_out[0] = -0.25
+    bounds = Fields([(-np.ones(3), np.ones(3), r - 0.5), (-np.ones(3), np.ones(3), inside_out)]).bounds.numpy()
+    np.testing.assert_allclose(bounds[0], [diag, 0.5, 0.0, 0.5 - diag], rtol=1e-6)
+    np.testing.assert_allclose(bounds[1], [np.sqrt(3), 0.25, 0.25, 0.0], rtol=1e-6)
+    assert bounds[0, 0] >= np.float32(diag) and bounds[0, 3] <= np.float32(0.5 - diag)  # rounded outwards
+
+
 def test_signed_distance_of_a_sphere():
     """kernels.signed_distance: the distance to the mesh, negative inside, against a sphere's
     |p| - r within its facets' depth."""
