@@ -289,10 +289,11 @@ class Fields:
     ``lo[l]`` to ``hi[l]`` (its frame; C order), from ``grids``: ``(lo (3,), hi (3,), values (D, H, W))``
     a link, at least 2 nodes an axis. What :func:`field_reach` samples.
 
-    ``bounds`` (a ``vec4`` a link) holds what a capped :func:`field_reach` needs to bound a
-    distance field from its nodes: a cell's diagonal, the deepest node (0 if none is negative),
-    the deepest node of the cells along the box's faces, and the least distance on the box's
-    faces by their nodes (less a diagonal; 0 at least)."""
+    ``arrays``: them as the kernels read them (:class:`FieldSet`); its ``bounds`` (a ``vec4`` a
+    link) hold what a capped :func:`field_reach` bounds a distance field by: a cell's diagonal,
+    the deepest node (0 if none is negative), the deepest node of the cells along the box's
+    faces, and the least distance on the box's faces by their nodes (less a diagonal; 0 at
+    least)."""
 
     def __init__(self, grids, device: str = "cpu"):
         lo, step, dims, start, flat, bounds, n = [], [], [], [], [], [], 0
@@ -309,15 +310,13 @@ class Fields:
             bounds.append(_field_bounds(v, float(np.linalg.norm(step[-1]))))
             n += v.size
         self.links, self.device = len(grids), str(wp.get_device(device))
-        self.values = wp.array(np.concatenate(flat), dtype=float, device=self.device)
-        self.start = wp.array(np.array(start, np.int32), dtype=int, device=self.device)
-        self.dims = wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=self.device)
-        self.lo = wp.array(np.array(lo, np.float32), dtype=wp.vec3, device=self.device)
-        self.step = wp.array(np.array(step, np.float32), dtype=wp.vec3, device=self.device)
-        self.bounds = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=self.device)
-        self.arrays = FieldSet()
-        for name in ("values", "start", "dims", "lo", "step", "bounds"):
-            setattr(self.arrays, name, getattr(self, name))
+        fs = self.arrays = FieldSet()
+        fs.values = wp.array(np.concatenate(flat), dtype=float, device=self.device)
+        fs.start = wp.array(np.array(start, np.int32), dtype=int, device=self.device)
+        fs.dims = wp.array(np.array(dims, np.int32), dtype=wp.vec3i, device=self.device)
+        fs.lo = wp.array(np.array(lo, np.float32), dtype=wp.vec3, device=self.device)
+        fs.step = wp.array(np.array(step, np.float32), dtype=wp.vec3, device=self.device)
+        fs.bounds = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=self.device)
 
 
 @functools.cache

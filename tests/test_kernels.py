@@ -594,7 +594,7 @@ def test_field_reach_bounds_the_distance_between_poses():
 
 
 def test_field_bounds_of_a_sphere_and_of_a_field_negative_by_its_faces():
-    """Fields.bounds, what a capped field_reach bounds a field by: a cell's diagonal, the deepest
+    """Fields.arrays.bounds, what a capped field_reach bounds a field by: a cell's diagonal, the deepest
     node, the deepest node of the cells along the faces, and the least distance on the faces by
     their nodes less a diagonal; for the distance to a sphere of radius 0.5 in [-1, 1]^3 (21
     nodes an axis: the centre node 0.5 deep, every outer node outside, the faces' nearest node at
@@ -606,7 +606,7 @@ def test_field_bounds_of_a_sphere_and_of_a_field_negative_by_its_faces():
     diag = 0.1 * np.sqrt(3)
     inside_out = np.ones((3, 3, 3))
     inside_out[0] = -0.25
-    bounds = Fields([(-np.ones(3), np.ones(3), r - 0.5), (-np.ones(3), np.ones(3), inside_out)]).bounds.numpy()
+    bounds = Fields([(-np.ones(3), np.ones(3), r - 0.5), (-np.ones(3), np.ones(3), inside_out)]).arrays.bounds.numpy()
     np.testing.assert_allclose(bounds[0], [diag, 0.5, 0.0, 0.5 - diag], rtol=1e-6)
     np.testing.assert_allclose(bounds[1], [np.sqrt(3), 0.25, 0.25, 0.0], rtol=1e-6)
     assert bounds[0, 0] >= np.float32(diag) and bounds[0, 3] <= np.float32(0.5 - diag)  # rounded outwards
