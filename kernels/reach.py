@@ -92,16 +92,22 @@ class Motions:
 
 
 @wp.func
-def _field_at(f: FieldSet, link: int, r: wp.vec3):
-    """Link ``link``'s distance field at ``r`` (its frame): trilinear between its nodes within its
-    box, the nearest box point's value plus the way there outside it."""
-    lo, step, dims, start = f.lo[link], f.step[link], f.dims[link], f.start[link]
+def _clamped(f: FieldSet, link: int, r: wp.vec3):
+    """``r`` (link ``link``'s frame) clamped into its field's box: ``r`` itself inside it."""
+    lo, step, dims = f.lo[link], f.step[link], f.dims[link]
     c = wp.vec3(0.0, 0.0, 0.0)
+    for a in range(3):
+        c[a] = wp.clamp(r[a], lo[a], lo[a] + step[a] * float(dims[a] - 1))
+    return c
+
+
+@wp.func
+def _nodes_at(f: FieldSet, link: int, c: wp.vec3):
+    """Link ``link``'s field trilinear between its nodes at ``c``, a point of its box."""
+    lo, step, dims, start = f.lo[link], f.step[link], f.dims[link], f.start[link]
     w3 = wp.vec3(0.0, 0.0, 0.0)
     i = wp.vec3i(0, 0, 0)
     for a in range(3):
-        hi = lo[a] + step[a] * float(dims[a] - 1)
-        c[a] = wp.clamp(r[a], lo[a], hi)
         t = (c[a] - lo[a]) / step[a]
         i[a] = wp.clamp(int(wp.floor(t)), 0, dims[a] - 2)
         w3[a] = t - float(i[a])
@@ -113,18 +119,15 @@ def _field_at(f: FieldSet, link: int, r: wp.vec3):
         w = wp.where(di == 1, w3[0], 1.0 - w3[0]) * wp.where(dj == 1, w3[1], 1.0 - w3[1])
         w *= wp.where(dk == 1, w3[2], 1.0 - w3[2])
         v += w * f.values[start + ((i[0] + di) * dims[1] + i[1] + dj) * dims[2] + i[2] + dk]
-    return v + wp.length(r - c)
+    return v
 
 
 @wp.func
-def _outside(f: FieldSet, link: int, r: wp.vec3):
-    """How far ``r`` lies outside link ``link``'s field box (0 inside)."""
-    lo, step, dims = f.lo[link], f.step[link], f.dims[link]
-    s = float(0.0)
-    for a in range(3):
-        e = r[a] - wp.clamp(r[a], lo[a], lo[a] + step[a] * float(dims[a] - 1))
-        s += e * e
-    return wp.sqrt(s)
+def _field_at(f: FieldSet, link: int, r: wp.vec3):
+    """Link ``link``'s distance field at ``r`` (its frame): trilinear between its nodes within its
+    box, the nearest box point's value plus the way there outside it."""
+    c = _clamped(f, link, r)
+    return _nodes_at(f, link, c) + wp.length(r - c)
 
 
 @wp.func
@@ -189,14 +192,13 @@ def least_field_distance(
             had = 0
         else:
             r = _local(m, b, k, link, q)
-            out_by = float(0.0)
-            if capped:
-                out_by = _outside(f, link, r)
+            c = _clamped(f, link, r)
+            out_by = wp.length(r - c)  # how far the point lies outside the field's box
             if capped and out_by > 0.0 and _skippable(out_by + inner[3] - wide, above, inner):
                 had = 0
                 lb = wp.max(lb, out_by + inner[3])
             else:
-                d = _field_at(f, link, r)
+                d = _nodes_at(f, link, c) + out_by  # _field_at
                 best = wp.min(best, d)
                 if bounded != 0 and had != 0:  # the link moves at most travel between the two poses: 1-Lipschitz
                     lower = wp.min(lower, 0.5 * (prev + d - before))
