@@ -669,6 +669,12 @@ def test_study_jobs_and_settings_refusal(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((tmp_path / "shared" / "kuka10" / "timing.json").read_text())["alone"]
     assert "shared the card" not in (tmp_path / "shared" / "report.md").read_text()
+    # the training table names the card of the prediction figures (timing.json's) beside the training's
+    retimed = json.loads((tmp_path / "shared" / "kuka10" / "timing.json").read_text())
+    (tmp_path / "shared" / "kuka10" / "timing.json").write_text(json.dumps({**retimed, "card": "another card"}))
+    trained_on = json.loads((tmp_path / "shared" / "kuka10" / "run.json").read_text())["card"]
+    row = [r for r in table_rows(study_report(tmp_path / "shared").read_text()) if r[0] == "kuka10"][-1]
+    assert row[7:9] == ["another card", trained_on], row
     stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "two").rglob("*") if p.is_file()}
     for r, word in ((study(tmp_path / "two", samples="12"), "samples: 10 there vs 12 asked"),
                     (study(tmp_path / "two", "--model", "conv"), "model: 'paper' there vs 'conv' asked")):

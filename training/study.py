@@ -232,8 +232,8 @@ def run_study(cfg: StudyConfig) -> dict:
     return {n: json.loads((cfg.root / n / "summary.json").read_text()) for n in names}
 
 
-RETIMED = ("Prediction timed again alone, outside the study's jobs (`timing.json`: this network's architecture, "
-           "fresh weights); the evaluation ran beside other jobs on a shared card.")
+RETIMED = ("Prediction timed again alone on {card}, outside the study's jobs (`timing.json`: this network's "
+           "architecture, fresh weights); the evaluation ran beside other jobs on a shared card.")
 
 
 def time_alone(cfg: StudyConfig, names) -> None:
@@ -260,9 +260,10 @@ def time_alone(cfg: StudyConfig, names) -> None:
             net = build_model(VARIANTS[variant]["model"], robot.dof, robot.grid.shape, cfg.hidden, spec)
             timing = device_and_cpu_timing(net.to(cfg.device).eval(), robot.dof, math.prod(robot.grid.shape),
                                            cfg.device)
+            card = device_name(cfg.device)
             atomic_write_text(folder / "timing.json", json.dumps(
-                {**timing, "card": device_name(cfg.device), "commit": git_commit(), "alone": True}, indent=1) + "\n")
-            retime_report(folder, _evaluation(folder), RETIMED)
+                {**timing, "card": card, "commit": git_commit(), "alone": True}, indent=1) + "\n")
+            retime_report(folder, _evaluation(folder), RETIMED.format(card=card))
 
 
 def _f1_against_size(rows: dict) -> str | None:
@@ -519,12 +520,14 @@ def study_report(root) -> Path:
     for n, r in rows.items():
         t, p2 = training[n], paper.TABLE_II.get(n, (None,))[0]
         rate = r.get("pairs_per_s_cuda", r.get("pairs_per_s_cpu"))
-        commit = runs[n].get("commit", "-")
+        commit, card = runs[n].get("commit", "-"), runs[n].get("card", "-")
+        timed_on = _read(root / n / "timing.json").get("card", card)  # a network timed again alone: that card
         body.append([n, settings.get("model"), t.get("epochs"), t.get("best_epoch"), t.get("stopped"),
                      f"{t.get('seconds', math.nan):.0f} ({p2})", "-" if rate is None else f"{rate:,.0f}",
-                     runs[n].get("card", "-"), runs[n].get("jobs", "-"), f"`{commit[:12]}{commit[40:]}`"])
+                     timed_on, card, runs[n].get("jobs", "-"), f"`{commit[:12]}{commit[40:]}`"])
     lines.append(markdown_table(body, ["robot", "model", "epochs", "best epoch", "stopped", "training s (paper)",
-                                       "batched pairs/s", "card", "--jobs", "commit"], "llrrlrrlrl"))
+                                       "batched pairs/s", "prediction timed on", "card", "--jobs", "commit"],
+                                "llrrlrrllrl"))
     lines += ["", "## The paper's trends on our numbers", ""] + _trend_lines(study, rows)
     lines += ["", f"## Where we differ from the paper by {DIFF_POINTS:g} points or more", ""]
     lines += difference_lines(rows, dict.fromkeys(rows, settings.get("samples")), training)
