@@ -1148,7 +1148,7 @@ def test_capped_reach_is_exact_where_it_matters_and_skips_the_rest(tiny_store):
 
 def test_capped_reach_on_cuda_is_the_uncapped_below_the_cap(tiny_store, monkeypatch):
     """The capped reach's promises on CUDA, and implicit's answers there bit for bit with its
-    reach capped (not its default on CUDA yet: ``CAPPED_REACH_DEVICES``) and uncapped."""
+    reach capped (its default: ``CAPPED_REACH_DEVICES``) and uncapped."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     import training.models

@@ -73,9 +73,9 @@ IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surf
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
 REACH_CAP = 2.0 * REACH_SCALE  # reach at or above this enters as 2, the clamp's top: kernels.field_reach's cap
-# where implicit's reach is capped by default: where the cap is measured faster (sawyer's prediction and
-# training step on a 2-core AMD EPYC CPU); CUDA is not yet timed
-CAPPED_REACH_DEVICES = ("cpu",)
+# where implicit's reach is capped by default: where the cap is measured faster with the same answers (sawyer's,
+# pr's and kuka20's batched prediction and training step on a 2-core AMD EPYC CPU and on an H100)
+CAPPED_REACH_DEVICES = ("cpu", "cuda")
 IMPLICIT_REACH_POSES = 65  # poses a motion implicit measures its reach at, at most the store's (keypoints: --poses)
 PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
 PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
