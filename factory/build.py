@@ -408,13 +408,14 @@ def _writer_pool(out: str, writers: int):
         return ThreadPoolExecutor(max_workers=4), 4
     ctx = mp.get_context("spawn")  # not fork: this process holds CUDA and Zarr's I/O thread
     pool = ProcessPoolExecutor(writers, mp_context=ctx, initializer=_writer_init, initargs=(out,))
+    for _ in range(writers):  # each submit to a pool with no idle process starts one: all start now
+        pool.submit(os.getpid)
     return pool, 2 * writers
 
 
 def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
     from .pipeline import Generator
 
-    gen = Generator(spec, device)
     slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
     done = 0
 
@@ -423,35 +424,38 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         if stop["now"]:
             raise _Abandon
 
+    # the writers start first: their processes' start-up overlaps the generator's (kernels, meshes)
     pool, waiting = _writer_pool(ds.path, writers)
     write = ds.write_shard if writers == 0 else _write_in_worker
-    # compute on the device in this thread; compress and write in the pool, one shard each
-    groups = _shard_groups(spec, todo, gen.batch)
-    runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]
-    results = gen.compute_runs(runs, progress)
-    with pool, contextlib.closing(results):
-        pending = set()
-        for group, (start, count) in zip(groups, runs):
-            end = start + count
-            if stop["now"]:
-                break
-            t0 = time.perf_counter()
-            try:
-                c0, c1, packed = next(results)
-            except _Abandon:
-                break
-            seconds = time.perf_counter() - t0
-            for k in group:
-                time.sleep(slow)
-                a, b = spec.shard_range(k)
-                rec = _record(gen, b - a, seconds * (b - a) / (end - start))
-                while len(pending) >= waiting:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    done += _collect(finished)
-                part = slice(a - start, b - start)
-                pending.add(pool.submit(write, k, c0[part], c1[part], packed[part], rec))
-        finished, _ = wait(pending)
-        done += _collect(finished)
+    with pool:
+        gen = Generator(spec, device)
+        # compute on the device in this thread; compress and write in the pool, one shard each
+        groups = _shard_groups(spec, todo, gen.batch)
+        runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]
+        results = gen.compute_runs(runs, progress)
+        with contextlib.closing(results):
+            pending = set()
+            for group, (start, count) in zip(groups, runs):
+                end = start + count
+                if stop["now"]:
+                    break
+                t0 = time.perf_counter()
+                try:
+                    c0, c1, packed = next(results)
+                except _Abandon:
+                    break
+                seconds = time.perf_counter() - t0
+                for k in group:
+                    time.sleep(slow)
+                    a, b = spec.shard_range(k)
+                    rec = _record(gen, b - a, seconds * (b - a) / (end - start))
+                    while len(pending) >= waiting:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        done += _collect(finished)
+                    part = slice(a - start, b - start)
+                    pending.add(pool.submit(write, k, c0[part], c1[part], packed[part], rec))
+            finished, _ = wait(pending)
+            done += _collect(finished)
     return done
 
 
