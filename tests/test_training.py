@@ -711,7 +711,16 @@ def test_study_trains_ours_beside_for_as_long(tmp_path):
     assert row[1:4] == [f"{paper_eval['best_f1_pct']:.1f} ({paper_eval['tau_best_f1']:.2f})",
                         f"{ours['best_f1_pct']:.1f} ({ours['tau_best_f1']:.2f})",
                         f"{ours['best_f1_pct'] - paper_eval['best_f1_pct']:+.1f}"]
-    assert "kin beside it on the same store for as long." in text
+    assert "kin beside it on the same store for as long." in text and "not yet run beside" not in text
+    import shutil
+
+    from training.study import study_report
+
+    shutil.copytree(out, tmp_path / "partial")  # paper finished on ur3, kin not yet: the report says so
+    (tmp_path / "partial" / "ur3-kin" / "summary.json").unlink()
+    partial = study_report(tmp_path / "partial").read_text()
+    assert "kin not yet run beside paper on: ur3." in partial
+    assert not any(r[0] == "[ur3](ur3-kin/report.md)" for r in table_rows(partial))
     r = subprocess.run([sys.executable, "-m", "factory", "report", str(out), "--out", str(tmp_path / "both")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -540,27 +540,31 @@ def study_report(root) -> Path:
 
 def _ours_lines(root: Path, settings: dict, rows: dict, link: str = "") -> list[str]:
     """The ``--ours`` model beside the study's on each robot's store, trained as long: a section
-    with one row per robot where both are finished (none without ``--ours``); ``link``: the
-    study folder's path from the page."""
+    with one row per robot where both are finished and a line naming those where only the
+    study's model is (none without ``--ours``); ``link``: the study folder's path from the page."""
     ours, model = settings.get("ours"), settings.get("model")
     if not ours:
         return []
-    body = []
+    body, missing = [], []
     for n, r in rows.items():
         o, t = _read(root / f"{n}-{ours}" / "summary.json"), _read(root / "runs" / f"{n}-{ours}" / "summary.json")
         if not (o and t):
+            missing.append(n)
             continue
         fp, fn = o.get("fp_within1_pct"), o.get("fn_within1_pct")
         body.append([f"[{n}]({link}{n}-{ours}/report.md)", f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})",
                      f"{o['best_f1_pct']:.1f} ({o['tau_best_f1']:.2f})", f"{o['best_f1_pct'] - r['best_f1_pct']:+.1f}",
                      t["epochs"], t["stopped"], f"{t['seconds']:.0f}",
                      f"{'-' if fp is None else f'{fp:.0f}'}/{'-' if fn is None else f'{fn:.0f}'}"])
-    if not body:
+    if not (body or missing):
         return []
-    head = [f"## {ours} beside {model}: the same store, trained as long as {model} trained", "",
-            markdown_table(body, ["robot", f"{model} best F1 % (tau)", f"{ours} best F1 % (tau)", "difference",
-                                  f"{ours} epochs", "stopped", f"{ours} training s", "FP/FN within 1 voxel %"],
-                           "lllrrlrl"), ""]
+    head = [f"## {ours} beside {model}: the same store, trained as long as {model} trained", ""]
+    if body:
+        head += [markdown_table(body, ["robot", f"{model} best F1 % (tau)", f"{ours} best F1 % (tau)", "difference",
+                                       f"{ours} epochs", "stopped", f"{ours} training s", "FP/FN within 1 voxel %"],
+                                "lllrrlrl"), ""]
+    if missing:  # the study's model finished there, ours not yet
+        head += [f"{ours} not yet run beside {model} on: {', '.join(missing)}.", ""]
     return head
 
 
