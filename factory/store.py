@@ -89,11 +89,11 @@ def _row_layout(arr: zarr.Array) -> tuple[int, int] | None:
 
 
 def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layout: tuple[int, int]) -> np.ndarray:
-    """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s ``layout`` (``lo`` on a shard's
-    start), every shard file read and its inner chunks decoded in a thread of a pool: Zarr's
-    codec pipeline costs ~1 ms an inner chunk (a 10M-sample store has 300,000), this ~0.1. Equal
-    to ``arr[lo:hi]``: a shard or inner chunk not written reads as the fill value; a shard that
-    does not decode raises (the caller reads it with Zarr to name it)."""
+    """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s ``layout``, every shard file
+    read and its inner chunks decoded in a thread of a pool: Zarr's codec pipeline costs ~1 ms an
+    inner chunk (a 10M-sample store has 300,000), this ~0.1. Equal to ``arr[lo:hi]``: a shard or
+    inner chunk not written reads as the fill value; a shard that does not decode raises (the
+    caller reads it with Zarr to name it)."""
     from numcodecs import Zstd
 
     per, inner = layout
@@ -110,11 +110,11 @@ def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layou
         index = np.frombuffer(buf, "<u8", count=2 * n, offset=len(buf) - 4 - 16 * n).reshape(n, 2)
         for i, (off, size) in enumerate(index.tolist()):
             r0 = k * per + i * inner
-            r1 = min(r0 + inner, hi, arr.shape[0])
-            if off == _EMPTY or r1 <= max(r0, lo):
+            a, r1 = max(r0, lo), min(r0 + inner, hi, arr.shape[0])  # the chunk's rows [a, r1) asked for
+            if off == _EMPTY or r1 <= a:
                 continue
             rows = np.frombuffer(zstd.decode(buf[off:off + size]), dtype).reshape(inner, -1)
-            out[r0 - lo:r1 - lo] = rows[:r1 - r0]
+            out[a - lo:r1 - lo] = rows[a - r0:r1 - r0]
 
     _each(shard, range(lo // per, -(-hi // per)))
     return out
@@ -207,9 +207,9 @@ class Dataset:
         return self.spec.samples
 
     def rows(self, name: str, lo: int, hi: int) -> np.ndarray:
-        """Rows ``[lo, hi)`` of array ``name`` (c0, c1 or occupancy), ``lo`` on a shard's start:
-        decoded here shard by shard in threads where the store is local and laid out as
-        :func:`create_store` writes it, else by Zarr. The same values either way."""
+        """Rows ``[lo, hi)`` of array ``name`` (c0, c1 or occupancy), from any row: decoded here
+        shard by shard in threads where the store is local and laid out as :func:`create_store`
+        writes it, else by Zarr. The same values either way."""
         arr = self.group[name]
         layout = None if _is_url(self.path) else _row_layout(arr)
         if layout is None:

@@ -200,8 +200,9 @@ def test_verified_rows_reads_whole_and_names_a_bad_shard(reference, tmp_path, da
 
 def test_rows_decoded_here_equal_zarr_reads(tmp_path):
     """``Dataset.rows`` decodes the shard files itself (c0, c1, occupancy; not the unions): the
-    same values as Zarr reads of the same rows, over an edge shard whose last inner chunk runs
-    past the array's end, and with a shard's file gone (the fill value, as Zarr reads it)."""
+    same values as Zarr reads of the same rows, from any row (on a shard's or an inner chunk's start
+    or inside one), over an edge shard whose last inner chunk runs past the array's end, and with a
+    shard's file gone (the fill value, as Zarr reads it)."""
     from factory.store import _row_layout
 
     ds = build(_spec(samples=23, shard_size=6, chunk_size=3), str(tmp_path / "e.zarr"), device="cpu",
@@ -210,7 +211,7 @@ def test_rows_decoded_here_equal_zarr_reads(tmp_path):
 
     def same():
         for name in ("c0", "c1", "occupancy"):
-            for lo, hi in ((0, 23), (6, 13), (18, 23), (12, 13), (0, 6)):
+            for lo, hi in ((0, 23), (6, 13), (18, 23), (12, 13), (0, 6), (4, 11), (7, 8), (20, 23), (1, 2)):
                 got, want = ds.rows(name, lo, hi), ds.group[name][lo:hi]
                 assert got.dtype == want.dtype
                 np.testing.assert_array_equal(got, want)
