@@ -5,6 +5,7 @@ import csv
 import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -732,6 +733,67 @@ def test_study_trains_ours_beside_for_as_long(tmp_path):
     r = subprocess.run([*cmd[:cmd.index("kin")], "fc", *cmd[cmd.index("kin") + 1:]], capture_output=True,
                        text=True, timeout=900)
     assert r.returncode != 0 and "ours: 'kin' there vs 'fc' asked" in r.stderr
+
+
+def test_predictor_answers_what_training_fed_and_refuses_bad_motions(tiny_store, tmp_path):
+    """``Predictor``: for the store's own eval motions, the probabilities the network gives the
+    inputs the training data path makes of them (``DeviceSplit``), bit for bit; occupancy is
+    probability > tau, a collision is a predicted voxel in the obstacles; a joint outside its
+    limits, a wrong shape and a wrong obstacle grid are refused in one line."""
+    from factory import open_dataset
+    from training import DeviceSplit, Predictor, TrainConfig, probabilities, train
+    from training.evaluate import load_model
+
+    run = tmp_path / "run"
+    train(TrainConfig(dataset=tiny_store, out=str(run), epochs=2, hidden=(8, 8), device="cpu", progress=False))
+    ds = open_dataset(tiny_store)
+    rows = ds.split()[1]
+    c0, c1 = ds.rows("c0", rows.start, rows.stop), ds.rows("c1", rows.start, rows.stop)
+    model, _ = load_model(run, "cpu")
+    x = DeviceSplit(tiny_store, "eval", "cpu").x
+    with torch.no_grad():
+        want = probabilities(model, model(x)).reshape(len(x), *ds.grid_shape)
+    p = Predictor(run, device="cpu")
+    got = p.probabilities(c0, c1)
+    assert got.shape == (len(rows), *ds.grid_shape) and torch.equal(got, want)
+    assert torch.equal(p.probabilities(c0[3], c1[3]), want[3:4])  # one motion as (dof,) vectors
+    tau = float(want.median())
+    occ = p.occupancy(c0, c1, tau)
+    assert torch.equal(occ, want > tau) and 0 < occ.sum() < occ.numel()
+    obstacles = np.zeros(ds.grid_shape, bool)
+    obstacles.flat[int(np.flatnonzero(occ[0].numpy())[0])] = True
+    hits = p.collides(c0, c1, obstacles, tau)
+    assert hits.tolist() == [bool((o.numpy() & obstacles).any()) for o in occ] and hits[0]
+    lo, hi = np.asarray(p.robot.lower), np.asarray(p.robot.upper)
+    bad = c1.astype(np.float64).copy()
+    bad[2, 1] = hi[1] + 0.01 * (hi[1] - lo[1])
+    for args, words in (((c0, bad), f"c1[2]: joint {p.robot.joint_names[1]} = "),
+                        ((c0[:, :-1], c1), f"Expected c0 of shape (B, {p.robot.dof})"),
+                        ((c0[:0], c1[:0]), "at least one motion")):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            p.probabilities(*args)
+    with pytest.raises(ValueError, match="Expected obstacles as a bool grid"):
+        p.collides(c0, c1, obstacles.astype(np.uint8), tau)
+
+
+def test_predictor_graphed_on_cuda_equals_op_by_op(tiny_store, tmp_path):
+    """On CUDA a Predictor replays each batch size from its CUDA graph: the answers op by op, bit
+    for bit, for two sizes asked in turn, an answer kept intact by the next call."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    from factory import open_dataset
+    from training import Predictor, TrainConfig, train
+
+    run = tmp_path / "run"
+    train(TrainConfig(dataset=tiny_store, out=str(run), epochs=2, hidden=(8, 8), device="cpu", progress=False))
+    ds = open_dataset(tiny_store)
+    c0, c1 = ds.rows("c0", 0, 12), ds.rows("c1", 0, 12)
+    graphed, eager = Predictor(run, device="cuda"), Predictor(run, device="cuda", graphed=False)
+    assert graphed.graphed and not eager.graphed
+    first = graphed.probabilities(c0, c1)
+    for n in (12, 5, 12, 5):
+        assert torch.equal(graphed.probabilities(c0[:n], c1[:n]), eager.probabilities(c0[:n], c1[:n]))
+    assert torch.equal(first, eager.probabilities(c0, c1)) and len(graphed._graphs) == 2
 
 
 def test_evaluate_refuses_another_robot_and_an_empty_eval_split(tiny_store, tmp_path):

@@ -31,7 +31,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from factory.distributed import rank_world
 from factory.store import Dataset, StoreError, open_dataset
 
-__all__ = ["StoreStream", "DeviceSplit", "collate", "unpack_bits_torch", "normalizer",
+__all__ = ["StoreStream", "DeviceSplit", "collate", "unpack_bits_torch", "normalizer", "joint_normalizer",
            "open_for_training"]
 
 
@@ -46,9 +46,14 @@ def open_for_training(path: str) -> Dataset:
 
 
 def normalizer(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
-    """``(offset, scale)`` with ``x = (q - offset) * scale`` in [-1, 1] per joint."""
-    r = ds.robot
-    lo, hi = np.asarray(r.lower, np.float32), np.asarray(r.upper, np.float32)
+    """``(offset, scale)`` with ``x = (q - offset) * scale`` in [-1, 1] per joint of the store's robot."""
+    return joint_normalizer(ds.robot.lower, ds.robot.upper)
+
+
+def joint_normalizer(lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """``(offset, scale)`` float32 with ``x = (q - offset) * scale`` mapping joint limits
+    ``[lower, upper]`` to [-1, 1] (what every network of this package is fed)."""
+    lo, hi = np.asarray(lower, np.float32), np.asarray(upper, np.float32)
     return 0.5 * (lo + hi), 2.0 / np.maximum(hi - lo, 1e-9)
 
 
