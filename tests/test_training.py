@@ -776,6 +776,48 @@ def test_predictor_answers_what_training_fed_and_refuses_bad_motions(tiny_store,
         p.collides(c0, c1, obstacles.astype(np.uint8), tau)
 
 
+def test_predictor_on_another_grid(tmp_path):
+    """``Predictor(grid=...)`` of a model trained on a center store: a grid-locked one answers its
+    own voxels repeated onto a grid twice as fine (numpy's repeat of its answers), an implicit one
+    answers that grid's voxels (its own grid again: its answers there); a model trained on an
+    overlap store, or asked a grid that does not cut its voxels, is refused in one line."""
+    from conftest import TINY_URDF, tiny_spec
+
+    from factory.build import build
+    from training import Predictor, TrainConfig, train
+
+    urdf = tmp_path / "tiny.urdf"
+    urdf.write_text(TINY_URDF)
+    store = build(tiny_spec(urdf, semantics="center"), str(tmp_path / "c.zarr"), device="cpu", progress=False).path
+    paper, implicit = tmp_path / "paper", tmp_path / "implicit"
+    train(TrainConfig(dataset=store, out=str(paper), epochs=1, hidden=(8, 8), device="cpu", progress=False))
+    train(TrainConfig(dataset=store, out=str(implicit), epochs=1, hidden=(8, 8), device="cpu", progress=False,
+                      model="implicit", loss="bce"))
+    own = Predictor(paper, device="cpu")
+    g = own.robot.grid
+    fine = {"shape": [2 * n for n in g["shape"]], "voxel": g["voxel"] / 2, "origin": g["origin"]}
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(own.robot.lower), np.asarray(own.robot.upper)
+    c0, c1 = (lo + (hi - lo) * rng.random((3, own.robot.dof)) for _ in range(2))
+    coarse = own.probabilities(c0, c1).numpy()
+    refined = Predictor(paper, device="cpu", grid=fine)
+    assert refined.shape == tuple(fine["shape"])
+    want = coarse.repeat(2, axis=1).repeat(2, axis=2).repeat(2, axis=3)
+    np.testing.assert_array_equal(refined.probabilities(c0, c1).numpy(), want)
+    queried = Predictor(implicit, device="cpu", grid=fine)
+    assert queried.probabilities(c0, c1).shape == (3, *fine["shape"])
+    same = Predictor(implicit, device="cpu", grid=dict(g))
+    assert torch.equal(same.probabilities(c0, c1), Predictor(implicit, device="cpu").probabilities(c0, c1))
+    odd = {**fine, "shape": [n + 1 for n in fine["shape"]]}
+    with pytest.raises(ValueError, match="answers only on its grid"):
+        Predictor(paper, device="cpu", grid=odd)
+    overlap = build(tiny_spec(urdf), str(tmp_path / "o.zarr"), device="cpu", progress=False).path
+    train(TrainConfig(dataset=overlap, out=str(tmp_path / "o"), epochs=1, hidden=(8, 8), device="cpu",
+                      progress=False))
+    with pytest.raises(ValueError, match="trained on a center store"):
+        Predictor(tmp_path / "o", device="cpu", grid=fine)
+
+
 def test_predictor_graphed_on_cuda_equals_op_by_op(tiny_store, tmp_path):
     """On CUDA a Predictor replays each batch size from its CUDA graph: the answers op by op, bit
     for bit, for two sizes asked in turn, an answer kept intact by the next call."""

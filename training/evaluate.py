@@ -28,7 +28,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .models import Refined, build_model, probabilities, refinement
 from .trainer import CheckpointError, _stored_key, load_checkpoint, set_tf32
 
-__all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "device_name", "prediction_timing",
+__all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "on_grid", "device_name", "prediction_timing",
            "device_and_cpu_timing", "training_times", "tf32_matmuls"]
 
 
@@ -224,7 +224,7 @@ def evaluate(checkpoint, dataset: str | None = None, *, out: str | None = None,
     device = resolve_device(device)
     model, ck = load_model(checkpoint, device)
     path, ds = _matching_store(checkpoint, ck, dataset)
-    model = _on_grid(model, ck, ds.robot.grid)
+    model = on_grid(model, ck, ds.robot.grid)
     out = Path(out) if out else run_folder(checkpoint) / "eval"
     # the model is evaluated (and timed) at the matmul precision it was trained with
     with tf32_matmuls(device, bool(ck["config"].get("tf32", True))):
@@ -254,7 +254,7 @@ def _matching_store(checkpoint, ck: dict, dataset):
     """(path, open store) of the evaluation; refuses a store of another robot, grid or joint
     count, and an eval split too small to score. Where both stores are ``center`` ones of the
     same robot (the same function of a point), an implicit model may answer on any other grid,
-    and any model on one that cuts each of its voxels into r^3 (:func:`_on_grid`)."""
+    and any model on one that cuts each of its voxels into r^3 (:func:`on_grid`)."""
     path = dataset or ck["dataset"]["path"]
     ds = open_for_training(path)
     c, trained, robot = ck["config"], ck["dataset"], ds.robot
@@ -276,7 +276,7 @@ def _matching_store(checkpoint, ck: dict, dataset):
     return path, ds
 
 
-def _on_grid(model, ck: dict, grid: dict):
+def on_grid(model, ck: dict, grid: dict):
     """``model`` answering on ``grid`` (which :func:`_matching_store` allowed): itself on its
     training grid; an implicit model asked for ``grid``'s voxels; any other model's answers
     repeated onto a grid r times finer (:class:`Refined`, nearest)."""

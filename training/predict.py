@@ -7,7 +7,10 @@ hits an obstacle.
     hit = p.collides(c0, c1, obstacles, tau=0.45)    # obstacles: (X, Y, Z) bool in the same grid -> (B,) bool
 
 Joint values are the robot's own (rad, m) within its limits; the run's checkpoint holds them and
-the grid (``p.robot``: :class:`factory.spec.StoreRobot`). A voxel is on where the predicted
+the grid (``p.robot``: :class:`factory.spec.StoreRobot`). ``grid=`` asks another grid of the
+robot's workspace (``{"shape", "voxel", "origin"}``, ``p.shape``) of a model trained on a
+``center`` store, as ``factory evaluate`` scores one: an implicit model is asked for that grid's
+voxels, any other answers its own voxels repeated onto a grid r times finer. A voxel is on where the predicted
 probability exceeds ``tau``, as the evaluation scores it (``factory evaluate``'s report gives the
 best-F1 tau and the conservative one, FN <= 0.1 %). On CUDA each batch size is replayed from a
 CUDA graph once captured (:class:`training.evaluate.GraphedPredictor`), where the model allows.
@@ -22,8 +25,8 @@ from factory.devices import resolve_device
 from factory.spec import StoreRobot
 
 from .data import joint_normalizer
-from .evaluate import GraphedPredictor, load_model
-from .models import probabilities
+from .evaluate import GraphedPredictor, load_model, on_grid
+from .models import probabilities, refinement
 
 __all__ = ["Predictor"]
 
@@ -32,12 +35,16 @@ GRAPHS = 4  # batch sizes a Predictor keeps a CUDA graph of (a planner asks a fe
 
 class Predictor:
     """``checkpoint``: a run folder (its best.pt) or a .pt file; ``device``: auto, cpu or
-    cuda[:N]; ``graphed``: replay each batch size from a CUDA graph on CUDA (off: op by op)."""
+    cuda[:N]; ``graphed``: replay each batch size from a CUDA graph on CUDA (off: op by op);
+    ``grid``: the grid to answer on (None: the one it was trained on)."""
 
-    def __init__(self, checkpoint, device: str = "auto", *, graphed: bool = True):
+    def __init__(self, checkpoint, device: str = "auto", *, graphed: bool = True, grid: dict | None = None):
         self.device = resolve_device(device)
         self.model, ck = load_model(checkpoint, self.device)
         self.robot = StoreRobot.from_attrs(ck["dataset"]["robot"])
+        self.shape = self.robot.shape
+        if grid is not None:
+            self._regrid(checkpoint, ck, grid)
         offset, scale = joint_normalizer(self.robot.lower, self.robot.upper)
         self._offset, self._scale = (torch.as_tensor(a, device=self.device) for a in (offset, scale))
         # float32 limits: a value sampled within them and stored as float32 stays within (rounding is monotone)
@@ -56,7 +63,7 @@ class Predictor:
             out = probabilities(self.model, self.model(x))
         else:
             out = self._graph(x.shape[0])(x).clone()  # the graph's output is overwritten by its next replay
-        return out.reshape(len(x), *self.robot.shape)
+        return out.reshape(len(x), *self.shape)
 
     def occupancy(self, c0, c1, tau: float = 0.5) -> torch.Tensor:
         """The predicted swept volumes: ``(B, X, Y, Z)`` bool, on where the probability exceeds ``tau``."""
@@ -64,10 +71,10 @@ class Predictor:
 
     def collides(self, c0, c1, obstacles, tau: float = 0.5) -> torch.Tensor:
         """Whether each motion's predicted swept volume meets ``obstacles`` (``(X, Y, Z)`` bool,
-        the run's grid): ``(B,)`` bool."""
+        the grid answered on, ``shape``): ``(B,)`` bool."""
         obstacles = torch.as_tensor(obstacles, device=self.device)
-        if tuple(obstacles.shape) != self.robot.shape or obstacles.dtype != torch.bool:
-            raise ValueError(f"Expected obstacles as a bool grid of shape {self.robot.shape}. "
+        if tuple(obstacles.shape) != self.shape or obstacles.dtype != torch.bool:
+            raise ValueError(f"Expected obstacles as a bool grid of shape {self.shape}. "
                              f"Got {obstacles.dtype} {tuple(obstacles.shape)}")
         return (self.occupancy(c0, c1, tau) & obstacles).flatten(1).any(dim=1)
 
@@ -87,6 +94,24 @@ class Predictor:
                              f"limits [{self._lower[j]:g}, {self._upper[j]:g}] ({int(bad.any(1).sum())} of "
                              f"{len(q)} motions)")
         return (torch.as_tensor(q32, device=self.device) - self._offset) * self._scale
+
+    def _regrid(self, checkpoint, ck: dict, grid: dict) -> None:
+        """Answer on ``grid``: refused unless the model was trained on voxel centres (``center``,
+        the same function of a point on any grid) and can answer there (implicit: any grid; the
+        others: their own cut into r^3)."""
+        shape = tuple(int(n) for n in grid["shape"])
+        grid = {"shape": list(shape), "voxel": float(grid["voxel"]), "origin": [float(o) for o in grid["origin"]]}
+        trained = self.robot.grid
+        if grid == trained:
+            return
+        semantics = ck["dataset"]["spec"].get("semantics", "overlap")
+        if semantics != "center":
+            raise ValueError(f"{checkpoint}: answers on another grid only when trained on a center store (a voxel "
+                             f"centre inside the robot); trained on {semantics}")
+        if not hasattr(self.model, "at_grid") and not refinement(trained, grid):
+            raise ValueError(f"{checkpoint}: a {ck['config']['model']} model answers only on its grid {trained} cut "
+                             f"into r^3 voxels; asked {grid}")
+        self.model, self.shape = on_grid(self.model, ck, grid), shape
 
     def _graph(self, batch: int) -> GraphedPredictor:
         if batch not in self._graphs:
