@@ -59,10 +59,11 @@ class Predictor:
         x = torch.cat([self._inputs(c0, "c0"), self._inputs(c1, "c1")], dim=1)
         if x.shape[0] == 0:
             raise ValueError("Expected at least one motion. Got none")
-        if not self.graphed:
+        graph = self._graph(x.shape[0]) if self.graphed else None
+        if graph is None:
             out = probabilities(self.model, self.model(x))
         else:
-            out = self._graph(x.shape[0])(x).clone()  # the graph's output is overwritten by its next replay
+            out = graph(x).clone()  # the graph's output is overwritten by its next replay
         return out.reshape(len(x), *self.shape)
 
     def occupancy(self, c0, c1, tau: float = 0.5) -> torch.Tensor:
@@ -113,9 +114,15 @@ class Predictor:
                              f"into r^3 voxels; asked {grid}")
         self.model, self.shape = on_grid(self.model, ck, grid), shape
 
-    def _graph(self, batch: int) -> GraphedPredictor:
+    def _graph(self, batch: int) -> GraphedPredictor | None:
+        """The CUDA graph of ``batch`` inputs, captured on first use; None where the model cannot
+        be captured (from then on it answers op by op, as ``factory evaluate`` times it)."""
         if batch not in self._graphs:
             if len(self._graphs) >= GRAPHS:
                 self._graphs.pop(next(iter(self._graphs)))  # the oldest size goes
-            self._graphs[batch] = GraphedPredictor(self.model, batch, 2 * self.robot.dof, self.device)
+            try:
+                self._graphs[batch] = GraphedPredictor(self.model, batch, 2 * self.robot.dof, self.device)
+            except RuntimeError:
+                self.graphed = False
+                return None
         return self._graphs[batch]
