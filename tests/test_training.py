@@ -1259,17 +1259,17 @@ def test_capped_reach_is_exact_where_it_matters_and_skips_the_rest(tiny_store):
             field_reach(*arr, pts, out, fields, poses=4, **kw)
 
 
-def test_capped_reach_on_cuda_is_the_uncapped_below_the_cap(tiny_store, monkeypatch):
+def test_capped_reach_on_cuda_is_the_uncapped_below_the_cap(tiny_store):
     """The capped reach's promises on CUDA, and implicit's answers there bit for bit with its
-    reach capped (its default: ``CAPPED_REACH_DEVICES``) and uncapped."""
+    reach capped (its default, ``REACH_CAP``) and uncapped."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
-    import training.models
+    from training.models import REACH_CAP
 
     model, x, boxes, travel, (shared, own) = _capped_reach_case(tiny_store, "cuda")
     for points in (shared, own):
         assert _capped_reach_agrees(model, boxes, travel, points, 1.0) < 0.75
-    monkeypatch.setattr(training.models, "CAPPED_REACH_DEVICES", ("cpu", "cuda"))
+    assert model.reach_cap == REACH_CAP
     with torch.no_grad():
         for layer in model.decoder:
             if isinstance(layer, torch.nn.Linear):

@@ -72,10 +72,10 @@ IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
-REACH_CAP = 2.0 * REACH_SCALE  # reach at or above this enters as 2, the clamp's top: kernels.field_reach's cap
-# where implicit's reach is capped by default: where the cap is measured faster with the same answers (sawyer's,
-# pr's and kuka20's batched prediction and training step on a 2-core AMD EPYC CPU and on an H100)
-CAPPED_REACH_DEVICES = ("cpu", "cuda")
+# reach at or above this enters as 2, the clamp's top: kernels.field_reach's cap, on by default (with the same
+# answers, measured faster on sawyer's, pr's and kuka20's batched prediction and training step on a 2-core AMD
+# EPYC CPU and on an H100)
+REACH_CAP = 2.0 * REACH_SCALE
 IMPLICIT_REACH_POSES = 65  # poses a motion implicit measures its reach at, at most the store's (keypoints: --poses)
 PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
 PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
@@ -233,7 +233,7 @@ class Implicit(nn.Module):
         self.links = boxes.boxes
         #: reach above this enters as its clamp (2): kernels.field_reach skips the poses that cannot come
         #: under it and keeps each voxel's least over the links exact (the prior's): the same answers;
-        #: on CAPPED_REACH_DEVICES; None computes every distance
+        #: None computes every distance
         self.reach_cap = REACH_CAP
         self.reach_in = nn.Linear(2 * self.links, width)  # each link's reach and its bound between the poses
         layers = [nn.ReLU()]
@@ -278,7 +278,7 @@ class Implicit(nn.Module):
         the links exact."""
         from factory.kinematics import field_reach
 
-        cap = self.reach_cap if u.device.type in CAPPED_REACH_DEVICES else None
+        cap = self.reach_cap
         points, fields = u.float() * self.to_voxels, self.boxes.fields(u.device)
         if cap is None or u.ndim == 2:  # shared points: the grid's, in its order
             return field_reach(boxes[0], boxes[1], points, fields, travel, cap=cap)
