@@ -277,15 +277,19 @@ def _matching_store(checkpoint, ck: dict, dataset):
 
 
 def on_grid(model, ck: dict, grid: dict):
-    """``model`` answering on ``grid`` (which :func:`_matching_store` allowed): itself on its
-    training grid; an implicit model asked for ``grid``'s voxels; any other model's answers
-    repeated onto a grid r times finer (:class:`Refined`, nearest)."""
+    """``model`` answering on ``grid``: itself on its training grid; an implicit model asked for
+    ``grid``'s voxels; any other model's answers repeated onto a grid r times finer
+    (:class:`Refined`, nearest); a grid that does not cut such a model's voxels is refused."""
     trained = ck["dataset"]["robot"]["grid"]
     if grid == trained:
         return model
     if hasattr(model, "at_grid"):
         return model.at_grid(grid)
-    return Refined(model, trained["shape"], refinement(trained, grid)).eval()
+    r = refinement(trained, grid)
+    if not r:
+        raise CheckpointError(f"a {ck['config']['model']} model answers only on its grid {trained} cut into r^3 "
+                              f"voxels; asked {grid}")
+    return Refined(model, trained["shape"], r).eval()
 
 
 def _check_regrid(checkpoint, trained: dict, path, ds) -> None:

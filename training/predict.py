@@ -26,7 +26,7 @@ from factory.spec import StoreRobot
 
 from .data import joint_normalizer
 from .evaluate import GraphedPredictor, load_model, on_grid
-from .models import probabilities, refinement
+from .models import probabilities
 
 __all__ = ["Predictor"]
 
@@ -98,8 +98,8 @@ class Predictor:
 
     def _regrid(self, checkpoint, ck: dict, grid: dict) -> None:
         """Answer on ``grid``: refused unless the model was trained on voxel centres (``center``,
-        the same function of a point on any grid) and can answer there (implicit: any grid; the
-        others: their own cut into r^3)."""
+        the same function of a point on any grid) and can answer there (:func:`on_grid`: implicit
+        any grid, the others their own cut into r^3)."""
         shape = tuple(int(n) for n in grid["shape"])
         grid = {"shape": list(shape), "voxel": float(grid["voxel"]), "origin": [float(o) for o in grid["origin"]]}
         trained = self.robot.grid
@@ -109,10 +109,7 @@ class Predictor:
         if semantics != "center":
             raise ValueError(f"{checkpoint}: answers on another grid only when trained on a center store (a voxel "
                              f"centre inside the robot); trained on {semantics}")
-        if not hasattr(self.model, "at_grid") and not refinement(trained, grid):
-            raise ValueError(f"{checkpoint}: a {ck['config']['model']} model answers only on its grid {trained} cut "
-                             f"into r^3 voxels; asked {grid}")
-        self.model, self.shape = on_grid(self.model, ck, grid), shape
+        self.model, self.shape = on_grid(self.model, ck, grid), shape  # refuses a grid the model cannot answer on
 
     def _graph(self, batch: int) -> GraphedPredictor | None:
         """The CUDA graph of ``batch`` inputs, captured on first use; None where the model cannot
