@@ -11,7 +11,7 @@ from __future__ import annotations
 import warp as wp
 
 from ._warp import MODULE_OPTIONS
-from .occupancy import Sweep, _item_voxel_on
+from .occupancy import Sweep, _centre, _item_voxel_on
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -31,12 +31,13 @@ def sweep_dense(
     i = v / (sw.sy * sw.sz)
     j = (v / sw.sz) % sw.sy
     kk = v % sw.sz
+    c_world = _centre(sw, i, j, kk)
     for s in range(sw.steps):
         for l in range(sw.num_links):
             item = (b * sw.steps + s) * sw.num_links + l
             blo = box_lo[item]
             bhi = box_hi[item]
             if i >= blo[0] and i <= bhi[0] and j >= blo[1] and j <= bhi[1] and kk >= blo[2] and kk <= bhi[2]:
-                if _item_voxel_on(sw, item, v):
+                if _item_voxel_on(sw, item, c_world):
                     occ[tid] = wp.uint8(1)
                     return

@@ -45,6 +45,7 @@ __all__ = ["LinkMeshes", "swept_occupancy", "pack_bits", "unpack_bits", "preload
 SEMANTICS = ("overlap", "center")
 LAYOUTS = ("sparse", "dense")
 _MAX_THREADS = 1 << 30  # per sparse launch; keeps prefix sums in int32
+_CHUNK = wp.constant(128)  # sparse threads per entry of a launch's chunk map (chunk_items)
 _LOOKUP_CELLS = 24  # cells along a link's longest side in its distance (and sign) lookup
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -372,18 +373,25 @@ class Sweep:
 
 
 @wp.func
-def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=int), num_items: int,
-                  box_lo: wp.array(dtype=wp.vec3i), box_hi: wp.array(dtype=wp.vec3i), sy: int, sz: int):
-    """The (item, voxel index in the sample's grid) of sparse thread ``tid``."""
-    # the item whose range holds tid: the last offset <= tid
-    lo = int(0)
-    hi = num_items - 1
+def _last_offset_at_most(t: int, offsets: wp.array(dtype=int), lo: int, hi: int):
+    """The last index in ``lo..hi`` whose offset is <= ``t`` (``offsets`` ascending, ``offsets[lo] <= t``)."""
     while lo < hi:
         mid = (lo + hi + 1) / 2
-        if offsets[mid] <= tid:
+        if offsets[mid] <= t:
             lo = mid
         else:
             hi = mid - 1
+    return lo
+
+
+@wp.func
+def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=int), chunks: wp.array(dtype=int),
+                  box_lo: wp.array(dtype=wp.vec3i), box_hi: wp.array(dtype=wp.vec3i), sy: int, sz: int):
+    """The (item, voxel indices i, j, k in the sample's grid) of sparse thread ``tid``: the item whose
+    range holds it (the last offset <= tid), searched between the items that hold the first
+    threads of its chunk and of the next (:func:`chunk_items`)."""
+    c = tid / _CHUNK
+    lo = _last_offset_at_most(tid, offsets, chunks[c], chunks[c + 1])
     item = items[lo]
     k = tid - offsets[lo]
     blo = box_lo[item]
@@ -393,14 +401,24 @@ def _thread_voxel(tid: int, offsets: wp.array(dtype=int), items: wp.array(dtype=
     i = blo[0] + k / (ny * nz)
     j = blo[1] + (k / nz) % ny
     kk = blo[2] + k % nz
-    return item, (i * sy + j) * sz + kk
+    return item, i, j, kk
+
+
+@wp.kernel
+def chunk_items(offsets: wp.array(dtype=int), num_items: int, chunks: wp.array(dtype=int)):
+    """``chunks[c]``: the item (index into ``offsets``) that holds thread ``c * _CHUNK``, for
+    every chunk of a launch; the last entry, one past the chunks, is the last item. A sparse
+    thread's item lies between its chunk's entry and the next one's."""
+    c = wp.tid()
+    if c == chunks.shape[0] - 1:
+        chunks[c] = num_items - 1
+    else:
+        chunks[c] = _last_offset_at_most(c * _CHUNK, offsets, 0, num_items - 1)
 
 
 @wp.func
-def _centre(sw: Sweep, v: int):
-    i = v / (sw.sy * sw.sz)
-    j = (v / sw.sz) % sw.sy
-    kk = v % sw.sz
+def _centre(sw: Sweep, i: int, j: int, kk: int):
+    """The world centre of voxel (i, j, kk)."""
     return sw.origin + wp.vec3(float(i) + 0.5, float(j) + 0.5, float(kk) + 0.5) * sw.w
 
 
@@ -411,8 +429,8 @@ def _cell(sw: Sweep, item: int, v: int):
 
 
 @wp.func
-def _item_voxel_on(sw: Sweep, item: int, v: int):
-    """One part of the per-voxel test of voxel ``v`` against item ``item`` (sample, step, link);
+def _item_voxel_on(sw: Sweep, item: int, c_world: wp.vec3):
+    """One part of the per-voxel test of the voxel centred at ``c_world`` against item ``item`` (sample, step, link);
     the voxel is on when either part says so.
 
     ``sw.stage`` 0, the surface part: the cell, dilated by the pose's pad, meets the link's
@@ -425,7 +443,6 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
     l = item % sw.num_links
     R, t = _pose_parts(sw.poses[item])
     pad = sw.pads[item / sw.num_links]
-    c_world = _centre(sw, v)
     c_local = wp.transpose(R) * (c_world - t)
     lo = sw.lo_local[l]
     hi = sw.hi_local[l]
@@ -475,11 +492,11 @@ def _item_voxel_on(sw: Sweep, item: int, v: int):
 
 
 @wp.func
-def _test_and_set(sw: Sweep, item: int, v: int, occ: wp.array(dtype=wp.uint8)):
-    """Sets voxel ``v`` of item ``item``'s sample on when it is not on yet and the test says so."""
-    cell = _cell(sw, item, v)
+def _test_and_set(sw: Sweep, item: int, i: int, j: int, kk: int, occ: wp.array(dtype=wp.uint8)):
+    """Sets voxel (i, j, kk) of item ``item``'s sample on when it is not on yet and the test says so."""
+    cell = _cell(sw, item, (i * sw.sy + j) * sw.sz + kk)
     if occ[cell] == wp.uint8(0):
-        if _item_voxel_on(sw, item, v):
+        if _item_voxel_on(sw, item, _centre(sw, i, j, kk)):
             occ[cell] = wp.uint8(1)
 
 
@@ -487,14 +504,14 @@ def _test_and_set(sw: Sweep, item: int, v: int, occ: wp.array(dtype=wp.uint8)):
 def sweep_sparse(
     offsets: wp.array(dtype=int),        # (m,) exclusive prefix sum of counts over this launch's items
     items: wp.array(dtype=int),          # (m,) the items (indices into poses)
-    num_items: int,
+    chunks: wp.array(dtype=int),         # (ceil(threads / _CHUNK) + 1,) chunk_items of the offsets
     box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) culled voxel ranges, inclusive
     box_hi: wp.array(dtype=wp.vec3i),
     sw: Sweep,
     occ: wp.array(dtype=wp.uint8),       # (B * X * Y * Z,)
 ):
-    item, v = _thread_voxel(wp.tid(), offsets, items, num_items, box_lo, box_hi, sw.sy, sw.sz)
-    _test_and_set(sw, item, v, occ)
+    item, i, j, kk = _thread_voxel(wp.tid(), offsets, items, chunks, box_lo, box_hi, sw.sy, sw.sz)
+    _test_and_set(sw, item, i, j, kk, occ)
 
 
 @wp.kernel
@@ -867,11 +884,12 @@ def _device_rounds(counts, links, steps: int, L: int, boxes, dev):
     for r, last in enumerate(lasts):
         wp.copy(totals, last, dest_offset=r, count=1)
     for (items, cnt, inc, n), total in zip(rounds, totals.numpy().tolist()):
-        offs = None
+        offs = chunks = None
         if 0 < total < _MAX_THREADS:
             offs = wp.empty(n, dtype=int, device=dev)
             launch(exclusive_offsets, dim=n, inputs=[inc, cnt, offs], device=dev)
-        yield [offs, items, n, *boxes], int(total)
+            chunks = _chunk_map(offs, n, total)
+        yield [offs, items, chunks, *boxes], int(total)
 
 
 def _round_launches(c, links, box_lo, box_hi, dev, limit, *, only=None):
@@ -901,9 +919,17 @@ def _round_launches(c, links, box_lo, box_hi, dev, limit, *, only=None):
                 offs = np.empty(stop - start, np.int32)
                 offs[0] = 0
                 offs[1:] = ends[start:stop - 1] - base
-                yield ([wp.array(offs, dtype=int, device=dev), wp.array(items[start:stop], dtype=int, device=dev),
-                        stop - start, box_lo, box_hi], total)
+                offs = wp.array(offs, dtype=int, device=dev)
+                yield ([offs, wp.array(items[start:stop], dtype=int, device=dev), _chunk_map(offs, stop - start, total),
+                        box_lo, box_hi], total)
             start = stop
+
+
+def _chunk_map(offsets: wp.array, num_items: int, threads: int) -> wp.array:
+    """:func:`chunk_items` of a launch of ``threads`` sparse threads over ``num_items`` items."""
+    chunks = wp.empty((threads + int(_CHUNK) - 1) // int(_CHUNK) + 1, dtype=int, device=offsets.device)
+    launch(chunk_items, dim=chunks.shape[0], inputs=[offsets, num_items, chunks], device=offsets.device)
+    return chunks
 
 
 def pack_bits(occ: wp.array) -> wp.array:
