@@ -197,12 +197,18 @@ def _box_link_on(R: wp.mat33, c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: flo
 
 
 @wp.func
+def _near_reach(w: float, pad: float, overlap: int):
+    """How far outside the link's box a centre may be and still be on (:func:`_near_link_box`)."""
+    if overlap == 0:
+        return pad + 1.0e-5
+    return 0.8660254037844386 * w + pad + 1.0e-5
+
+
+@wp.func
 def _near_link_box(c_local: wp.vec3, lo: wp.vec3, hi: wp.vec3, w: float, pad: float, overlap: int):
     """False when the centre (link frame) is too far from the link's own box to be on: farther
     than the half diagonal (``overlap``) or than ``pad`` (``center``)."""
-    reach = 0.8660254037844386 * w + pad + 1.0e-5
-    if overlap == 0:
-        reach = pad + 1.0e-5
+    reach = _near_reach(w, pad, overlap)
     for a in range(3):
         if c_local[a] < lo[a] - reach or c_local[a] > hi[a] + reach:
             return False
@@ -332,6 +338,61 @@ def item_boxes(
     n = 0
     if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
         n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    counts[tid] = n
+
+
+@wp.kernel
+def inside_boxes(
+    poses: wp.array(dtype=wp.mat44),     # (B*T*L,) local -> world
+    pads: wp.array(dtype=float),         # (B*T,)
+    lo_local: wp.array(dtype=wp.vec3),   # (L,) link AABB in its frame
+    hi_local: wp.array(dtype=wp.vec3),
+    closed: wp.array(dtype=int),         # (L,) 1: the link's surface is closed
+    link_box: wp.array(dtype=int),       # (L,) 1: the link is its own box (Sweep.link_box)
+    num_links: int, overlap: int, box_stage: int,
+    origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
+    box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
+    box_hi: wp.array(dtype=wp.vec3i),
+    counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range, 0 if empty
+):
+    """The voxels the inside part (stage 1) can turn on for each item: those whose centre lies
+    in the link's box less the margin that :func:`_inside` asks (the same formula as the
+    sweep's), as a world range padded like :func:`item_boxes`'s; a link that is its own box and
+    answers its whole test at this stage (``box_stage`` 1), within :func:`_near_link_box`'s
+    reach of its box. Fewer threads than :func:`item_boxes`'s range, the same voxels on."""
+    tid = wp.tid()
+    l = tid % num_links
+    R, t = _pose_parts(poses[tid])
+    pad = pads[tid / num_links]
+    margin = float(0.0)
+    if link_box[l] == 1 and box_stage == 1:
+        margin = -(_near_reach(w, pad, overlap) + 1.0e-5)
+    elif closed[l] == 1:
+        margin = wp.max(_reach(w, pad, overlap) - 1.0e-5, 0.0)
+    centre = 0.5 * (lo_local[l] + hi_local[l])
+    half = 0.5 * (hi_local[l] - lo_local[l]) - wp.vec3(margin)
+    n = 0
+    if half[0] >= 0.0 and half[1] >= 0.0 and half[2] >= 0.0:
+        ext = wp.vec3(
+            wp.abs(R[0, 0]) * half[0] + wp.abs(R[0, 1]) * half[1] + wp.abs(R[0, 2]) * half[2],
+            wp.abs(R[1, 0]) * half[0] + wp.abs(R[1, 1]) * half[1] + wp.abs(R[1, 2]) * half[2],
+            wp.abs(R[2, 0]) * half[0] + wp.abs(R[2, 1]) * half[1] + wp.abs(R[2, 2]) * half[2],
+        )
+        eps = 1.0e-3 * w + 1.0e-5
+        c = R * centre + t
+        # voxel i's centre is origin + (i + 1/2) w
+        mn = (c - ext - wp.vec3(eps) - origin) / w - wp.vec3(0.5)
+        mx = (c + ext + wp.vec3(eps) - origin) / w - wp.vec3(0.5)
+        lo = wp.vec3i(wp.max(int(wp.ceil(mn[0])), 0), wp.max(int(wp.ceil(mn[1])), 0), wp.max(int(wp.ceil(mn[2])), 0))
+        hi = wp.vec3i(wp.min(int(wp.floor(mx[0])), sx - 1), wp.min(int(wp.floor(mx[1])), sy - 1),
+                      wp.min(int(wp.floor(mx[2])), sz - 1))
+        box_lo[tid] = lo
+        box_hi[tid] = hi
+        if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+            n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    else:
+        box_lo[tid] = wp.vec3i(0, 0, 0)
+        box_hi[tid] = wp.vec3i(-1, -1, -1)
     counts[tid] = n
 
 
@@ -813,7 +874,15 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         for sw.stage in stages:
             launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        _launch_sparse(sw, out, counts, (box_lo, box_hi), stages, deep)
+        per_stage = {0: (counts, (box_lo, box_hi))}
+        if 1 in stages:  # the inside part's threads: the voxels its margin leaves (inside_boxes)
+            in_lo, in_hi = wp.empty_like(box_lo), wp.empty_like(box_hi)
+            in_counts = wp.empty_like(counts)
+            launch(inside_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, meshes.closed_ids, meshes.box_ids, L,
+                                                sw.overlap, sw.box_stage, origin, grid.voxel, sx, sy, sz,
+                                                in_lo, in_hi, in_counts], device=dev)
+            per_stage[1] = (in_counts, (in_lo, in_hi))
+        _launch_sparse(sw, out, per_stage, stages, deep)
     return out.reshape((B, sx, sy, sz))
 
 
@@ -837,17 +906,19 @@ def step_rounds(steps: int, coarsest: int = 64) -> list[np.ndarray]:
     return rounds
 
 
-def _launch_sparse(sw, out, counts, boxes, stages, deep):
-    """The sparse launches of ``stages``; ``counts: (B*T*L,)`` voxels in each item's box
-    ``boxes = (box_lo, box_hi)``, ``deep``: the links the inside part asks.
+def _launch_sparse(sw, out, per_stage, stages, deep):
+    """The sparse launches of ``stages``; ``per_stage[stage] = (counts, (box_lo, box_hi))``:
+    each item's voxel range and its size (``counts: (B*T*L,)``), ``deep``: the links the inside
+    part asks.
 
     Every round's thread map is built on the device (:func:`_device_rounds`: one read of the
     rounds' totals per stage); a round of more threads than one launch takes is split on the
     host (:func:`_round_launches`). Both maps give each (item, voxel) one thread."""
     L = sw.num_links
     dev = out.device
-    host = None
     for sw.stage in stages:
+        counts, boxes = per_stage[sw.stage]
+        host = None
         # the inside part asks only links deep enough to hold a voxel no surface reaches
         links = np.arange(L) if sw.stage == 0 else deep
         for r, (mapping, total) in enumerate(_device_rounds(counts, links, sw.steps, L, boxes, dev)):

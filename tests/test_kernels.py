@@ -637,3 +637,57 @@ def test_box_and_field_reach_on_cuda_equal_cpu():
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
         np.testing.assert_allclose(_field_on("cuda:0", grids, *args), _field_on("cpu", grids, *args), rtol=0,
                                    atol=1e-5)
+
+
+def test_inside_part_ranges_hold_every_centre_its_margin_leaves(device, rng):
+    """The inside part's thread ranges (``inside_boxes``) lie within the surface part's
+    (``item_boxes``), hold every voxel whose centre is in the link's box less the inside part's
+    margin (numpy, in the link frame), and are smaller in all."""
+    from kernels.occupancy import inside_boxes, item_boxes
+
+    half = np.array([0.27, 0.21, 0.33])
+    box = trimesh.creation.box(extents=2 * half)
+    lm = LinkMeshes([(box.vertices, box.faces)], device=device)
+    n = 12
+    P = np.stack([random_pose(rng, spread=0.15) for _ in range(n)]).astype(np.float32)
+    pads = rng.uniform(0, 0.03, n).astype(np.float32)
+    w, shape = GRID.voxel, GRID.shape
+    arrays = [wp.array(P, dtype=wp.mat44, device=device), wp.array(pads, dtype=float, device=device)]
+    ranges = []
+    for kernel, extra in ((item_boxes, []), (inside_boxes, [lm.closed_ids, lm.box_ids])):
+        out = [wp.empty(n, dtype=wp.vec3i, device=device), wp.empty(n, dtype=wp.vec3i, device=device),
+               wp.empty(n, dtype=int, device=device)]
+        flags = [1, 1, 0] if kernel is inside_boxes else [1]  # links, overlap, box stage
+        wp.launch(kernel, dim=n, inputs=[*arrays, lm.lo, lm.hi, *extra, *flags, wp.vec3(*GRID.origin), w, *shape, *out],
+                  device=device)
+        ranges.append([a.numpy() for a in out])
+    (lo0, hi0, n0), (lo1, hi1, n1) = ranges
+    assert n1.sum() < n0.sum()
+    ijk = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = GRID.centers().reshape(-1, 3)
+    for k in range(n):
+        assert n1[k] == 0 or ((lo1[k] >= lo0[k]).all() and (hi1[k] <= hi0[k]).all())
+        margin = max(0.5 * w + float(pads[k]) - 1e-5, 0.0)  # the overlap semantics' reach, less 10 um
+        local = (centres - P[k, :3, 3]) @ P[k, :3, :3]
+        want = (np.abs(local) <= half - margin).all(1)
+        assert want.any()
+        inside = ((ijk >= lo1[k]) & (ijk <= hi1[k])).all(1)
+        assert inside[want].all() and inside.sum() == n1[k]
+
+
+def test_chunk_map_brackets_every_threads_item(rng):
+    """Each sparse thread's item (the last offset <= its index, numpy's searchsorted) lies
+    between its chunk's entry and the next chunk's, zero-count items included."""
+    from kernels.occupancy import _CHUNK, _chunk_map
+
+    counts = rng.integers(0, 400, 300)
+    counts[rng.choice(300, 60, replace=False)] = 0
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    total = int(counts.sum())
+    chunks = _chunk_map(wp.array(offsets, dtype=int, device="cpu"), len(counts), total).numpy()
+    assert len(chunks) == -(-total // int(_CHUNK)) + 1 and chunks[-1] == len(counts) - 1
+    tid = np.arange(total)
+    item = np.searchsorted(offsets, tid, side="right") - 1
+    assert (counts[item] > 0).all() and (offsets[item] <= tid).all() and (tid < offsets[item] + counts[item]).all()
+    c = tid // int(_CHUNK)
+    assert (chunks[c] <= item).all() and (item <= chunks[c + 1]).all()
