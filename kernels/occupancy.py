@@ -302,18 +302,40 @@ def _pose_parts(P: wp.mat44):
     return R, wp.vec3(P[0, 3], P[1, 3], P[2, 3])
 
 
+@wp.func
+def _repeats_previous_step(poses: wp.array(dtype=wp.mat44), pads: wp.array(dtype=float), item: int,
+                           num_links: int, num_steps: int):
+    """Whether item ``item`` (sample, step, link) has the previous step's pose and pad bit for
+    bit (a link that does not move, as a fixed base): its test answers what that step's did,
+    so its voxels are that step's."""
+    if (item / num_links) % num_steps == 0:
+        return False
+    if pads[item / num_links] != pads[item / num_links - 1]:
+        return False
+    a = poses[item]
+    b = poses[item - num_links]
+    for r in range(3):
+        for c in range(4):
+            if a[r, c] != b[r, c]:
+                return False
+    return True
+
+
 @wp.kernel
 def item_boxes(
     poses: wp.array(dtype=wp.mat44),     # (B*T*L,) local -> world
     pads: wp.array(dtype=float),         # (B*T,)
     lo_local: wp.array(dtype=wp.vec3),   # (L,) link AABB in its frame
     hi_local: wp.array(dtype=wp.vec3),
-    num_links: int,
+    num_links: int, num_steps: int,
     origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
     box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
     box_hi: wp.array(dtype=wp.vec3i),
-    counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range, 0 if empty
+    counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range to test, 0 if none
 ):
+    """Each item's voxel range: the cells that meet the world box of the link's box at its pose
+    (padded); no voxel to test where the item repeats the previous step (the sparse sweeps'
+    counts; the dense layout reads the ranges alone)."""
     tid = wp.tid()
     l = tid % num_links
     R, t = _pose_parts(poses[tid])
@@ -336,7 +358,8 @@ def item_boxes(
     box_lo[tid] = lo
     box_hi[tid] = hi
     n = 0
-    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2] \
+            and not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
         n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
     counts[tid] = n
 
@@ -349,7 +372,7 @@ def inside_boxes(
     hi_local: wp.array(dtype=wp.vec3),
     closed: wp.array(dtype=int),         # (L,) 1: the link's surface is closed
     link_box: wp.array(dtype=int),       # (L,) 1: the link is its own box (Sweep.link_box)
-    num_links: int, overlap: int, box_stage: int,
+    num_links: int, num_steps: int, overlap: int, box_stage: int,
     origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
     box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
     box_hi: wp.array(dtype=wp.vec3i),
@@ -388,7 +411,8 @@ def inside_boxes(
                       wp.min(int(wp.floor(mx[2])), sz - 1))
         box_lo[tid] = lo
         box_hi[tid] = hi
-        if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+        if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2] \
+                and not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
             n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
     else:
         box_lo[tid] = wp.vec3i(0, 0, 0)
@@ -840,7 +864,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     box_lo = wp.empty(n, dtype=wp.vec3i, device=dev)
     box_hi = wp.empty(n, dtype=wp.vec3i, device=dev)
     counts = wp.empty(n, dtype=int, device=dev)
-    launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, origin, grid.voxel,
+    launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, T, origin, grid.voxel,
                                          sx, sy, sz, box_lo, box_hi, counts], device=dev)
     if out is None:
         out = wp.zeros(B * grid.size, dtype=wp.uint8, device=dev)
@@ -878,7 +902,7 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
         if 1 in stages:  # the inside part's threads: the voxels its margin leaves (inside_boxes)
             in_lo, in_hi = wp.empty_like(box_lo), wp.empty_like(box_hi)
             in_counts = wp.empty_like(counts)
-            launch(inside_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, meshes.closed_ids, meshes.box_ids, L,
+            launch(inside_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, meshes.closed_ids, meshes.box_ids, L, T,
                                                 sw.overlap, sw.box_stage, origin, grid.voxel, sx, sy, sz,
                                                 in_lo, in_hi, in_counts], device=dev)
             per_stage[1] = (in_counts, (in_lo, in_hi))

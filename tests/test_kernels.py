@@ -657,7 +657,7 @@ def test_inside_part_ranges_hold_every_centre_its_margin_leaves(device, rng):
     for kernel, extra in ((item_boxes, []), (inside_boxes, [lm.closed_ids, lm.box_ids])):
         out = [wp.empty(n, dtype=wp.vec3i, device=device), wp.empty(n, dtype=wp.vec3i, device=device),
                wp.empty(n, dtype=int, device=device)]
-        flags = [1, 1, 0] if kernel is inside_boxes else [1]  # links, overlap, box stage
+        flags = [1, 1, 1, 0] if kernel is inside_boxes else [1, 1]  # links, steps, overlap, box stage
         wp.launch(kernel, dim=n, inputs=[*arrays, lm.lo, lm.hi, *extra, *flags, wp.vec3(*GRID.origin), w, *shape, *out],
                   device=device)
         ranges.append([a.numpy() for a in out])
@@ -691,3 +691,33 @@ def test_chunk_map_brackets_every_threads_item(rng):
     assert (counts[item] > 0).all() and (offsets[item] <= tid).all() and (tid < offsets[item] + counts[item]).all()
     c = tid // int(_CHUNK)
     assert (chunks[c] <= item).all() and (item <= chunks[c + 1]).all()
+
+
+def test_a_link_that_does_not_move_is_tested_at_its_first_step_alone(device, rng):
+    """A link whose pose (and pad) repeats the previous step's has no voxels to test there
+    (item_boxes' counts 0 after the first step), and the sweep still equals the dense layout's,
+    which tests every step."""
+    from kernels.occupancy import item_boxes
+
+    links = _robot_like_links(rng)
+    B, T, L = 2, 21, len(links)
+    poses = np.stack([random_pose(rng, spread=0.3) for _ in range(B * T * L)]).reshape(B, T, L, 4, 4)
+    poses[:, :, 0] = poses[:, :1, 0]  # link 0 fixed through each motion
+    pad = np.repeat(rng.uniform(0, 0.05, (B, 1)), T, 1).astype(np.float32)
+    lm = LinkMeshes(links, device=device)
+    n = B * T * L
+    out = [wp.empty(n, dtype=wp.vec3i, device=device), wp.empty(n, dtype=wp.vec3i, device=device),
+           wp.empty(n, dtype=int, device=device)]
+    wp.launch(item_boxes, dim=n, inputs=[wp.array(poses.reshape(-1, 4, 4).astype(np.float32), dtype=wp.mat44,
+                                                  device=device), wp.array(pad.reshape(-1), dtype=float, device=device),
+                                         lm.lo, lm.hi, L, T, wp.vec3(*GRID.origin), GRID.voxel, *GRID.shape, *out],
+              device=device)
+    counts = out[2].numpy().reshape(B, T, L)
+    assert (counts[:, 1:, 0] == 0).all() and (counts[:, 0, 0] > 0).all() and (counts[:, 1:, 1:] > 0).any()
+    for sem in ("overlap", "center"):
+        # a pad that changes along the motion: the fixed link is tested again where it grows
+        for kw in ({}, {"pad": pad}, {"pad": rng.uniform(0, 0.05, (B, T)).astype(np.float32)}):
+            ref = _run(links, poses, device=device, layout="dense", semantics=sem, **kw)
+            assert ref.sum() > 0
+            np.testing.assert_array_equal(_run(links, poses, device=device, semantics=sem, **kw), ref,
+                                          err_msg=f"{device} {sem} {kw.keys()}")
