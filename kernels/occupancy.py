@@ -303,6 +303,24 @@ def _pose_parts(P: wp.mat44):
 
 
 @wp.func
+def _world_half(R: wp.mat33, half: wp.vec3):
+    """The half extents of the world box around a box of half extents ``half`` rotated by ``R``."""
+    return wp.vec3(
+        wp.abs(R[0, 0]) * half[0] + wp.abs(R[0, 1]) * half[1] + wp.abs(R[0, 2]) * half[2],
+        wp.abs(R[1, 0]) * half[0] + wp.abs(R[1, 1]) * half[1] + wp.abs(R[1, 2]) * half[2],
+        wp.abs(R[2, 0]) * half[0] + wp.abs(R[2, 1]) * half[1] + wp.abs(R[2, 2]) * half[2],
+    )
+
+
+@wp.func
+def _range_size(lo: wp.vec3i, hi: wp.vec3i):
+    """Voxels in the inclusive index range ``lo..hi`` (0 if empty)."""
+    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+        return (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    return 0
+
+
+@wp.func
 def _repeats_previous_step(poses: wp.array(dtype=wp.mat44), pads: wp.array(dtype=float), item: int,
                            num_links: int, num_steps: int):
     """Whether item ``item`` (sample, step, link) has the previous step's pose and pad bit for
@@ -341,11 +359,7 @@ def item_boxes(
     R, t = _pose_parts(poses[tid])
     centre = 0.5 * (lo_local[l] + hi_local[l])
     half = 0.5 * (hi_local[l] - lo_local[l])
-    ext = wp.vec3(
-        wp.abs(R[0, 0]) * half[0] + wp.abs(R[0, 1]) * half[1] + wp.abs(R[0, 2]) * half[2],
-        wp.abs(R[1, 0]) * half[0] + wp.abs(R[1, 1]) * half[1] + wp.abs(R[1, 2]) * half[2],
-        wp.abs(R[2, 0]) * half[0] + wp.abs(R[2, 1]) * half[1] + wp.abs(R[2, 2]) * half[2],
-    )
+    ext = _world_half(R, half)
     # padded so that float rounding in culling can never drop a voxel the exact test keeps
     eps = 1.0e-3 * w + 1.0e-5 + pads[tid / num_links]
     c = R * centre + t
@@ -358,9 +372,8 @@ def item_boxes(
     box_lo[tid] = lo
     box_hi[tid] = hi
     n = 0
-    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2] \
-            and not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
-        n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    if not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
+        n = _range_size(lo, hi)
     counts[tid] = n
 
 
@@ -396,11 +409,7 @@ def inside_boxes(
     half = 0.5 * (hi_local[l] - lo_local[l]) - wp.vec3(margin)
     n = 0
     if half[0] >= 0.0 and half[1] >= 0.0 and half[2] >= 0.0:
-        ext = wp.vec3(
-            wp.abs(R[0, 0]) * half[0] + wp.abs(R[0, 1]) * half[1] + wp.abs(R[0, 2]) * half[2],
-            wp.abs(R[1, 0]) * half[0] + wp.abs(R[1, 1]) * half[1] + wp.abs(R[1, 2]) * half[2],
-            wp.abs(R[2, 0]) * half[0] + wp.abs(R[2, 1]) * half[1] + wp.abs(R[2, 2]) * half[2],
-        )
+        ext = _world_half(R, half)
         eps = 1.0e-3 * w + 1.0e-5
         c = R * centre + t
         # voxel i's centre is origin + (i + 1/2) w
@@ -411,9 +420,8 @@ def inside_boxes(
                       wp.min(int(wp.floor(mx[2])), sz - 1))
         box_lo[tid] = lo
         box_hi[tid] = hi
-        if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2] \
-                and not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
-            n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+        if not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
+            n = _range_size(lo, hi)
     else:
         box_lo[tid] = wp.vec3i(0, 0, 0)
         box_hi[tid] = wp.vec3i(-1, -1, -1)
