@@ -25,10 +25,12 @@ import logging
 import multiprocessing as mp
 import os
 import platform
+import queue
 import shutil
 import signal
 import socket
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
@@ -432,19 +434,19 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         # compute on the device in this thread; compress and write in the pool, one shard each
         groups = _shard_groups(spec, todo, gen.batch)
         runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]
-        results = gen.compute_runs(runs, progress)
+        # computed in a thread of their own, up to two runs ahead: the device does not wait while
+        # this thread hands the last run to the writers
+        results = _ahead(gen.compute_runs(runs, progress))
         with contextlib.closing(results):
             pending = set()
             for group, (start, count) in zip(groups, runs):
                 end = start + count
                 if stop["now"]:
                     break
-                t0 = time.perf_counter()
                 try:
-                    c0, c1, packed = next(results)
+                    seconds, (c0, c1, packed) = next(results)
                 except _Abandon:
                     break
-                seconds = time.perf_counter() - t0
                 for k in group:
                     time.sleep(slow)
                     a, b = spec.shard_range(k)
@@ -457,6 +459,52 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
             finished, _ = wait(pending)
             done += _collect(finished)
     return done
+
+
+def _ahead(items, depth: int = 2):
+    """``(seconds, item)`` for each of ``items``, iterated in a thread of its own up to ``depth``
+    items ahead of the caller; ``seconds``: how long that thread took for the item. What the
+    iteration raises is raised here, after the items before it; closing this generator stops the
+    thread once the item it is on is done (and closes ``items`` there)."""
+    box = queue.Queue(depth)
+    closed = threading.Event()
+
+    def put(entry) -> bool:
+        while not closed.is_set():
+            try:
+                box.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            t0 = time.perf_counter()
+            for item in items:
+                if not put((True, (time.perf_counter() - t0, item))):
+                    return
+                t0 = time.perf_counter()
+            put((False, None))
+        except BaseException as e:  # noqa: BLE001 -- handed to the caller, raised there
+            put((False, e))
+        finally:
+            getattr(items, "close", lambda: None)()
+
+    thread = threading.Thread(target=run, name="compute", daemon=True)
+    thread.start()
+    try:
+        while True:
+            ok, x = box.get()
+            if ok:
+                yield x
+            elif x is None:
+                return
+            else:
+                raise x
+    finally:
+        closed.set()
+        thread.join()
 
 
 def _collect(futures) -> int:
