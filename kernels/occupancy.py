@@ -313,11 +313,32 @@ def _world_half(R: wp.mat33, half: wp.vec3):
 
 
 @wp.func
-def _range_size(lo: wp.vec3i, hi: wp.vec3i):
-    """Voxels in the inclusive index range ``lo..hi`` (0 if empty)."""
-    if hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
-        return (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
-    return 0
+def _voxel_range(c: wp.vec3, ext: wp.vec3, eps: float, below: float, above: float, origin: wp.vec3, w: float,
+                 shape: wp.vec3i):
+    """The grid's voxel index range (inclusive, clipped to ``shape``) of the world box
+    ``c +- (ext + eps)``: the cells meeting it for ``below, above = 1, 0``; the voxels whose
+    centre lies in it for ``1/2, 1/2`` (voxel i's centre is ``origin + (i + 1/2) w``)."""
+    mn = (c - ext - wp.vec3(eps) - origin) / w
+    mx = (c + ext + wp.vec3(eps) - origin) / w
+    lo = wp.vec3i(wp.max(int(wp.ceil(mn[0] - below)), 0), wp.max(int(wp.ceil(mn[1] - below)), 0),
+                  wp.max(int(wp.ceil(mn[2] - below)), 0))
+    hi = wp.vec3i(wp.min(int(wp.floor(mx[0] - above)), shape[0] - 1),
+                  wp.min(int(wp.floor(mx[1] - above)), shape[1] - 1),
+                  wp.min(int(wp.floor(mx[2] - above)), shape[2] - 1))
+    return lo, hi
+
+
+@wp.func
+def _put_range(item: int, lo: wp.vec3i, hi: wp.vec3i, repeats: bool, out_lo: wp.array(dtype=wp.vec3i),
+               out_hi: wp.array(dtype=wp.vec3i), counts: wp.array(dtype=int)):
+    """Stores item ``item``'s inclusive range ``lo..hi`` and its voxels to test: its size, 0 if
+    empty or where the item repeats the previous step."""
+    out_lo[item] = lo
+    out_hi[item] = hi
+    n = int(0)
+    if not repeats and hi[0] >= lo[0] and hi[1] >= lo[1] and hi[2] >= lo[2]:
+        n = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    counts[item] = n
 
 
 @wp.func
@@ -345,87 +366,53 @@ def item_boxes(
     pads: wp.array(dtype=float),         # (B*T,)
     lo_local: wp.array(dtype=wp.vec3),   # (L,) link AABB in its frame
     hi_local: wp.array(dtype=wp.vec3),
+    closed: wp.array(dtype=int),         # (L,) 1: the link's surface is closed
+    link_box: wp.array(dtype=int),       # (L,) 1: the link is its own box (Sweep.link_box)
     num_links: int, num_steps: int,
+    overlap: int, box_stage: int,        # as the sweep's (Sweep)
+    inside: int,                         # 1: the inside part's ranges too (in_*)
     origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
     box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
     box_hi: wp.array(dtype=wp.vec3i),
     counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range to test, 0 if none
+    in_lo: wp.array(dtype=wp.vec3i),     # (B*T*L,) the inside part's: a subrange
+    in_hi: wp.array(dtype=wp.vec3i),
+    in_counts: wp.array(dtype=int),
 ):
-    """Each item's voxel range: the cells that meet the world box of the link's box at its pose
-    (padded); no voxel to test where the item repeats the previous step (the sparse sweeps'
-    counts; the dense layout reads the ranges alone)."""
-    tid = wp.tid()
-    l = tid % num_links
-    R, t = _pose_parts(poses[tid])
-    centre = 0.5 * (lo_local[l] + hi_local[l])
-    half = 0.5 * (hi_local[l] - lo_local[l])
-    ext = _world_half(R, half)
-    # padded so that float rounding in culling can never drop a voxel the exact test keeps
-    eps = 1.0e-3 * w + 1.0e-5 + pads[tid / num_links]
-    c = R * centre + t
-    mn = (c - ext - wp.vec3(eps) - origin) / w
-    mx = (c + ext + wp.vec3(eps) - origin) / w
-    lo = wp.vec3i(wp.max(int(wp.ceil(mn[0] - 1.0)), 0), wp.max(int(wp.ceil(mn[1] - 1.0)), 0),
-                  wp.max(int(wp.ceil(mn[2] - 1.0)), 0))
-    hi = wp.vec3i(wp.min(int(wp.floor(mx[0])), sx - 1), wp.min(int(wp.floor(mx[1])), sy - 1),
-                  wp.min(int(wp.floor(mx[2])), sz - 1))
-    box_lo[tid] = lo
-    box_hi[tid] = hi
-    n = 0
-    if not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
-        n = _range_size(lo, hi)
-    counts[tid] = n
-
-
-@wp.kernel
-def inside_boxes(
-    poses: wp.array(dtype=wp.mat44),     # (B*T*L,) local -> world
-    pads: wp.array(dtype=float),         # (B*T,)
-    lo_local: wp.array(dtype=wp.vec3),   # (L,) link AABB in its frame
-    hi_local: wp.array(dtype=wp.vec3),
-    closed: wp.array(dtype=int),         # (L,) 1: the link's surface is closed
-    link_box: wp.array(dtype=int),       # (L,) 1: the link is its own box (Sweep.link_box)
-    num_links: int, num_steps: int, overlap: int, box_stage: int,
-    origin: wp.vec3, w: float, sx: int, sy: int, sz: int,
-    box_lo: wp.array(dtype=wp.vec3i),    # (B*T*L,) voxel index range, inclusive
-    box_hi: wp.array(dtype=wp.vec3i),
-    counts: wp.array(dtype=int),         # (B*T*L,) voxels in the range, 0 if empty
-):
-    """The voxels the inside part (stage 1) can turn on for each item: those whose centre lies
-    in the link's box less the margin that :func:`_inside` asks (the same formula as the
-    sweep's), as a world range padded like :func:`item_boxes`'s; a link that is its own box and
-    answers its whole test at this stage (``box_stage`` 1), within :func:`_near_link_box`'s
-    reach of its box. Fewer threads than :func:`item_boxes`'s range, the same voxels on."""
+    """Each item's voxel ranges. The surface part's (``box_*``, ``counts``): the cells that
+    meet the world box of the link's box at its pose, padded. The inside part's (``in_*``):
+    the voxels whose centre lies in the link's box less the margin that :func:`_inside` asks
+    (the sweep's own formula), padded alike; a link that is its own box and answers its whole
+    test at this stage (``box_stage`` 1), within :func:`_near_link_box`'s reach of its box.
+    No voxel to test where the item repeats the previous step (counts 0; the dense layout
+    reads the surface ranges alone)."""
     tid = wp.tid()
     l = tid % num_links
     R, t = _pose_parts(poses[tid])
     pad = pads[tid / num_links]
+    repeats = _repeats_previous_step(poses, pads, tid, num_links, num_steps)
+    centre = 0.5 * (lo_local[l] + hi_local[l])
+    c = R * centre + t
+    half = 0.5 * (hi_local[l] - lo_local[l])
+    ext = _world_half(R, half)
+    # padded so that float rounding in culling can never drop a voxel the exact test keeps
+    eps = 1.0e-3 * w + 1.0e-5 + pad
+    lo, hi = _voxel_range(c, ext, eps, 1.0, 0.0, origin, w, wp.vec3i(sx, sy, sz))  # the cells meeting it
+    _put_range(tid, lo, hi, repeats, box_lo, box_hi, counts)
+    if inside == 0:
+        return
     margin = float(0.0)
     if link_box[l] == 1 and box_stage == 1:
         margin = -(_near_reach(w, pad, overlap) + 1.0e-5)
     elif closed[l] == 1:
         margin = wp.max(_reach(w, pad, overlap) - 1.0e-5, 0.0)
-    centre = 0.5 * (lo_local[l] + hi_local[l])
-    half = 0.5 * (hi_local[l] - lo_local[l]) - wp.vec3(margin)
-    n = 0
-    if half[0] >= 0.0 and half[1] >= 0.0 and half[2] >= 0.0:
-        ext = _world_half(R, half)
+    inner = half - wp.vec3(margin)
+    lo = wp.vec3i(0, 0, 0)
+    hi = wp.vec3i(-1, -1, -1)
+    if inner[0] >= 0.0 and inner[1] >= 0.0 and inner[2] >= 0.0:
         eps = 1.0e-3 * w + 1.0e-5
-        c = R * centre + t
-        # voxel i's centre is origin + (i + 1/2) w
-        mn = (c - ext - wp.vec3(eps) - origin) / w - wp.vec3(0.5)
-        mx = (c + ext + wp.vec3(eps) - origin) / w - wp.vec3(0.5)
-        lo = wp.vec3i(wp.max(int(wp.ceil(mn[0])), 0), wp.max(int(wp.ceil(mn[1])), 0), wp.max(int(wp.ceil(mn[2])), 0))
-        hi = wp.vec3i(wp.min(int(wp.floor(mx[0])), sx - 1), wp.min(int(wp.floor(mx[1])), sy - 1),
-                      wp.min(int(wp.floor(mx[2])), sz - 1))
-        box_lo[tid] = lo
-        box_hi[tid] = hi
-        if not _repeats_previous_step(poses, pads, tid, num_links, num_steps):
-            n = _range_size(lo, hi)
-    else:
-        box_lo[tid] = wp.vec3i(0, 0, 0)
-        box_hi[tid] = wp.vec3i(-1, -1, -1)
-    counts[tid] = n
+        lo, hi = _voxel_range(c, _world_half(R, inner), eps, 0.5, 0.5, origin, w, wp.vec3i(sx, sy, sz))  # centres in it
+    _put_range(tid, lo, hi, repeats, in_lo, in_hi, in_counts)
 
 
 @wp.struct
@@ -869,11 +856,6 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
                              f"last row 0 0 0 1). Got {int(bad.numpy()[0])} bad of {n}")
     sx, sy, sz = grid.shape
     origin = wp.vec3(*grid.origin)
-    box_lo = wp.empty(n, dtype=wp.vec3i, device=dev)
-    box_hi = wp.empty(n, dtype=wp.vec3i, device=dev)
-    counts = wp.empty(n, dtype=int, device=dev)
-    launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, L, T, origin, grid.voxel,
-                                         sx, sy, sz, box_lo, box_hi, counts], device=dev)
     if out is None:
         out = wp.zeros(B * grid.size, dtype=wp.uint8, device=dev)
     else:
@@ -900,20 +882,21 @@ def swept_occupancy(meshes: LinkMeshes, poses, grid: Grid, semantics: str = "ove
     deep = np.nonzero(deep & ~(meshes.box & (stages[0] == 0)))[0]
     if not len(deep):
         stages = stages[:1] if stages[0] == 0 else []
+    # each item's ranges: the surface part's, and the inside part's where the sparse layout asks
+    inside = layout == "sparse" and 1 in stages
+    ranges = [wp.empty(n if k < 3 or inside else 1, dtype=wp.vec3i if k % 3 < 2 else int, device=dev) for k in range(6)]
+    launch(item_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, meshes.closed_ids, meshes.box_ids, L, T,
+                                      sw.overlap, sw.box_stage, int(inside), origin, grid.voxel, sx, sy, sz, *ranges],
+           device=dev)
+    box_lo, box_hi, counts = ranges[:3]
     if layout == "dense":
         from .dense import sweep_dense  # its own module: compiled only when asked for
 
         for sw.stage in stages:
             launch(sweep_dense, dim=B * grid.size, inputs=[box_lo, box_hi, sw, out], device=dev)
     else:
-        per_stage = {0: (counts, (box_lo, box_hi))}
-        if 1 in stages:  # the inside part's threads: the voxels its margin leaves (inside_boxes)
-            in_lo, in_hi = wp.empty_like(box_lo), wp.empty_like(box_hi)
-            in_counts = wp.empty_like(counts)
-            launch(inside_boxes, dim=n, inputs=[P, pads, meshes.lo, meshes.hi, meshes.closed_ids, meshes.box_ids, L, T,
-                                                sw.overlap, sw.box_stage, origin, grid.voxel, sx, sy, sz,
-                                                in_lo, in_hi, in_counts], device=dev)
-            per_stage[1] = (in_counts, (in_lo, in_hi))
+        # the inside part's threads: the voxels its margin leaves
+        per_stage = {0: (counts, (box_lo, box_hi)), 1: (ranges[5], (ranges[3], ranges[4]))}
         _launch_sparse(sw, out, per_stage, stages, deep)
     return out.reshape((B, sx, sy, sz))
 

@@ -639,35 +639,37 @@ def test_box_and_field_reach_on_cuda_equal_cpu():
                                    atol=1e-5)
 
 
-def test_inside_part_ranges_hold_every_centre_its_margin_leaves(device, rng):
-    """The inside part's thread ranges (``inside_boxes``) lie within the surface part's
-    (``item_boxes``), hold every voxel whose centre is in the link's box less the inside part's
-    margin (numpy, in the link frame), and are smaller in all."""
-    from kernels.occupancy import inside_boxes, item_boxes
+def _item_ranges(lm, poses, pads, steps, *, box_stage=0, device="cpu"):
+    """``item_boxes`` of ``poses (B*T*L, 4, 4)`` with both parts' ranges (overlap semantics):
+    ``(box_lo, box_hi, counts, in_lo, in_hi, in_counts)`` as numpy arrays."""
+    from kernels.occupancy import item_boxes
 
+    n = len(poses)
+    ranges = [wp.empty(n, dtype=wp.vec3i if k % 3 < 2 else int, device=device) for k in range(6)]
+    wp.launch(item_boxes, dim=n, inputs=[wp.array(np.asarray(poses, np.float32), dtype=wp.mat44, device=device),
+                                         wp.array(np.asarray(pads, np.float32), dtype=float, device=device),
+                                         lm.lo, lm.hi, lm.closed_ids, lm.box_ids, len(lm), steps, 1, box_stage, 1,
+                                         wp.vec3(*GRID.origin), GRID.voxel, *GRID.shape, *ranges], device=device)
+    return [r.numpy() for r in ranges]
+
+
+def test_inside_part_ranges_hold_every_centre_its_margin_leaves(device, rng):
+    """The inside part's thread ranges lie within the surface part's, hold every voxel whose
+    centre is in the link's box less the inside part's margin (numpy, in the link frame), and
+    are smaller in all."""
     half = np.array([0.27, 0.21, 0.33])
     box = trimesh.creation.box(extents=2 * half)
     lm = LinkMeshes([(box.vertices, box.faces)], device=device)
     n = 12
     P = np.stack([random_pose(rng, spread=0.15) for _ in range(n)]).astype(np.float32)
     pads = rng.uniform(0, 0.03, n).astype(np.float32)
-    w, shape = GRID.voxel, GRID.shape
-    arrays = [wp.array(P, dtype=wp.mat44, device=device), wp.array(pads, dtype=float, device=device)]
-    ranges = []
-    for kernel, extra in ((item_boxes, []), (inside_boxes, [lm.closed_ids, lm.box_ids])):
-        out = [wp.empty(n, dtype=wp.vec3i, device=device), wp.empty(n, dtype=wp.vec3i, device=device),
-               wp.empty(n, dtype=int, device=device)]
-        flags = [1, 1, 1, 0] if kernel is inside_boxes else [1, 1]  # links, steps, overlap, box stage
-        wp.launch(kernel, dim=n, inputs=[*arrays, lm.lo, lm.hi, *extra, *flags, wp.vec3(*GRID.origin), w, *shape, *out],
-                  device=device)
-        ranges.append([a.numpy() for a in out])
-    (lo0, hi0, n0), (lo1, hi1, n1) = ranges
+    lo0, hi0, n0, lo1, hi1, n1 = _item_ranges(lm, P, pads, 1, device=device)
     assert n1.sum() < n0.sum()
-    ijk = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
+    ijk = np.stack(np.meshgrid(*[np.arange(s) for s in GRID.shape], indexing="ij"), -1).reshape(-1, 3)
     centres = GRID.centers().reshape(-1, 3)
     for k in range(n):
         assert n1[k] == 0 or ((lo1[k] >= lo0[k]).all() and (hi1[k] <= hi0[k]).all())
-        margin = max(0.5 * w + float(pads[k]) - 1e-5, 0.0)  # the overlap semantics' reach, less 10 um
+        margin = max(0.5 * GRID.voxel + float(pads[k]) - 1e-5, 0.0)  # the overlap semantics' reach, less 10 um
         local = (centres - P[k, :3, 3]) @ P[k, :3, :3]
         want = (np.abs(local) <= half - margin).all(1)
         assert want.any()
@@ -697,23 +699,15 @@ def test_a_link_that_does_not_move_is_tested_at_its_first_step_alone(device, rng
     """A link whose pose (and pad) repeats the previous step's has no voxels to test there
     (item_boxes' counts 0 after the first step), and the sweep still equals the dense layout's,
     which tests every step."""
-    from kernels.occupancy import item_boxes
-
     links = _robot_like_links(rng)
     B, T, L = 2, 21, len(links)
     poses = np.stack([random_pose(rng, spread=0.3) for _ in range(B * T * L)]).reshape(B, T, L, 4, 4)
     poses[:, :, 0] = poses[:, :1, 0]  # link 0 fixed through each motion
     pad = np.repeat(rng.uniform(0, 0.05, (B, 1)), T, 1).astype(np.float32)
-    lm = LinkMeshes(links, device=device)
-    n = B * T * L
-    out = [wp.empty(n, dtype=wp.vec3i, device=device), wp.empty(n, dtype=wp.vec3i, device=device),
-           wp.empty(n, dtype=int, device=device)]
-    wp.launch(item_boxes, dim=n, inputs=[wp.array(poses.reshape(-1, 4, 4).astype(np.float32), dtype=wp.mat44,
-                                                  device=device), wp.array(pad.reshape(-1), dtype=float, device=device),
-                                         lm.lo, lm.hi, L, T, wp.vec3(*GRID.origin), GRID.voxel, *GRID.shape, *out],
-              device=device)
-    counts = out[2].numpy().reshape(B, T, L)
+    ranges = _item_ranges(LinkMeshes(links, device=device), poses.reshape(-1, 4, 4), pad.reshape(-1), T, device=device)
+    counts, inside = ranges[2].reshape(B, T, L), ranges[5].reshape(B, T, L)
     assert (counts[:, 1:, 0] == 0).all() and (counts[:, 0, 0] > 0).all() and (counts[:, 1:, 1:] > 0).any()
+    assert (inside[:, 1:, 0] == 0).all()
     for sem in ("overlap", "center"):
         # a pad that changes along the motion: the fixed link is tested again where it grows
         for kw in ({}, {"pad": pad}, {"pad": rng.uniform(0, 0.05, (B, T)).astype(np.float32)}):
