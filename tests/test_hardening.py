@@ -347,3 +347,43 @@ def test_collision_only_urdf_suggests_the_collision_geometry(tmp_path, capsys):
     _, line = _main(capsys, "build", "--urdf", tmp_path / "c.urdf", "--base", "base", "--tip", "l2", *URDF_ARGS,
                     "--out", tmp_path / "c.zarr")
     assert "no link of the chain has visual geometry" in line and "--geometry collision" in line
+
+
+def test_ahead_hands_on_items_in_order_raises_where_they_stop_and_closes_its_source():
+    """The build's compute thread (factory.build._ahead): the items in order with the seconds
+    each took; an exception after the items before it; closed early, the thread ends and the
+    source generator is closed, within the item it was on."""
+    import threading
+
+    from factory.build import _ahead
+
+    def slow(n, fail=False):
+        for k in range(n):
+            time.sleep(0.02)
+            yield k
+        if fail:
+            raise ValueError("stopped")
+
+    got = list(_ahead(slow(5)))
+    assert [x for _, x in got] == list(range(5)) and all(s >= 0.015 for s, _ in got)
+    seen = []
+    with pytest.raises(ValueError, match="stopped"):
+        for _, x in _ahead(slow(3, fail=True)):
+            seen.append(x)
+    assert seen == [0, 1, 2]
+    closed = threading.Event()
+
+    def endless():
+        try:
+            k = 0
+            while True:
+                yield k
+                k += 1
+        finally:
+            closed.set()
+
+    source = endless()  # held here: only an explicit close runs its finally now
+    it = _ahead(source)
+    assert next(it)[1] == 0 and next(it)[1] == 1
+    it.close()
+    assert closed.is_set() and not any(t.name == "compute" for t in threading.enumerate())
