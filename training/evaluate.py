@@ -277,12 +277,17 @@ def _matching_store(checkpoint, ck: dict, dataset):
 
 
 def on_grid(model, ck: dict, grid: dict):
-    """``model`` answering on ``grid``: itself on its training grid; an implicit model asked for
-    ``grid``'s voxels; any other model's answers repeated onto a grid r times finer
+    """``model`` answering on ``grid``: itself on its training grid; elsewhere only a model trained
+    on a ``center`` store (the same function of a point on any grid): an implicit model asked for
+    ``grid``'s voxels, any other model's answers repeated onto a grid r times finer
     (:class:`Refined`, nearest); a grid that does not cut such a model's voxels is refused."""
     trained = ck["dataset"]["robot"]["grid"]
     if grid == trained:
         return model
+    semantics = ck["dataset"]["spec"].get("semantics", "overlap")
+    if semantics != "center":
+        raise CheckpointError(f"a model answers on another grid only when trained on a center store (a voxel "
+                              f"centre inside the robot); trained on {semantics}")
     if hasattr(model, "at_grid"):
         return model.at_grid(grid)
     r = refinement(trained, grid)

@@ -44,7 +44,7 @@ class Predictor:
         self.robot = StoreRobot.from_attrs(ck["dataset"]["robot"])
         self.shape = self.robot.shape
         if grid is not None:
-            self._regrid(checkpoint, ck, grid)
+            self._regrid(ck, grid)
         offset, scale = joint_normalizer(self.robot.lower, self.robot.upper)
         self._offset, self._scale = (torch.as_tensor(a, device=self.device) for a in (offset, scale))
         # float32 limits: a value sampled within them and stored as float32 stays within (rounding is monotone)
@@ -96,20 +96,12 @@ class Predictor:
                              f"{len(q)} motions)")
         return (torch.as_tensor(q32, device=self.device) - self._offset) * self._scale
 
-    def _regrid(self, checkpoint, ck: dict, grid: dict) -> None:
-        """Answer on ``grid``: refused unless the model was trained on voxel centres (``center``,
-        the same function of a point on any grid) and can answer there (:func:`on_grid`: implicit
-        any grid, the others their own cut into r^3)."""
-        shape = tuple(int(n) for n in grid["shape"])
-        grid = {"shape": list(shape), "voxel": float(grid["voxel"]), "origin": [float(o) for o in grid["origin"]]}
-        trained = self.robot.grid
-        if grid == trained:
-            return
-        semantics = ck["dataset"]["spec"].get("semantics", "overlap")
-        if semantics != "center":
-            raise ValueError(f"{checkpoint}: answers on another grid only when trained on a center store (a voxel "
-                             f"centre inside the robot); trained on {semantics}")
-        self.model, self.shape = on_grid(self.model, ck, grid), shape  # refuses a grid the model cannot answer on
+    def _regrid(self, ck: dict, grid: dict) -> None:
+        """Answer on ``grid`` (:func:`on_grid`: refused unless the model was trained on voxel
+        centres and can answer there)."""
+        grid = {"shape": [int(n) for n in grid["shape"]], "voxel": float(grid["voxel"]),
+                "origin": [float(o) for o in grid["origin"]]}
+        self.model, self.shape = on_grid(self.model, ck, grid), tuple(grid["shape"])
 
     def _graph(self, batch: int) -> GraphedPredictor | None:
         """The CUDA graph of ``batch`` inputs, captured on first use; None where the model cannot
