@@ -384,11 +384,11 @@ def _shard_groups(spec: BuildSpec, todo: list[int], batch: int) -> list[list[int
 
 
 def default_writers(device: str, ranks: int = 1) -> int:
-    """Writer processes of a device build: on a GPU the Zarr writes (compression, the read-back
-    check, checksums; about 0.1-0.2 s of one core per 1,000 sawyer samples, most of it Python
-    that holds the GIL) bound the rate, so they get processes of their own, up to 8 and leaving
-    two cores, shared among the ``ranks`` builds of one host; on the CPU (where computing
-    dominates) none: threads of the builder write."""
+    """Writer processes of a device build: on a GPU the shard writes (compression, the read-back
+    check, checksums; ~12 ms of one 2-core AMD EPYC core per 1,000 sawyer samples, ~0.3 s per
+    1,000 kuka80 ones) would hold the builder's threads, so they get processes of their own, up
+    to 8 and leaving two cores, shared among the ``ranks`` builds of one host; on the CPU (where
+    computing dominates) none: threads of the builder write."""
     return 0 if device == "cpu" else max(0, min(8, ((os.cpu_count() or 1) - 2) // max(1, ranks)))
 
 

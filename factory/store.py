@@ -22,7 +22,7 @@ import hashlib
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import fsspec
@@ -120,6 +120,85 @@ def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layou
     return out
 
 
+def _write_rows(root: str, name: str, arr: zarr.Array, lo: int, data: np.ndarray, *,
+                layout: tuple[int, int]) -> None:
+    """Write ``data`` as rows ``[lo, lo + len(data))`` of a local array of :func:`_row_layout`'s
+    ``layout``, whole shards (``lo`` a shard's first row; the last may end at the array's end):
+    each shard's file as Zarr writes it, byte for byte (the same zstd frames of the inner chunks
+    in row order, one of the fill value (zero bits) left out, the index and its crc32c; a shard with
+    none: no file), without Zarr's codec pipeline (~1 ms an inner chunk, mostly Python that holds
+    the GIL). Each file is written to a temporary beside it and renamed over it, as Zarr does."""
+    import google_crc32c
+    from numcodecs import Zstd
+
+    per, inner = layout
+    if lo % per or len(data) % per and lo + len(data) != arr.shape[0]:
+        raise ValueError(f"Expected whole shards of {per} rows of {name}. Got rows [{lo}, {lo + len(data)})")
+    zstd_codec = arr.metadata.codecs[0].codecs[1]
+    zstd = Zstd(level=zstd_codec.level, checksum=zstd_codec.checksum)
+    dtype = np.dtype(arr.dtype).newbyteorder("<")
+    data = np.ascontiguousarray(data, dtype)
+    for k in range(lo // per, -(-(lo + len(data)) // per)):
+        index = np.full((per // inner, 2), _EMPTY, "<u8")
+        frames, at = [], 0
+        for i in range(per // inner):
+            r0 = k * per + i * inner
+            block = data[r0 - lo:min(r0 + inner, arr.shape[0]) - lo]
+            if not len(block):
+                break
+            if len(block) < inner:  # the array's last chunk: Zarr pads it with the fill value
+                block = np.concatenate([block, np.zeros((inner - len(block), block.shape[1]), block.dtype)])
+            if not block.view(np.uint8).any():  # Zarr writes no chunk of the fill value (bit for bit)
+                continue
+            frame = zstd.encode(block)
+            frames.append(frame)
+            index[i] = at, len(frame)
+            at += len(frame)
+        path = Path(root) / name / arr.metadata.encode_chunk_key((k, 0))
+        if not frames:
+            path.unlink(missing_ok=True)
+            continue
+        raw = index.tobytes()
+        _replace_file(path, [*frames, raw, np.array([google_crc32c.value(raw)], "<u4").tobytes()])
+
+
+def _zero_fill(arr: zarr.Array) -> bool:
+    """Whether the array's fill value is all zero bits (as create_store makes them): then a chunk
+    Zarr leaves out as the fill value is one of zero bytes."""
+    fill = np.asarray(arr.metadata.fill_value, arr.dtype).reshape(1)
+    return not fill.view(np.uint8).any()
+
+
+def _replace_file(path: Path, parts: list) -> None:
+    """``parts`` joined into ``path``, through a temporary beside it renamed over it (as Zarr's
+    local store writes)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        with open(tmp, "wb") as f:
+            f.writelines(parts)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _row_chunk_codec(arr: zarr.Array):
+    """The zstd codec (numcodecs') of an array laid out as :func:`create_store` lays
+    ``shard_union``: 2-D uint8, one row a chunk, no shards, the row's bytes compressed by zstd;
+    ``None`` for any other (Zarr writes it)."""
+    try:
+        from numcodecs import Zstd
+        from zarr.codecs import BytesCodec, ZstdCodec
+
+        codecs = arr.metadata.codecs
+        if (arr.ndim != 2 or arr.dtype != np.uint8 or tuple(arr.chunks) != (1, arr.shape[1])
+                or getattr(arr, "shards", None) or [type(c) for c in codecs] != [BytesCodec, ZstdCodec]):
+            return None
+        return Zstd(level=codecs[1].level, checksum=codecs[1].checksum)
+    except (ImportError, AttributeError, TypeError, IndexError):
+        return None
+
+
 def _each(fn, items) -> list:
     """``[fn(x) for x in items]``, in a thread pool where there is more than one."""
     if len(items) < 2:
@@ -173,6 +252,13 @@ class Dataset:
 
     path: str
     group: zarr.Group
+    _arrays: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def array(self, name: str) -> zarr.Array:
+        """The group's array ``name``, opened once (each lookup reads its metadata)."""
+        if name not in self._arrays:
+            self._arrays[name] = self.group[name]
+        return self._arrays[name]
 
     @property
     def attrs(self) -> dict:
@@ -193,15 +279,15 @@ class Dataset:
 
     @property
     def c0(self) -> zarr.Array:
-        return self.group["c0"]
+        return self.array("c0")
 
     @property
     def c1(self) -> zarr.Array:
-        return self.group["c1"]
+        return self.array("c1")
 
     @property
     def occupancy(self) -> zarr.Array:
-        return self.group["occupancy"]
+        return self.array("occupancy")
 
     def __len__(self) -> int:
         return self.spec.samples
@@ -210,11 +296,38 @@ class Dataset:
         """Rows ``[lo, hi)`` of array ``name`` (c0, c1 or occupancy), from any row: decoded here
         shard by shard in threads where the store is local and laid out as :func:`create_store`
         writes it, else by Zarr. The same values either way."""
-        arr = self.group[name]
+        arr = self.array(name)
         layout = None if _is_url(self.path) else _row_layout(arr)
         if layout is None:
             return arr[lo:hi]
         return _read_rows(self.path, name, arr, lo, hi, layout=layout)
+
+    def _put_rows(self, name: str, lo: int, rows: np.ndarray) -> None:
+        """Rows ``[lo, lo + len(rows))`` of array ``name``, whole shards: encoded here where the
+        store is local and laid out as :func:`create_store` writes it, else by Zarr. The same
+        files either way."""
+        arr = self.array(name)
+        layout = None if _is_url(self.path) or not _zero_fill(arr) else _row_layout(arr)
+        if layout is None:
+            arr[lo:lo + len(rows)] = rows
+        else:
+            _write_rows(self.path, name, arr, lo, np.asarray(rows, arr.dtype), layout=layout)
+
+    def _put_union(self, k: int, union: np.ndarray) -> None:
+        """Row ``k`` of ``shard_union``, one chunk a row: its file written here as Zarr writes it
+        (the row's zstd frame; none for a row of zeros) where the store is local and laid out as
+        :func:`create_store` lays it, else by Zarr."""
+        arr = self.array("shard_union")
+        zstd = None if _is_url(self.path) or not _zero_fill(arr) else _row_chunk_codec(arr)
+        if zstd is None:
+            arr[k] = union
+            return
+        path = Path(self.path) / "shard_union" / arr.metadata.encode_chunk_key((k, 0))
+        row = np.asarray(union, arr.dtype)
+        if not row.any():
+            path.unlink(missing_ok=True)
+        else:
+            _replace_file(path, [zstd.encode(np.ascontiguousarray(row))])
 
     def records(self) -> dict[int, dict]:
         return _list_records(self.path)
@@ -248,10 +361,9 @@ class Dataset:
             # a damaged shard of an earlier attempt must not be read during this write (a
             # partial write of a sharded array merges with what is there): delete it first
             self._delete_shard(k)
-            self.c0[start:stop] = c0
-            self.c1[start:stop] = c1
-            self.occupancy[start:stop] = packed
-            self.group["shard_union"][k] = union
+            for name, rows in (("c0", c0), ("c1", c1), ("occupancy", packed)):
+                self._put_rows(name, start, rows)
+            self._put_union(k, union)
             digest = shard_checksum(c0, c1, packed)
             back = shard_checksum(*(self.rows(name, start, stop) for name in ("c0", "c1", "occupancy")))
         except OSError as exc:  # full disk, lost permissions, a vanished mount
@@ -314,7 +426,7 @@ class Dataset:
         """Remove shard ``k``'s objects of every array (absent ones are fine)."""
         fs, base = _fs(self.path)
         for name in _ARRAYS:
-            arr = self.group[name]
+            arr = self.array(name)
             per = int((getattr(arr, "shards", None) or arr.chunks)[0])
             lo, hi = self.spec.shard_range(k) if name != "shard_union" else (k, k + 1)
             for c in range(lo // per, -(-hi // per)):
@@ -327,7 +439,7 @@ class Dataset:
     def _union(self, k: int, record: dict) -> np.ndarray | None:
         """Shard ``k``'s stored union (space usage) if it is the one its record vouches for."""
         try:
-            row = self.group["shard_union"][k]
+            row = self.array("shard_union")[k]
         except Exception:
             return None
         return _vouched(row, record)
@@ -337,7 +449,7 @@ class Dataset:
         not the one its record vouches for. Rows are read a block at a time (one read of many
         chunks: a store of 10^4 shards is one read, not 10^4), a block that does not decode
         shard by shard."""
-        arr = self.group["shard_union"]
+        arr = self.array("shard_union")
         per = max(1, UNION_READ_BYTES // max(1, arr.shape[1]))
         ks = [k for k in sorted(records) if 0 <= k < self.spec.num_shards]
         i = 0

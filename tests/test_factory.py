@@ -223,9 +223,52 @@ def test_rows_decoded_here_equal_zarr_reads(tmp_path):
     assert not ds.rows("occupancy", 12, 18).any()
 
 
+def test_shard_files_written_here_equal_zarr_writes(tmp_path):
+    """``write_shard`` encodes the shard files itself (c0, c1, occupancy and the unions): byte for
+    byte the files Zarr writes for the same rows: an inner chunk of the fill value left out (one
+    of -0.0 is not it, bit for bit), a shard of nothing but it and a union of zeros written as no
+    file (one there removed), the array's last shard shorter and its last inner chunk padded;
+    then Zarr reads them back."""
+    from factory.store import create_store
+
+    spec = _spec(samples=23, shard_size=6, chunk_size=3)
+    rng = np.random.default_rng(0)
+    c0 = rng.uniform(-1, 1, (23, 3)).astype(np.float32)
+    c0[3:6] = -0.0
+    occ = rng.integers(0, 256, (23, 5), dtype=np.uint8)
+    occ[3:6] = 0   # an inner chunk of zeros
+    occ[6:12] = 0  # a whole shard of them
+    unions = [np.bitwise_or.reduce(occ[a:a + 6], axis=0) for a in range(0, 23, 6)]
+    stores = [create_store(str(tmp_path / f"{w}.zarr"), spec, {}, packed_size=5, dof=3) for w in ("zarr", "here")]
+    for ds in stores:  # files there before, as a rewritten shard finds them
+        ds.array("occupancy")[6:12] = 1
+        ds.array("shard_union")[1] = 1
+    zarr_ds, here = stores
+    for lo in range(0, 23, 6):
+        hi = min(lo + 6, 23)
+        for name, rows in (("c0", c0), ("c1", -c0), ("occupancy", occ)):
+            zarr_ds.array(name)[lo:hi] = rows[lo:hi]
+            here._put_rows(name, lo, rows[lo:hi])
+        zarr_ds.array("shard_union")[lo // 6] = unions[lo // 6]
+        here._put_union(lo // 6, unions[lo // 6])
+    files = _store_files(here.path)
+    assert files == _store_files(zarr_ds.path)
+    assert Path("occupancy/c/1/0") not in files and Path("shard_union/c/1/0") not in files
+    assert Path("occupancy/c/0/0") in files and Path("occupancy/c/3/0") in files
+    import zarr
+
+    again = zarr.open_group(here.path, mode="r")
+    np.testing.assert_array_equal(again["occupancy"][:], occ)
+    np.testing.assert_array_equal(again["c1"][:], -c0)
+    np.testing.assert_array_equal(again["shard_union"][:], np.array(unions))
+    with pytest.raises(ValueError, match="whole shards"):
+        here._put_rows("occupancy", 3, occ[3:9])
+
+
 def test_deterministic_across_shard_sizes_and_workers(reference, tmp_path):
     other = build(_spec(shard_size=6, chunk_size=3), str(tmp_path / "b.zarr"), device="cpu",
                   workers=2, progress=False)
+
     for name in ("c0", "c1", "occupancy"):
         np.testing.assert_array_equal(other.group[name][:], reference.group[name][:])
 
