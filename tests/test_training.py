@@ -904,6 +904,12 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     # the rule takes no step: scored once, on the same eval rows, one row for every size
     assert [r[1:4] for r in table_rows(training) if r[0] == "rule"] == [["any", "0", "untrained"]]
     assert [r[:2] for r in table_rows(operating)[1:]] == [["paper", "8"], ["paper", "16"], ["rule", "any"]]
+    # the work a pair takes: the paper network's two flops a multiply-add of 14 -> 16 -> 32 -> voxels;
+    # the rule's distance-field lookups (implicit's reach)
+    head, *body = table_rows(operating)
+    assert head[-3:] == ["GFLOP a pair", "TFLOP/s batched", "M lookups a pair"]
+    macs = 14 * 16 + 16 * 32 + 32 * ds.robot.voxels
+    assert [r[-3] for r in body[:2]] == [f"{2 * macs / 1e9:.3f}"] * 2 and [r[-1] for r in body] == ["-", "-", "0.0"]
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["paper-16", "paper-8", "rule"]
     assert json.loads((out / "rule" / "summary.json").read_text())["eval_samples"] == 8
     assert (out / "f1_vs_size.png").stat().st_size > 5000
@@ -1628,6 +1634,33 @@ def test_prediction_timing_takes_seconds_for_a_slow_model():
     assert time.perf_counter() - t0 < 15  # the batch of 4096 it asks for would take minutes a call
     assert t["batch_cpu"] == 2  # 1 pair: 50 ms < 100 ms, so 2; 2 pairs: 100 ms, not under
     assert 50 <= t["latency_ms_cpu"] < 80 and 10 < t["pairs_per_s_cpu"] <= 20
+
+
+def test_prediction_work_counts_each_layers_multiply_adds(tiny_store):
+    """``prediction_work``: the paper network's GFLOP a pair is two a multiply-add of its
+    layers (each Linear's in x out, from the layers here); implicit's grows by its per-voxel
+    layers' (point features, reach, decoder) for each voxel more of the grid it answers, and its
+    reach reads voxels x links x poses distance fields; ``prediction_timing`` reports both."""
+    from training.evaluate import prediction_timing, prediction_work
+    from training.models import build_model
+
+    ds = open_dataset(tiny_store)
+    dof = ds.robot.dof
+    paper = build_model("paper", dof, ds.robot.shape, (16, 32)).eval()
+    macs = sum(m.in_features * m.out_features for m in paper.modules() if isinstance(m, torch.nn.Linear))
+    assert prediction_work(paper, dof, "cpu") == {"gflop_per_pair": 2 * macs / 1e9}
+    implicit = build_model("implicit", dof, ds.robot.shape, (16, 16), ds.spec, poses=3).eval()
+    per_voxel = sum(m.in_features * m.out_features for m in (implicit.point_in, implicit.reach_in, *implicit.decoder)
+                    if isinstance(m, torch.nn.Linear))
+    g = ds.robot.grid
+    work = prediction_work(implicit, dof, "cpu")
+    assert work["field_lookups_per_pair"] == ds.robot.voxels * implicit.links * implicit.boxes.poses
+    implicit.at_grid({**g, "shape": [s - 1 for s in g["shape"]]})
+    fewer = prediction_work(implicit, dof, "cpu")
+    assert work["gflop_per_pair"] - fewer["gflop_per_pair"] == pytest.approx(
+        2 * per_voxel * (ds.robot.voxels - implicit.voxels) / 1e9, rel=1e-9)
+    t = prediction_timing(paper, dof, ds.robot.voxels, "cpu", seconds=0.2)
+    assert t["gflop_per_pair"] == 2 * macs / 1e9 and t["pairs_per_s_cpu"] > 0
 
 
 @pytest.mark.parametrize("name", ["fc", "kin", "implicit"])

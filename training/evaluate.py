@@ -29,7 +29,7 @@ from .models import Refined, build_model, probabilities, refinement
 from .trainer import CheckpointError, _stored_key, load_checkpoint, set_tf32
 
 __all__ = ["load_model", "evaluate", "EvalConfig", "GraphedPredictor", "on_grid", "device_name", "prediction_timing",
-           "device_and_cpu_timing", "training_times", "tf32_matmuls"]
+           "prediction_work", "device_and_cpu_timing", "training_times", "tf32_matmuls"]
 
 
 def load_model(checkpoint, device="cpu"):
@@ -124,6 +124,25 @@ def _graph_latency(model, x1, device, repeats: int) -> dict:
 
 
 @torch.no_grad()
+def prediction_work(model, dof: int, device) -> dict:
+    """What one pair's prediction computes, whatever the card: ``gflop_per_pair``, the
+    floating-point operations of its PyTorch ops (``torch.utils.flop_counter``: matrix products
+    and convolutions, two a multiply-add), and where the model also reads distance fields per
+    voxel (``implicit``'s reach, a Warp kernel the counter does not see) ``field_lookups_per_pair``,
+    at most (before its cap's skips). Times a batched rate gives the rate the card sustains."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model(torch.zeros(1, 2 * dof, device=device))
+    out = {"gflop_per_pair": counter.get_total_flops() / 1e9}
+    lookups = getattr(model, "field_lookups", None)
+    if lookups is not None:
+        out["field_lookups_per_pair"] = int(lookups)
+    return out
+
+
+@torch.no_grad()
 def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
                       repeats: int = 50, *, seconds: float = 2.0) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
@@ -131,7 +150,8 @@ def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
     answers in about ``seconds / 10`` (a model that takes seconds a pair is timed in seconds,
     not hours: the batch doubles from 1 until a call takes that long). Each figure takes up to
     ``repeats`` calls, at least 3, within about ``seconds``. On CUDA also one pair's latency
-    replayed from a CUDA graph (``latency_ms_cuda_graph``)."""
+    replayed from a CUDA graph (``latency_ms_cuda_graph``). With :func:`prediction_work`'s
+    figures."""
     dev_type = torch.device(device).type
     cap = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
@@ -162,7 +182,7 @@ def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
            f"pairs_per_s_{dev_type}": len(spent) * batch / sum(spent), f"batch_{dev_type}": batch}
     if dev_type == "cuda":
         out.update(_graph_latency(model, x1, device, repeats))
-    return out
+    return {**out, **prediction_work(model, dof, device)}
 
 
 def _batches(path, device, batch):

@@ -262,6 +262,12 @@ class Implicit(nn.Module):
         self.width_ratio = voxel / self._voxel if self.semantics == "overlap" else 1.0
         return self
 
+    @property
+    def field_lookups(self) -> int:
+        """Distance-field lookups one motion's prediction over the current grid asks at most:
+        each voxel's reach to each link at each of its poses (the cap skips some)."""
+        return self.voxels * self.links * self.boxes.poses
+
     def _features(self, u: torch.Tensor) -> torch.Tensor:
         a = u[..., None] * self.octaves  # (..., 3, octaves)
         return torch.cat([u, a.sin().flatten(-2), a.cos().flatten(-2)], dim=-1)
