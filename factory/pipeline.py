@@ -149,7 +149,9 @@ class Generator:
         """``compute`` of each ``(start, count >= 1)`` of ``runs`` in turn, each ``(c0, c1, packed)``
         yielded when done. With ``ahead`` (on a GPU), a thread samples and computes the poses of
         the next batch, on a CUDA stream of its own, while this batch's kernels run: the device
-        does not wait for the host's FK launches between batches. The samples are the same."""
+        does not wait for the host's FK launches between batches; and a batch's packed rows come
+        to the host (:class:`_HostCopies`) while the next batch's kernels run. The samples are the
+        same; ``progress(n)`` is called as a batch's rows reach the host."""
         runs = [(int(a), int(n)) for a, n in runs]
         if any(n < 1 for _, n in runs):
             raise ValueError(f"Expected runs of at least one sample. Got {runs}")
@@ -176,23 +178,36 @@ class Generator:
                     ready.record(side)
             return P, pad, ready
 
-        with ThreadPoolExecutor(1, thread_name_prefix="poses") as pool:
-            upcoming = pool.submit(prepare, spans[0])
+        outs = {}  # run -> its packed rows, filled batch by batch
+        copies = _HostCopies(self.device, (self.batch, self.grid.packed_size))
+
+        def finish(r, b, e, copy):  # batch [b, e) of run r: its rows on the host; the run when whole
+            copies.take(copy, outs[r][b:e])
+            if progress is not None:
+                progress(e - b)
+            return (*pairs.pop(r), outs.pop(r)) if e == runs[r][1] else None
+
+        with ThreadPoolExecutor(1, thread_name_prefix="poses") as pool, contextlib.closing(copies):
+            upcoming, last = pool.submit(prepare, spans[0]), None
             for i, (r, b, e) in enumerate(spans):
                 P, pad, ready = upcoming.result()
                 if i + 1 < len(spans):
                     upcoming = pool.submit(prepare, spans[i + 1])
                 if b == 0:
-                    out = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
+                    outs[r] = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
                 if ready is not None:
                     ready.synchronize()  # this batch's poses only: the next one's FK goes on
                 occ = swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
-                out[b:e] = pack_bits(occ).numpy()  # waits for the kernels: P is free after
+                # the copy runs beside the next batch's kernels; it holds the poses until it is done
+                copy = copies.start(pack_bits(occ), keep=(P, pad))
                 del P, pad, occ
-                if progress is not None:
-                    progress(e - b)
-                if e == runs[r][1]:
-                    yield (*pairs.pop(r), out)
+                done = None if last is None else finish(*last)
+                last = (r, b, e, copy)
+                if done is not None:
+                    yield done
+            done = finish(*last)
+            if done is not None:
+                yield done
 
     def _next_batch(self) -> int:
         if self.device != "cpu":
@@ -200,6 +215,46 @@ class Generator:
         if self._rate is None:  # a first small batch measures the rate
             return min(self.batch, 4)
         return max(1, min(self.batch, int(self._rate * CPU_BATCH_SECONDS)))
+
+
+class _HostCopies:
+    """Packed batches to the host: on a GPU copied into one of two pinned buffers on a stream of
+    its own after the batch's kernels (its own stream: they do not wait for it), so that one
+    batch's copy and the host's work on it run while the next batch's kernels do; on the CPU the
+    packed rows themselves. ``start`` a batch's copy, ``take`` its rows once the next one's
+    kernels are launched; each buffer is taken before it is copied into again."""
+
+    def __init__(self, device: str, shape: tuple[int, int]):
+        self.stream = None if device == "cpu" else wp.Stream(device)
+        self.buffers = [] if device == "cpu" else [
+            wp.empty(shape[0] * shape[1], dtype=wp.uint8, device="cpu", pinned=True) for _ in range(2)]
+        self.turn = 0
+
+    def start(self, packed: wp.array, keep=()):
+        """The copy of ``packed (n, bytes)``, a device array; ``keep``: what its kernels read,
+        held until the copy (after them) is done."""
+        if self.stream is None:
+            return packed, None, None, keep
+        buffer = self.buffers[self.turn]
+        self.turn ^= 1
+        self.stream.wait_stream(wp.get_stream(packed.device))  # after the kernels that wrote it
+        wp.copy(buffer, packed.flatten(), count=packed.size, stream=self.stream)
+        return packed, buffer, self.stream.record_event(), keep
+
+    @staticmethod
+    def take(copy, out: np.ndarray) -> None:
+        """The copied rows into ``out`` (host rows of ``packed``'s shape)."""
+        packed, buffer, event, _ = copy
+        if event is None:
+            out[...] = packed.numpy()
+            return
+        wp.synchronize_event(event)
+        out[...] = buffer.numpy()[:packed.size].reshape(packed.shape)
+
+    def close(self) -> None:
+        """Waits for a copy still running (a stopped run), before its buffer goes."""
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
 
 
 CPU_BATCH_SECONDS = 2.0  # target time of one CPU batch (progress and stops between batches)
