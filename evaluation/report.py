@@ -317,8 +317,7 @@ def write_report(folder, name: str, m: dict, dist: dict | None, *, examples=None
 # the timing figures of a summary row, in the order an evaluation measures them
 TIMING_KEYS = ("latency_ms_cuda", "pairs_per_s_cuda", "batch_cuda", "latency_ms_cuda_graph", "latency_ms_cpu",
                "pairs_per_s_cpu", "batch_cpu", "gflop_per_pair", "field_lookups_per_pair", "generation_ms_per_sample",
-               "evaluation_seconds",
-               "training_seconds_to_best", "training_seconds")
+               "evaluation_seconds", "training_seconds_to_best", "training_seconds")
 
 
 def _comparison_body(row: dict) -> list[str]:

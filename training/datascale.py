@@ -250,9 +250,11 @@ def _operating_lines(rows: list[dict]) -> list[str]:
         one = r.get(f"latency_ms_{dev}_graph", r.get(f"latency_ms_{dev}"))
         rate, gflop = r.get(f"pairs_per_s_{dev}"), r.get("gflop_per_pair")
         lookups = r.get("field_lookups_per_pair")
-        return [dev, _num(one, ".2f"), _num(rate, ",.0f")] + [
-            _num(gflop, ".3f"), _num(None if rate is None or gflop is None else rate * gflop / 1e3, ".1f"),
-            _num(None if lookups is None else lookups / 1e6, ".1f")] * work
+        cells = [dev, _num(one, ".2f"), _num(rate, ",.0f")]
+        if work:
+            cells += [_num(gflop, ".3f"), _num(None if rate is None or gflop is None else rate * gflop / 1e3, ".1f"),
+                      _num(None if lookups is None else lookups / 1e6, ".1f")]
+        return cells
 
     body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", _num(r.get("conservative_tau"), ".2f"),
              _num(r.get("conservative_precision_pct"), ".1f"), _num(r.get("conservative_fn_pct"), ".3f"),
@@ -260,12 +262,15 @@ def _operating_lines(rows: list[dict]) -> list[str]:
              _num(r.get("collision_false_alarm_pct_conservative"), ".2f"), *speed(r)] for r in rows]
     head = ["model", "training samples", "conservative tau", "precision there %", "FN there % (else the lowest)",
             "missed collisions there %", "false alarms there %", "device", "1 pair ms", "pairs/s"]
+    align, what = "lrrrrrrlrr", ":"
+    if work:
+        head += ["GFLOP a pair", "TFLOP/s batched", "M lookups a pair"]
+        align += "rrr"
+        what = (", with the work a pair takes (GFLOP of its PyTorch ops, counted; M distance-field lookups, "
+                "implicit's reach) and the TFLOP/s the batched rate makes of it:")
     return ["Conservative operating point (FN <= 0.1 % of the true volume; '-': no tau reaches it) and "
-            "prediction speed (one pair: CUDA graph where captured; pairs/s: batched)"
-            + (", with the work a pair takes (GFLOP of its PyTorch ops, counted; M distance-field lookups, "
-               "implicit's reach) and the TFLOP/s the batched rate makes of it:" if work else ":"), "",
-            markdown_table(body, head + ["GFLOP a pair", "TFLOP/s batched", "M lookups a pair"] * work,
-                           "lrrrrrrlrr" + "rrr" * work)]
+            "prediction speed (one pair: CUDA graph where captured; pairs/s: batched)" + what, "",
+            markdown_table(body, head, align)]
 
 
 def _num(v, spec: str) -> str:

@@ -144,14 +144,14 @@ def prediction_work(model, dof: int, device) -> dict:
 
 @torch.no_grad()
 def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
-                      repeats: int = 50, *, seconds: float = 2.0) -> dict:
+                      repeats: int = 50, *, seconds: float = 2.0, work: bool = True) -> dict:
     """Median latency of one pair (ms) and batched throughput (pairs/s) on ``device``; the
     batch is capped by :func:`safe_batch` for the model's ``voxels``, and by what one call
     answers in about ``seconds / 10`` (a model that takes seconds a pair is timed in seconds,
     not hours: the batch doubles from 1 until a call takes that long). Each figure takes up to
     ``repeats`` calls, at least 3, within about ``seconds``. On CUDA also one pair's latency
     replayed from a CUDA graph (``latency_ms_cuda_graph``). With :func:`prediction_work`'s
-    figures."""
+    figures unless ``work`` is off (they are the same on every device)."""
     dev_type = torch.device(device).type
     cap = safe_batch(voxels, device, batch)
     x1 = torch.zeros(1, 2 * dof, device=device)
@@ -182,7 +182,7 @@ def prediction_timing(model, dof: int, voxels: int, device, batch: int = 4096,
            f"pairs_per_s_{dev_type}": len(spent) * batch / sum(spent), f"batch_{dev_type}": batch}
     if dev_type == "cuda":
         out.update(_graph_latency(model, x1, device, repeats))
-    return {**out, **prediction_work(model, dof, device)}
+    return {**out, **(prediction_work(model, dof, device) if work else {})}
 
 
 def _batches(path, device, batch):
@@ -373,7 +373,7 @@ def device_and_cpu_timing(model, dof: int, voxels: int, device) -> dict:
     """Prediction time of one pair and batched on ``device``, and on the CPU beside it."""
     timings = prediction_timing(model, dof, voxels, device)
     if torch.device(device).type != "cpu":
-        timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20))
+        timings.update(prediction_timing(model.cpu(), dof, voxels, "cpu", batch=256, repeats=20, work=False))
         model.to(device)
     return timings
 
