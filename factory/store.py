@@ -88,6 +88,11 @@ def _row_layout(arr: zarr.Array) -> tuple[int, int] | None:
         return None
 
 
+def _chunk_file(root: str, name: str, arr: zarr.Array, k: int) -> Path:
+    """The file of chunk (or shard) ``(k, 0)`` of array ``name`` of a local store."""
+    return Path(root) / name / arr.metadata.encode_chunk_key((k, 0))
+
+
 def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layout: tuple[int, int]) -> np.ndarray:
     """Rows ``[lo, hi)`` of a local array of :func:`_row_layout`'s ``layout``, every shard file
     read and its inner chunks decoded in a thread of a pool: Zarr's codec pipeline costs ~1 ms an
@@ -104,7 +109,7 @@ def _read_rows(root: str, name: str, arr: zarr.Array, lo: int, hi: int, *, layou
 
     def shard(k: int) -> None:
         try:
-            buf = (Path(root) / name / arr.metadata.encode_chunk_key((k, 0))).read_bytes()
+            buf = _chunk_file(root, name, arr, k).read_bytes()
         except FileNotFoundError:
             return
         index = np.frombuffer(buf, "<u8", count=2 * n, offset=len(buf) - 4 - 16 * n).reshape(n, 2)
@@ -154,7 +159,7 @@ def _write_rows(root: str, name: str, arr: zarr.Array, lo: int, data: np.ndarray
             frames.append(frame)
             index[i] = at, len(frame)
             at += len(frame)
-        path = Path(root) / name / arr.metadata.encode_chunk_key((k, 0))
+        path = _chunk_file(root, name, arr, k)
         if not frames:
             path.unlink(missing_ok=True)
             continue
@@ -322,7 +327,7 @@ class Dataset:
         if zstd is None:
             arr[k] = union
             return
-        path = Path(self.path) / "shard_union" / arr.metadata.encode_chunk_key((k, 0))
+        path = _chunk_file(self.path, "shard_union", arr, k)
         row = np.asarray(union, arr.dtype)
         if not row.any():
             path.unlink(missing_ok=True)
