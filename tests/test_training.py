@@ -733,6 +733,26 @@ def test_study_trains_ours_beside_for_as_long(tmp_path):
     r = subprocess.run([*cmd[:cmd.index("kin")], "fc", *cmd[cmd.index("kin") + 1:]], capture_output=True,
                        text=True, timeout=900)
     assert r.returncode != 0 and "ours: 'kin' there vs 'fc' asked" in r.stderr
+    # the folder records what each model trains with, and a resume trains with that, not with a default
+    # changed since (here kin's lr, as if its default had been 0.004 when the folder began)
+    from training.compare import VARIANTS
+    from training.trainer import recipe
+
+    settings = json.loads((out / "study.json").read_text())
+    assert settings["recipes"] == {"paper": recipe(VARIANTS["paper"]), "kin": recipe(VARIANTS["kin"])}
+    assert f"- kin: loss bce, batch {VARIANTS['kin']['batch']}, lr {VARIANTS['kin']['lr']}," in text
+    settings["recipes"]["kin"]["lr"] = 0.004
+    (out / "study.json").write_text(json.dumps(settings))
+    shutil.rmtree(out / "runs" / "ur3-kin")
+    shutil.rmtree(out / "ur3-kin")
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=900).returncode == 0
+    assert load_checkpoint(out / "runs" / "ur3-kin" / "last.pt")["config"]["lr"] == 0.004
+    assert json.loads((out / "study.json").read_text())["recipes"]["kin"]["lr"] == 0.004
+    # an older folder without recipes records today's and goes on
+    del settings["recipes"]
+    (out / "study.json").write_text(json.dumps(settings))
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=900).returncode == 0
+    assert json.loads((out / "study.json").read_text())["recipes"]["kin"] == recipe(VARIANTS["kin"])
 
 
 def test_predictor_answers_what_training_fed_and_refuses_bad_motions(tiny_store, tmp_path):
@@ -937,7 +957,16 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     assert r.returncode != 0 and "max_minutes: 0.01 there vs 0.02 asked" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     # a larger size later, on a fresh machine (no store): its store has the same eval rows first,
-    # so only the new size trains and the report keeps the earlier ones beside it
+    # so only the new size trains and the report keeps the earlier ones beside it; it trains with the
+    # recipe the folder recorded (here as if the paper recipe's default lr had changed since: 0.005 there)
+    from training.compare import VARIANTS
+    from training.trainer import recipe
+
+    settings = json.loads((out / "study.json").read_text())
+    assert settings["recipes"] == {m: recipe(VARIANTS[m]) for m in ("paper", "rule")}
+    assert "queries" not in settings["recipes"]["rule"]  # the rule takes no training step: none drawn
+    settings["recipes"]["paper"]["lr"] = 0.005
+    (out / "study.json").write_text(json.dumps(settings))
     shutil.rmtree(out / "data")
     bigger = [*cmd[:cmd.index("--sizes") + 1], "32", *cmd[cmd.index("--sizes") + 3:]]
     r = subprocess.run(bigger, capture_output=True, text=True, timeout=900)
@@ -947,6 +976,9 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     assert len(big) == 40 and big.split()[1] == range(0, 8)
     np.testing.assert_array_equal(big.occupancy[:24], ds_rows)
     assert json.loads((out / "study.json").read_text())["sizes"] == [8, 16, 32]
+    assert load_checkpoint(out / "runs" / "paper-32" / "last.pt")["config"]["lr"] == 0.005
+    assert json.loads((out / "study.json").read_text())["recipes"]["paper"]["lr"] == 0.005
+    assert "- paper: loss mse, batch 100, lr 0.005, optimizer adam," in (out / "report.md").read_text()
     grown = (out / "report.md").read_text().split("Conservative operating point")[0]
     assert [r[1] for r in table_rows(grown) if r[0] == "paper"] == ["8", "16", "32"]
 

@@ -86,7 +86,7 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     """Build the store, train and evaluate every (model, size), write the report."""
     from .evaluate import evaluate
     from .study import ensure_store, held_settings, write_run_record
-    from .trainer import TrainConfig, train
+    from .trainer import TrainConfig, recipe, train
 
     cfg = replace(cfg, device=resolve_device(cfg.device))
     root, spec = cfg.root, cfg.spec()
@@ -101,6 +101,8 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     store = root / "data" / f"{cfg.robot}.zarr"
     if not _holds(store, spec):
         ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
+    # a model the folder ran already trains on with the recipe it recorded (a default changed since is not mixed in)
+    recipes = {m: ran.get("recipes", {}).get(m) or recipe(VARIANTS[m]) for m in cfg.models}
     for model in cfg.models:
         for n, tag in _runs(model, cfg.sizes):
             run, report = root / "runs" / tag, root / tag
@@ -108,12 +110,12 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
                 train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, train_samples=n,
                                   max_minutes=cfg.max_minutes, patience=cfg.patience, hidden=cfg.hidden,
                                   save_every=10, resume=(run / "last.pt").exists(), progress=cfg.progress,
-                                  **VARIANTS[model]))
+                                  **{**VARIANTS[model], **recipes[model]}))
             if not (report / "summary.json").exists():
                 evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
                 write_run_record(report, cfg.device, cfg.command)
             _keep_training(root, tag)
-            _record(root, cfg, ran, model)  # after every run: an interrupted study reports what finished
+            _record(root, cfg, ran, model, recipes[model])  # after every run: an interrupted study reports it
     return data_scale_report(root)
 
 
@@ -142,22 +144,13 @@ def _holds(store: Path, spec) -> bool:
             and have.spec.samples >= spec.samples)
 
 
-def _record(root: Path, cfg: DataScaleConfig, ran: dict, model: str) -> None:
-    """Add ``model``'s sizes (and its recipe) to ``study.json``, after the ones already there."""
+def _record(root: Path, cfg: DataScaleConfig, ran: dict, model: str, trained_with: dict) -> None:
+    """Add ``model``'s sizes (and the recipe it ``trained_with``) to ``study.json``, after the ones already there."""
     ran.update(cfg.settings())
     ran["models"] = list(dict.fromkeys([*ran.get("models", []), model]))
     ran["sizes"] = sorted({*ran.get("sizes", []), *cfg.sizes})
-    ran["recipes"] = {**ran.get("recipes", {}), model: _recipe(model)}
+    ran["recipes"] = {**ran.get("recipes", {}), model: trained_with}
     atomic_write_text(root / "study.json", json.dumps(ran, indent=1) + "\n")
-
-
-def _recipe(model: str) -> dict:
-    """What ``model`` trains with (its :data:`~training.compare.VARIANTS` entry, defaults filled)."""
-    from .trainer import TrainConfig
-
-    cfg = TrainConfig(dataset="-", **VARIANTS[model])
-    return {k: getattr(cfg, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
-                                         "warmup", "amp")}
 
 
 def _keep_training(root: Path, tag: str) -> None:
@@ -200,6 +193,8 @@ def _training_rate(log: Path) -> float | None:
 
 def data_scale_report(root) -> Path:
     """``report.md`` and ``f1_vs_size.png`` from the folder's evaluations alone."""
+    from .study import recipe_lines
+
     root = Path(root)
     s = json.loads((root / "study.json").read_text())
     rows = []
@@ -216,12 +211,11 @@ def data_scale_report(root) -> Path:
              f"epochs without a lower eval loss), scored on the same {s['eval_samples']:,} unseen samples.", ""]
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
-    lines += [f"- {m}: " + ("no training step: the model as built" if _untrained(m) else
-                            ", ".join(f"{k} {v}" for k, v in recipe.items()))
-              for m, recipe in s.get("recipes", {}).items()]
+    recipes = s.get("recipes", {})
+    lines += recipe_lines(recipes, {m for m in recipes if _untrained(m)})[:-1]
     lines += [f"- {m} trained in float32 on {d}: bfloat16 is not native there"
               for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off" and r["epochs"]
-                                  and s.get("recipes", {}).get(r["model"], {}).get("amp") == "bf16"})] + [""]
+                                  and recipes.get(r["model"], {}).get("amp") == "bf16"})] + [""]
     body = [[r["model"], "any" if r["size"] is None else f"{r['size']:,}", _num(r["epochs"], "d"), r["stopped"],
              _num(r["seconds"], ".0f"), _num(r["rate"] if r["epochs"] else None, ",.0f"),
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),

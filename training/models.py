@@ -68,7 +68,7 @@ BOX_PER_LINK = 4  # boxes per link in ``box``'s sweep (factory.kinematics.link_b
 BOX_LEGACY_PER_LINK = 1  # what a box checkpoint from before the boxes_per_link field took
 CACHE_FRACTION = 0.25  # of a GPU's free memory that box's kept sweeps may take (SweepCache)
 CACHE_CPU_BYTES = 1 << 30  # and on the CPU
-IMPLICIT_QUERIES = 4096  # voxels a training step asks implicit for, each sample its own
+IMPLICIT_QUERIES = 512  # voxels a training step asks implicit for, each sample its own (docs/figures/49)
 IMPLICIT_NEAR_SURFACE = 0.5  # of them drawn within a voxel of the sample's surface (the rest uniform)
 IMPLICIT_SAMPLES_PER_PERIOD = 4  # voxels of the training grid per period of its finest Fourier feature, per axis
 REACH_SCALE = 4.0  # training voxels: implicit's mesh distances enter as d / this, clamped to [-1, 2]
@@ -79,7 +79,7 @@ REACH_CAP = 2.0 * REACH_SCALE
 IMPLICIT_REACH_POSES = 65  # poses a motion implicit measures its reach at, at most the store's (keypoints: --poses)
 PRIOR_SLOPE = 4.0  # implicit's prior logit per training voxel of reach, at initialisation
 PRIOR_THRESHOLDS = {"overlap": 0.7, "center": 0.0}  # its reach (voxels) at logit 0, at initialisation
-IMPLICIT_CHUNK = 1 << 24  # activations (batch x voxels x width) one decoder pass may hold in prediction
+IMPLICIT_CHUNK = 1 << 26  # activations (batch x voxels x width) a decoder pass may hold in prediction (docs/figures/51)
 
 
 def _mlp(sizes, final_relu=True):

@@ -31,14 +31,16 @@ from factory.files import atomic_write_text
 from .options import STUDIES, VARIANTS
 
 __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report", "study_folders",
-           "index_reports"]
+           "index_reports", "recipe_lines"]
 
 
 @dataclass(frozen=True)
 class StudyConfig:
     """One study's settings. Everything but ``robots``, ``device``, ``workers``, ``jobs``,
-    ``cuda_graph``, ``command`` and ``progress`` decides its results and is recorded in ``<out>/study.json``: a
-    rerun over the folder with other settings is refused (nothing finished is touched)."""
+    ``cuda_graph``, ``command``, ``progress`` and ``recipes`` decides its results and is recorded in
+    ``<out>/study.json``: a rerun over the folder with other settings is refused (nothing finished is
+    touched). ``recipes`` (``{variant: recipe}``, :func:`~training.trainer.recipe`) are what ``model``
+    and ``ours`` train with: the folder's, recorded when it began (None: today's defaults)."""
 
     study: str
     samples: int = 100_000
@@ -58,6 +60,7 @@ class StudyConfig:
     cuda_graph: bool = False       # training steps replayed from CUDA graphs where they can be (the same arithmetic)
     command: str = ""
     progress: bool = True
+    recipes: dict | None = None
 
     def __post_init__(self):
         if self.study not in STUDIES:
@@ -114,13 +117,23 @@ def held_settings(path: Path, want: dict, what: str, accumulated=()) -> dict:
     return have
 
 
-def _check_settings(cfg: StudyConfig) -> None:
-    """Refuse a folder made with other settings; record them in a new one."""
+def _check_settings(cfg: StudyConfig) -> dict:
+    """Refuse a folder made with other settings; record them in a new one, with the recipes its
+    models train with (a folder without them records today's). Returns the folder's recipes."""
+    from .trainer import recipe
+
     path, want = cfg.root / "study.json", cfg.settings()
-    if held_settings(path, want, "a study"):
-        return
-    cfg.root.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(want, indent=1) + "\n")
+    have = held_settings(path, want, "a study", accumulated=("recipes",))
+    recipes = {m: (have.get("recipes") or {}).get(m) or recipe(VARIANTS[m]) for m in (cfg.model, cfg.ours) if m}
+    if have.get("recipes") != recipes:
+        cfg.root.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps({**(have or want), "recipes": recipes}, indent=1) + "\n")
+    return recipes
+
+
+def _variant(cfg: StudyConfig, name: str) -> dict:
+    """The training arguments of variant ``name`` in this study: its entry, under the folder's recipe."""
+    return {**VARIANTS[name], **(cfg.recipes or {}).get(name, {})}
 
 
 def run_robot(cfg: StudyConfig, name: str) -> str:
@@ -141,7 +154,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device,
                           patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
                           hidden=cfg.hidden, resume=(run / "last.pt").exists(), save_every=10,
-                          progress=cfg.progress, cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.model]))
+                          progress=cfg.progress, cuda_graph=cfg.cuda_graph, **_variant(cfg, cfg.model)))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
@@ -163,7 +176,7 @@ def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, patience=cfg.patience,
                           epochs=cfg.epochs, max_minutes=seconds / 60, hidden=cfg.hidden,
                           resume=(run / "last.pt").exists(), save_every=10, progress=cfg.progress,
-                          cuda_graph=cfg.cuda_graph, **VARIANTS[cfg.ours]))
+                          cuda_graph=cfg.cuda_graph, **_variant(cfg, cfg.ours)))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
@@ -206,7 +219,7 @@ def run_study(cfg: StudyConfig) -> dict:
     sawyer-sized training nearly fills it, and jobs sharing a card stretch the seconds each
     training reports (``--ours`` trains for those seconds)."""
     cfg = replace(cfg, device=resolve_device(cfg.device))
-    _check_settings(cfg)
+    cfg = replace(cfg, recipes=_check_settings(cfg))
     names = list(cfg.robots or STUDIES[cfg.study])
     (cfg.root / "data").mkdir(parents=True, exist_ok=True)
     # each robot of the folder evaluated earlier beside other jobs (asked for now or not), while the card is idle
@@ -511,6 +524,7 @@ def study_report(root) -> Path:
     lines = [f"# Study: {study}", "", _settings_line(settings), ""]
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
+    lines += recipe_lines(settings.get("recipes") or {})
     lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), ""]
     lines += _shared_timing_line({n: root / n for n in rows})
     lines += _ours_lines(root, settings, rows)
@@ -566,6 +580,14 @@ def _ours_lines(root: Path, settings: dict, rows: dict, link: str = "") -> list[
     if missing:  # the study's model finished there, ours not yet
         head += [f"{ours} not yet run beside {model} on: {', '.join(missing)}.", ""]
     return head
+
+
+def recipe_lines(recipes: dict, untrained=()) -> list[str]:
+    """A line per model of what it trains with (``recipes``: ``{model: recipe}``, as ``study.json``
+    records them; ``untrained``: those that take no training step), and a blank one after; none without."""
+    lines = [f"- {m}: " + ("no training step: the model as built" if m in untrained else
+                            ", ".join(f"{k} {v}" for k, v in r.items())) for m, r in recipes.items()]
+    return lines + [""] if lines else []
 
 
 def _settings_line(s: dict) -> str:

@@ -51,7 +51,8 @@ from .models import (
 )
 from .options import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
 
-__all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp"]
+__all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp",
+           "recipe", "RECIPE_KEYS"]
 
 log = logging.getLogger(__name__)
 
@@ -171,6 +172,22 @@ class TrainConfig:
                                               "seed", "pos_weight", "hidden")}
         key.update({k: getattr(self, k) for k, default in _LATER_KEYS.items() if getattr(self, k) != default})
         return key
+
+
+#: what a training learns with, of a recipe (a :data:`~training.options.VARIANTS` entry) and the defaults
+#: it leaves: what a study records in its folder and keeps when it resumes, so that a default changed
+#: later does not mix two recipes in one study
+RECIPE_KEYS = ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule", "warmup", "amp", "queries",
+               "near_surface")
+
+
+def recipe(variant: dict) -> dict:
+    """``variant``'s :data:`RECIPE_KEYS` with the defaults filled in (those a model does not take
+    left out, and an untrained one's training-step draws)."""
+    cfg = TrainConfig(dataset="-", **variant)
+    untrained = cfg.epochs == 0
+    return {k: getattr(cfg, k) for k in RECIPE_KEYS
+            if getattr(cfg, k) is not None and not (untrained and k in ("queries", "near_surface"))}
 
 
 def set_tf32(enabled: bool) -> tuple[bool, bool]:
