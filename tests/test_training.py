@@ -274,6 +274,34 @@ def test_best_checkpoint_holds_the_best_epochs_parameters(tiny_store, tmp_path):
     last = load_checkpoint(tmp_path / "b" / "last.pt")
     assert last["epoch"] == 9 and "optimizer_state" in last
 
+@pytest.mark.parametrize("in_memory", ["yes", "no"])
+def test_eval_loss_takes_the_first_eval_rows(tiny_store, tmp_path, in_memory):
+    """``eval_rows``: each epoch's eval loss is the loss over the eval split's first N rows (the
+    store's own, recomputed here from the run's last parameters), the whole split with 0 or with
+    N at least its size; a negative N is refused in one line."""
+    from training.trainer import EVAL_ROWS
+
+    ds = open_dataset(tiny_store)
+    rows = ds.split()[1]  # 12 eval rows, in store order
+    ((x_all, y_all, at),) = DeviceSplit(tiny_store, "eval", "cpu").batches(len(rows))
+    assert at.tolist() == list(rows)
+    assert torch.equal(y_all, unpack_bits_torch(torch.as_tensor(ds.rows("occupancy", rows.start, rows.stop)),
+                                                math.prod(ds.grid_shape)))
+    for eval_rows, n in ((5, 5), (0, 12), (40, 12)):
+        run = tmp_path / f"{in_memory}-{eval_rows}"
+        s = train(TrainConfig(dataset=tiny_store, out=str(run), epochs=2, eval_rows=eval_rows, in_memory=in_memory,
+                              **SMALL))
+        model = build_model("paper", 2, (12, 12, 8), SMALL["hidden"])
+        model.load_state_dict(load_checkpoint(run / "last.pt")["model_state"])
+        with torch.no_grad():
+            want = float(torch.nn.functional.mse_loss(model(x_all[:n]), y_all[:n]))
+        logged = [float(r["eval_loss"]) for r in csv.DictReader(open(run / "log.csv"))]
+        assert s["last_epoch"] == 1 and logged[-1] == pytest.approx(want, rel=1e-5), (eval_rows, logged, want)
+    assert TrainConfig(dataset=tiny_store).eval_rows == EVAL_ROWS == 10_000
+    with pytest.raises(ValueError, match=r"Expected --eval-rows >= 0 \(0: the whole eval split\). Got -1"):
+        TrainConfig(dataset=tiny_store, eval_rows=-1)
+
+
 def test_resume_equals_uninterrupted(tiny_store, tmp_path):
     full = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "full"), epochs=6, **SMALL))
     part = train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "part"), epochs=3, **SMALL))
@@ -387,12 +415,13 @@ def test_cli_recipe_with_flags_winning(tiny_store, tmp_path):
     import sys
 
     r = subprocess.run([sys.executable, "-m", "factory", "train", tiny_store, "--recipe", "fc", "--batch", "4",
-                        "--epochs", "1", "--hidden", "8", "--device", "cpu", "--no-progress",
+                        "--epochs", "1", "--hidden", "8", "--device", "cpu", "--no-progress", "--eval-rows", "0",
                         "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     got = load_checkpoint(tmp_path / "r" / "last.pt")["config"]
     assert (got["model"], got["batch"], got["loss"], got["optimizer"], got["schedule"], got["amp"]) == \
         ("fc", 4, "bce", "adamw", "cosine", "bf16")
+    assert got["eval_rows"] is None  # 0: the whole eval split
 
 
 def test_compare_writes_one_row_per_model_and_regenerates(tiny_store, tmp_path):

@@ -16,7 +16,7 @@ def _cmd_train(a):
     recipe = VARIANTS[a.recipe] if a.recipe else {}
     given = {k: getattr(a, k) for k in ("loss", "batch", "lr", "optimizer", "weight_decay", "schedule",
                                         "warmup", "decay_epochs", "amp", "poses", "boxes_per_link", "queries",
-                                        "near_surface", "epochs")
+                                        "near_surface", "epochs", "eval_rows")
              if getattr(a, k) is not None}
     model = a.model or recipe.get("model", "paper")
     name = a.model or a.recipe or model  # the default folder: runs/<store>-<model, or the recipe's name>
@@ -240,7 +240,11 @@ def _add_model_shape(t) -> None:
                    help="box: boxes per link in its sweep, slabs of the link's box shrunk to its surface "
                         "(default: 4; more: tighter, slower)")
     t.add_argument("--queries", type=int, default=None,
-                   help="implicit: voxels a training step asks of each sample (default: 4096)")
+                   help="implicit: voxels a training step asks of each sample (default: 512)")
+    t.add_argument("--eval-rows", type=int, default=None,
+                   help="rows of the eval split whose loss each epoch takes (early stop, the best epoch): its "
+                        "first N (default: 10000, the paper's 100k stores' whole split; 0: all of it); "
+                        "factory evaluate scores the whole split")
     t.add_argument("--near-surface", type=float, default=None,
                    help="implicit: the fraction of those drawn within a voxel of the sample's surface, "
                         "the rest uniform over the grid (default: 0.5)")

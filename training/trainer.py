@@ -56,11 +56,15 @@ __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError
 
 log = logging.getLogger(__name__)
 
+#: rows of the eval split each epoch's eval loss takes by default (its first ones): the whole split of the
+#: paper's 100k stores; a 1M store's 100k would cost implicit ~20 s an epoch on an H100
+EVAL_ROWS = 10_000
+
 # Fields added after the first checkpoints: in a run's model key only when not at their default,
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
                "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None,
-               "boxes_per_link": None, "queries": None, "near_surface": None}
+               "boxes_per_link": None, "queries": None, "near_surface": None, "eval_rows": EVAL_ROWS}
 
 
 def _stored_key(key: dict) -> dict:
@@ -101,6 +105,7 @@ class TrainConfig:
     near_surface: float | None = None  # implicit: of them, drawn by the surface (None: IMPLICIT_NEAR_SURFACE)
     save_every: int = 1             # write last.pt (and best.pt, if it changed) every this many epochs
     train_samples: int | None = None  # train on the first N of the train split (None: all of it)
+    eval_rows: int | None = EVAL_ROWS  # each epoch's eval loss on the first N of the eval split (None or 0: all)
     pos_weight: float = 20.0        # for loss=conservative: weight of on voxels in BCE
     optimizer: str = "adam"         # adam (the paper's) | adamw (decoupled weight decay)
     weight_decay: float = 0.0
@@ -161,6 +166,10 @@ class TrainConfig:
         for name in ("patience", "batch"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"Expected --{name} > 0. Got {getattr(self, name)}")
+        if self.eval_rows is not None and self.eval_rows < 0:
+            raise ValueError(f"Expected --eval-rows >= 0 (0: the whole eval split). Got {self.eval_rows}")
+        if self.eval_rows == 0:
+            object.__setattr__(self, "eval_rows", None)
         if self.train_samples is not None and self.train_samples < 1:
             raise ValueError(f"Expected train_samples >= 1 (or None: the whole train split). Got {self.train_samples}")
         object.__setattr__(self, "betas", tuple(self.betas))
@@ -421,14 +430,18 @@ class Batches:
 
 
 def make_batches(cfg: TrainConfig, device) -> Batches:
-    n = None if cfg.train_samples is None else cfg.train_samples + len(open_for_training(cfg.dataset).split()[1])
+    ds = open_for_training(cfg.dataset)
+    n_eval = len(ds.split()[1])
+    eval_limit = cfg.eval_rows if cfg.eval_rows is not None and cfg.eval_rows < n_eval else None
+    n = None if cfg.train_samples is None and eval_limit is None else (
+        (cfg.train_samples or len(ds.split()[0])) + (eval_limit or n_eval))
     in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device, samples=n))
     if in_memory:
         tr = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed, limit=cfg.train_samples)
-        ev = DeviceSplit(cfg.dataset, "eval", device, seed=cfg.seed)
+        ev = DeviceSplit(cfg.dataset, "eval", device, seed=cfg.seed, limit=eval_limit)
         return Batches(lambda epoch: tr.batches(cfg.batch, epoch), lambda: ev.batches(cfg.batch), len(tr), True)
     stream = StoreStream(cfg.dataset, "train", seed=cfg.seed, limit=cfg.train_samples)
-    evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False)
+    evals = StoreStream(cfg.dataset, "eval", seed=cfg.seed, shuffle=False, limit=eval_limit)
 
     def train_batches(epoch):
         stream.set_epoch(epoch)
