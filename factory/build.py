@@ -398,8 +398,59 @@ def _writer_init(out: str) -> None:
     _WORKER.update(ds=open_dataset(out, mode="r+"))
 
 
-def _write_in_worker(k: int, c0, c1, packed, record: dict) -> dict:
-    return _WORKER["ds"].write_shard(k, c0, c1, packed, record)
+def _write_in_worker(k: int, slot: tuple, record: dict) -> dict:
+    """Write shard ``k`` from its rows in the builder's shared memory (``slot``: :meth:`_ShardSlots.put`'s)."""
+    from multiprocessing import shared_memory
+
+    import numpy as np
+
+    name, arrays = slot
+    shm = _WORKER.get("shm")
+    if shm is None or shm.name != name:  # attached once (the builder makes one; it unlinks it)
+        shm = _WORKER["shm"] = shared_memory.SharedMemory(name=name)
+    c0, c1, packed = (np.ndarray(shape, dtype, shm.buf, offset=at) for at, shape, dtype in arrays)
+    try:
+        return _WORKER["ds"].write_shard(k, c0, c1, packed, record)
+    finally:
+        del c0, c1, packed  # no view outlives the write: the slot is the builder's again
+
+
+class _ShardSlots:
+    """Where a shard's rows (c0, c1, packed) go to a writer process: ``count`` slots of one
+    shard's bytes in shared memory, made with the first shard (its rows' sizes) and unlinked by
+    :meth:`close`. A pickled shard through the pool's pipe moved ~200 MB/s (~11 ms a 1,000-sample
+    sawyer shard: ~90k samples/s whatever the writer count, below a GPU's rate); a copy here takes
+    a fraction of a millisecond."""
+
+    def __init__(self, count: int, rows: int):
+        self.count, self.rows, self.shm, self.free = int(count), int(rows), None, list(range(count))
+
+    def put(self, arrays) -> tuple[int, tuple]:
+        """A free slot holding ``arrays`` (rows of at most ``rows``): ``(slot, (name, layout))``."""
+        from multiprocessing import shared_memory
+
+        import numpy as np
+
+        arrays = [np.ascontiguousarray(a) for a in arrays]
+        if self.shm is None:
+            self.size = sum(self.rows * a[0].nbytes for a in arrays)
+            self.shm = shared_memory.SharedMemory(create=True, size=max(1, self.count * self.size))
+        slot, layout = self.free.pop(), []
+        at = slot * self.size
+        for a in arrays:
+            np.ndarray(a.shape, a.dtype, self.shm.buf, offset=at)[...] = a
+            layout.append((at, a.shape, a.dtype.str))
+            at += a.nbytes
+        return slot, (self.shm.name, tuple(layout))
+
+    def release(self, slot: int) -> None:
+        self.free.append(slot)
+
+    def close(self) -> None:
+        if self.shm is not None:
+            self.shm.close()
+            self.shm.unlink()
+            self.shm = None
 
 
 def _writer_pool(out: str, writers: int):
@@ -428,8 +479,25 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
 
     # the writers start first: their processes' start-up overlaps the generator's (kernels, meshes)
     pool, waiting = _writer_pool(ds.path, writers)
-    write = ds.write_shard if writers == 0 else _write_in_worker
-    with pool:
+    slots = _ShardSlots(waiting, spec.shard_size) if writers else None
+
+    def submit(k, rows, rec):  # a future, and the slot it holds (None: threads take the rows themselves)
+        if slots is None:
+            return pool.submit(ds.write_shard, k, *rows, rec), None
+        slot, where = slots.put(rows)
+        return pool.submit(_write_in_worker, k, where, rec), slot
+
+    def settle(finished) -> int:
+        for f in finished:
+            held = pending.pop(f)
+            if held is not None:
+                slots.release(held)
+        return _collect(finished)
+
+    pending = {}  # future -> its slot
+    with contextlib.ExitStack() as cleanup, pool:
+        if slots is not None:
+            cleanup.callback(slots.close)  # after the pool's shutdown: no writer reads it any more
         gen = Generator(spec, device)
         # compute on the device in this thread; compress and write in the pool, one shard each
         groups = _shard_groups(spec, todo, gen.batch)
@@ -438,7 +506,6 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         # this thread hands the last run to the writers
         results = _ahead(gen.compute_runs(runs, progress))
         with contextlib.closing(results):
-            pending = set()
             for group, (start, count) in zip(groups, runs):
                 end = start + count
                 if stop["now"]:
@@ -452,12 +519,11 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
                     a, b = spec.shard_range(k)
                     rec = _record(gen, b - a, seconds * (b - a) / (end - start))
                     while len(pending) >= waiting:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        done += _collect(finished)
+                        done += settle(wait(pending, return_when=FIRST_COMPLETED)[0])
                     part = slice(a - start, b - start)
-                    pending.add(pool.submit(write, k, c0[part], c1[part], packed[part], rec))
-            finished, _ = wait(pending)
-            done += _collect(finished)
+                    future, slot = submit(k, (c0[part], c1[part], packed[part]), rec)
+                    pending[future] = slot
+            done += settle(wait(pending)[0])
     return done
 
 

@@ -289,14 +289,19 @@ def test_same_command_twice_same_bytes(reference, tmp_path):
 
 
 def test_writer_processes_write_the_same_bytes(reference, tmp_path):
-    """Shards written by writer processes (a GPU build's default) are the same files, and the
-    same completion checksums, as those written by the builder's threads."""
+    """Shards written by writer processes (a GPU build's default; the rows reach them through
+    shared memory) are the same files, and the same completion checksums, as those written by
+    the builder's threads; no shared memory is left behind."""
     from factory.build import default_writers
 
     assert default_writers("cpu") == 0 and default_writers("cuda:0") == max(0, min(8, (os.cpu_count() or 1) - 2))
+    shm = Path("/dev/shm")
+    before = set(os.listdir(shm)) if shm.is_dir() else set()
     other = build(_spec(), str(tmp_path / "w.zarr"), device="cpu", writers=2, progress=False)
 
     assert _store_files(other.path) == _store_files(reference.path)
+    if shm.is_dir():
+        assert not {n for n in set(os.listdir(shm)) - before if n.startswith("psm_")}
     sums = [{k: r["sha256"] for k, r in ds.records().items()} for ds in (other, reference)]
     assert sums[0] == sums[1] and len(sums[0]) == 3
     with pytest.raises(ValueError, match="--writers >= 0"):
