@@ -107,11 +107,23 @@ class Keypoints:
         return self._robots[device]
 
     @torch.no_grad()
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+    def __call__(self, x: torch.Tensor, anchored: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, features)``: the keypoints of motions ``x``; from their links' anchor frames at
+        the keypoints' poses where given (``anchored``: ``(B * poses, L, 4, 4)``, FoldedFK.anchored's:
+        one FK shared, :meth:`every`)."""
         _, fk, centre, half, _, _ = self._on(x.device)
         with torch.autocast(x.device.type, enabled=False):
-            pts = fk.points(self.path(x))  # (B * K, L, 8, 3)
+            pts = fk.points(self.path(x) if anchored is None else None, anchored)  # (B * K, L, 8, 3)
             return ((pts - centre) / half).reshape(x.shape[0], -1)
+
+    def every(self, poses: int) -> int | None:
+        """``s`` where the keypoints' poses are every s-th of ``poses`` evenly spaced ones (the same
+        interpolation, bit for bit: dyadic fractions of a straight joint-space line), else None
+        (the closed loop's poses come from IK, step by step)."""
+        if self._cpu.spec.kind == "cl" or (poses - 1) % (self.poses - 1):
+            return None
+        s = (poses - 1) // (self.poses - 1)
+        return s if s & (s - 1) == 0 and (self.poses - 1) & (self.poses - 2) == 0 else None
 
     def path(self, x: torch.Tensor, poses: int | None = None) -> torch.Tensor:
         """``(B * poses, dof)`` float32: ``poses`` (default: the keypoints') evenly spaced poses of
@@ -180,19 +192,23 @@ class BoxPoses:
         return self._fields[str(device)]
 
     @torch.no_grad()
-    def __call__(self, x: torch.Tensor):
+    def __call__(self, x: torch.Tensor, frames: bool = False):
+        """The boxes of motions ``x``; with ``frames``, also the links' anchor frames at the poses
+        (``(B * poses, L, 4, 4)``, FoldedFK.anchored's: what :class:`Keypoints` takes)."""
         if x.device not in self._on:
             self._on[x.device] = self._centre.to(x.device), self._half.to(x.device)
         centre, half = self._on[x.device]
         _, fk, origin, _, _, _ = self.keypoints._on(x.device)  # origin: the grid's centre, metres
         with torch.autocast(x.device.type, enabled=False):
-            T = fk(self.keypoints.path(x, self.poses))  # link poses (N, L, 4, 4): one FK
+            anchored = fk.anchored(self.keypoints.path(x, self.poses))
+            T = fk(None, anchored)  # link poses (N, L, 4, 4): one FK
             R = T[..., None, :3, :3]
             world = (R @ centre[..., None]).squeeze(-1) + T[..., None, :3, 3]  # (N, L, per_link, 3)
             shape = (len(x), self.poses, self.boxes)
-            return (((world - origin) / self._voxel).reshape(*shape, 3),
-                    R.transpose(-1, -2).expand(*R.shape[:2], self.per_link, 3, 3).reshape(*shape, 3, 3),
-                    half.expand(*shape, 3))
+            boxes = (((world - origin) / self._voxel).reshape(*shape, 3),
+                     R.transpose(-1, -2).expand(*R.shape[:2], self.per_link, 3, 3).reshape(*shape, 3, 3),
+                     half.expand(*shape, 3))
+            return (boxes, anchored) if frames else boxes
 
 
 @torch.no_grad()

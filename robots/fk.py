@@ -127,11 +127,17 @@ class FoldedFK:
                     F[k + 1] = out[:, i]
         return torch.stack(F, 1)
 
-    def __call__(self, q: torch.Tensor) -> torch.Tensor:
-        """World poses of the geometry links: ``(N, dof)`` -> ``(N, L, 4, 4)``."""
-        return self.frames(q).index_select(1, self.link_anchor) @ self.c["link_fixed"]
+    def anchored(self, q: torch.Tensor) -> torch.Tensor:
+        """Each geometry link's anchor frame (its nearest movable joint's): ``(N, dof)`` -> ``(N, L, 4, 4)``."""
+        return self.frames(q).index_select(1, self.link_anchor)
 
-    def points(self, q: torch.Tensor) -> torch.Tensor:
-        """World positions of the points given at construction: ``(N, dof)`` -> ``(N, L, P, 3)``."""
-        F = self.frames(q).index_select(1, self.link_anchor)  # (N, L, 4, 4)
+    def __call__(self, q: torch.Tensor, anchored: torch.Tensor | None = None) -> torch.Tensor:
+        """World poses of the geometry links: ``(N, dof)`` -> ``(N, L, 4, 4)``, as link_poses (from
+        ``anchored``, :meth:`anchored`'s, where given)."""
+        return (self.anchored(q) if anchored is None else anchored) @ self.c["link_fixed"]
+
+    def points(self, q: torch.Tensor | None, anchored: torch.Tensor | None = None) -> torch.Tensor:
+        """World positions of the points given at construction: ``(N, dof)`` -> ``(N, L, P, 3)``
+        (from ``anchored``, :meth:`anchored`'s, where given)."""
+        F = self.anchored(q) if anchored is None else anchored  # (N, L, 4, 4)
         return self.c["points"] @ F[..., :3, :3].transpose(-1, -2) + F[..., None, :3, 3]

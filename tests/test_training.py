@@ -1122,6 +1122,25 @@ def test_box_model_is_zero_outside_the_box_sweep(tiny_store, tmp_path):
     assert (out[~inside] == OUTSIDE).all() and (p[~inside] == 0).all() and (p[inside] > 0).all()
 
 
+@pytest.mark.parametrize("poses, every", [(3, 4), (5, 2), (9, 1), (4, None), (7, None)])
+def test_implicit_takes_keypoints_and_boxes_from_one_fk(tiny_store, poses, every):
+    """Where the keypoints' poses are every s-th of the boxes' (the store's 9 here; s a power of
+    two: the same dyadic fractions of the joint-space line), implicit runs one FK for both, and
+    its keypoints and boxes are those of an FK each, bit for bit; where they do not nest, one each."""
+    ds = open_dataset(tiny_store)
+    torch.manual_seed(0)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec, poses=poses).eval()
+    assert model.boxes.poses == 9 and model.keypoints.every(model.boxes.poses) == every
+    x = torch.rand(7, 2 * ds.robot.dof) * 2 - 1
+    kp, boxes = model._kinematics(x)
+    assert torch.equal(kp, model.keypoints(x))
+    assert all(torch.equal(a, b) for a, b in zip(boxes, model.boxes(x)))
+    # the keypoints are the link boxes' corners at the keypoints' own poses
+    corners = model.keypoints._fk.points(model.keypoints.path(x))
+    centre, half = model.keypoints._on(x.device)[2:4]
+    assert torch.equal(kp, ((corners - centre) / half).reshape(len(x), -1))
+
+
 def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store):
     """implicit: all voxels equal every voxel queried, a query set equals those columns, and a
     grid that is a block of the training grid (same voxel, origin whole voxels in) answers what

@@ -297,12 +297,21 @@ class Implicit(nn.Module):
         return tuple(torch.empty_like(r).scatter_(1, back, r) for r in field_reach(boxes[0], boxes[1], near, fields,
                                                                                     travel, cap=cap))
 
+    def _kinematics(self, x):
+        """``(keypoints, boxes)`` of motions ``x``: one FK for both where the keypoints' poses are
+        among the boxes' (every s-th), else one each."""
+        every = self.keypoints.every(self.boxes.poses)
+        if every is None:
+            return self.keypoints(x), self.boxes(x)
+        boxes, anchored = self.boxes(x, frames=True)
+        anchored = anchored.unflatten(0, (len(x), self.boxes.poses))[:, ::every].flatten(0, 1)
+        return self.keypoints(x, anchored.contiguous()), boxes
+
     def forward(self, x, queries=None):
         from factory.kinematics import box_travel
 
-        kp = self.keypoints(x)
+        kp, boxes = self._kinematics(x)
         code = self.encoder(torch.cat([x, kp.to(x.dtype)], dim=1))  # (B, width)
-        boxes = self.boxes(x)
         travel = box_travel(*boxes)
         points = self.points if queries is None else self.points[queries]  # (Q, 3), or (B, Q, 3): a sample's own
         # chunks bound prediction's memory; in training autograd keeps every chunk's activations anyway
