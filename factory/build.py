@@ -423,7 +423,8 @@ class _ShardSlots:
     GPU build); a copy here takes a fraction of a millisecond (the same hand-off: ~3M samples/s)."""
 
     def __init__(self, count: int, rows: int):
-        self.count, self.rows, self.shm, self.free = int(count), int(rows), None, list(range(count))
+        self.count, self.rows, self.free = int(count), int(rows), list(range(count))
+        self.shm, self.size = None, 0  # made, and a slot's bytes set, with the first shard
 
     def put(self, arrays) -> tuple[int, tuple]:
         """A free slot holding ``arrays`` (rows of at most ``rows``): ``(slot, (name, layout))``."""

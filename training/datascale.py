@@ -85,8 +85,8 @@ class DataScaleConfig:
 def run_data_scale(cfg: DataScaleConfig) -> Path:
     """Build the store, train and evaluate every (model, size), write the report."""
     from .evaluate import evaluate
-    from .study import ensure_store, held_settings, write_run_record
-    from .trainer import TrainConfig, recipe, train
+    from .study import ensure_store, held_recipes, held_settings, variant_args, write_run_record
+    from .trainer import TrainConfig, train
 
     cfg = replace(cfg, device=resolve_device(cfg.device))
     root, spec = cfg.root, cfg.spec()
@@ -102,7 +102,7 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
     if not _holds(store, spec):
         ensure_store(store, spec, device=cfg.device, progress=cfg.progress)
     # a model the folder ran already trains on with the recipe it recorded (a default changed since is not mixed in)
-    recipes = {m: ran.get("recipes", {}).get(m) or recipe(VARIANTS[m]) for m in cfg.models}
+    recipes = held_recipes(ran.get("recipes"), cfg.models)
     for model in cfg.models:
         for n, tag in _runs(model, cfg.sizes):
             run, report = root / "runs" / tag, root / tag
@@ -110,7 +110,7 @@ def run_data_scale(cfg: DataScaleConfig) -> Path:
                 train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, train_samples=n,
                                   max_minutes=cfg.max_minutes, patience=cfg.patience, hidden=cfg.hidden,
                                   save_every=10, resume=(run / "last.pt").exists(), progress=cfg.progress,
-                                  **{**VARIANTS[model], **recipes[model]}))
+                                  **variant_args(model, recipes)))
             if not (report / "summary.json").exists():
                 evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
                 write_run_record(report, cfg.device, cfg.command)
@@ -212,7 +212,7 @@ def data_scale_report(root) -> Path:
     lines += sorted({f"Command: `{r['command']}`, card {r.get('card', '-')}, commit `{r.get('commit', '-')}`  "
                      for r in rows if r.get("command")}) + [""]
     recipes = s.get("recipes", {})
-    lines += recipe_lines(recipes, {m for m in recipes if _untrained(m)})[:-1]
+    lines += recipe_lines(recipes, {m for m in recipes if _untrained(m)})
     lines += [f"- {m} trained in float32 on {d}: bfloat16 is not native there"
               for m, d in sorted({(r["model"], r["device"]) for r in rows if r.get("amp") == "off" and r["epochs"]
                                   and recipes.get(r["model"], {}).get("amp") == "bf16"})] + [""]

@@ -31,7 +31,7 @@ from factory.files import atomic_write_text
 from .options import STUDIES, VARIANTS
 
 __all__ = ["STUDIES", "StudyConfig", "run_study", "run_robot", "study_report", "combined_report", "study_folders",
-           "index_reports", "recipe_lines"]
+           "index_reports", "recipe_lines", "held_recipes", "variant_args"]
 
 
 @dataclass(frozen=True)
@@ -120,20 +120,26 @@ def held_settings(path: Path, want: dict, what: str, accumulated=()) -> dict:
 def _check_settings(cfg: StudyConfig) -> dict:
     """Refuse a folder made with other settings; record them in a new one, with the recipes its
     models train with (a folder without them records today's). Returns the folder's recipes."""
-    from .trainer import recipe
-
     path, want = cfg.root / "study.json", cfg.settings()
     have = held_settings(path, want, "a study", accumulated=("recipes",))
-    recipes = {m: (have.get("recipes") or {}).get(m) or recipe(VARIANTS[m]) for m in (cfg.model, cfg.ours) if m}
+    recipes = held_recipes(have.get("recipes"), [m for m in (cfg.model, cfg.ours) if m])
     if have.get("recipes") != recipes:
         cfg.root.mkdir(parents=True, exist_ok=True)
         atomic_write_text(path, json.dumps({**(have or want), "recipes": recipes}, indent=1) + "\n")
     return recipes
 
 
-def _variant(cfg: StudyConfig, name: str) -> dict:
-    """The training arguments of variant ``name`` in this study: its entry, under the folder's recipe."""
-    return {**VARIANTS[name], **(cfg.recipes or {}).get(name, {})}
+def held_recipes(recorded: dict | None, models) -> dict:
+    """``{model: recipe}`` of ``models``: the recipe a study folder ``recorded`` for it, or today's
+    (:func:`~training.trainer.recipe`) for one it has none of."""
+    from .trainer import recipe
+
+    return {m: (recorded or {}).get(m) or recipe(VARIANTS[m]) for m in models}
+
+
+def variant_args(name: str, recipes: dict | None) -> dict:
+    """The training arguments of variant ``name``: its :data:`VARIANTS` entry under its recipe in ``recipes``."""
+    return {**VARIANTS[name], **(recipes or {}).get(name, {})}
 
 
 def run_robot(cfg: StudyConfig, name: str) -> str:
@@ -154,7 +160,7 @@ def run_robot(cfg: StudyConfig, name: str) -> str:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device,
                           patience=cfg.patience, epochs=cfg.epochs, max_minutes=cfg.max_minutes,
                           hidden=cfg.hidden, resume=(run / "last.pt").exists(), save_every=10,
-                          progress=cfg.progress, cuda_graph=cfg.cuda_graph, **_variant(cfg, cfg.model)))
+                          progress=cfg.progress, cuda_graph=cfg.cuda_graph, **variant_args(cfg.model, cfg.recipes)))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
@@ -176,7 +182,7 @@ def _run_ours(cfg: StudyConfig, name: str, store: Path) -> None:
         train(TrainConfig(dataset=str(store), out=str(run), device=cfg.device, patience=cfg.patience,
                           epochs=cfg.epochs, max_minutes=seconds / 60, hidden=cfg.hidden,
                           resume=(run / "last.pt").exists(), save_every=10, progress=cfg.progress,
-                          cuda_graph=cfg.cuda_graph, **_variant(cfg, cfg.ours)))
+                          cuda_graph=cfg.cuda_graph, **variant_args(cfg.ours, cfg.recipes)))
     if not (report / "summary.json").exists():
         evaluate(str(run), str(store), out=str(report), device=cfg.device, progress=cfg.progress)
         write_run_record(report, cfg.device, cfg.command or f"factory study {cfg.study}", cfg.jobs)
@@ -524,7 +530,8 @@ def study_report(root) -> Path:
     lines = [f"# Study: {study}", "", _settings_line(settings), ""]
     lines += [f"Command: `{c}`  " for c in commands]
     lines += ([f"Not yet run: {', '.join(missing)}.", ""] if missing else [""])
-    lines += recipe_lines(settings.get("recipes") or {})
+    recipes = recipe_lines(settings.get("recipes") or {})
+    lines += recipes + [""] if recipes else []
     lines += ["## Ours beside the paper (Tables I-III)", "", comparison_table(list(rows.values())), ""]
     lines += _shared_timing_line({n: root / n for n in rows})
     lines += _ours_lines(root, settings, rows)
@@ -584,10 +591,9 @@ def _ours_lines(root: Path, settings: dict, rows: dict, link: str = "") -> list[
 
 def recipe_lines(recipes: dict, untrained=()) -> list[str]:
     """A line per model of what it trains with (``recipes``: ``{model: recipe}``, as ``study.json``
-    records them; ``untrained``: those that take no training step), and a blank one after; none without."""
-    lines = [f"- {m}: " + ("no training step: the model as built" if m in untrained else
-                            ", ".join(f"{k} {v}" for k, v in r.items())) for m, r in recipes.items()]
-    return lines + [""] if lines else []
+    records them; ``untrained``: those that take no training step)."""
+    return [f"- {m}: " + ("no training step: the model as built" if m in untrained else
+                           ", ".join(f"{k} {v}" for k, v in r.items())) for m, r in recipes.items()]
 
 
 def _settings_line(s: dict) -> str:

@@ -430,11 +430,9 @@ class Batches:
 
 
 def make_batches(cfg: TrainConfig, device) -> Batches:
-    ds = open_for_training(cfg.dataset)
-    n_eval = len(ds.split()[1])
-    eval_limit = cfg.eval_rows if cfg.eval_rows is not None and cfg.eval_rows < n_eval else None
-    n = None if cfg.train_samples is None and eval_limit is None else (
-        (cfg.train_samples or len(ds.split()[0])) + (eval_limit or n_eval))
+    train_rows, eval_rows = open_for_training(cfg.dataset).split()
+    eval_limit = cfg.eval_rows if cfg.eval_rows is not None and cfg.eval_rows < len(eval_rows) else None
+    n = (cfg.train_samples or len(train_rows)) + (eval_limit or len(eval_rows))  # the rows loaded
     in_memory = cfg.in_memory == "yes" or (cfg.in_memory == "auto" and DeviceSplit.fits(cfg.dataset, device, samples=n))
     if in_memory:
         tr = DeviceSplit(cfg.dataset, "train", device, seed=cfg.seed, limit=cfg.train_samples)
