@@ -979,6 +979,13 @@ def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     shutil.copytree(out, kept, ignore=lambda d, names: [n for n in names if Path(d) == out and n in ("runs", "data")])
     (kept / "report.md").unlink()
     assert data_scale_report(kept).read_text() == text
+    # a run trained on another card (a later window's): the table names each row's card
+    run = kept / "paper-16" / "run.json"
+    run.write_text(json.dumps({**json.loads(run.read_text()), "card": "cuda:0 (NVIDIA H200)"}))
+    here = json.loads((kept / "paper-8" / "run.json").read_text())["card"]
+    head, *body = table_rows(data_scale_report(kept).read_text().split("Conservative operating point")[0])
+    assert head[-1] == "card" and [(r[:2], r[-1]) for r in body] == [
+        (["paper", "8"], here), (["paper", "16"], "cuda:0 (NVIDIA H200)"), (["rule", "any"], here)]
 
     # another budget over the folder: refused in one line, nothing touched
     other = [*cmd[:cmd.index("--max-minutes") + 1], "0.02", *cmd[cmd.index("--max-minutes") + 2:]]

@@ -221,9 +221,12 @@ def data_scale_report(root) -> Path:
              f"{r['best_f1_pct']:.1f} ({r['tau_best_f1']:.2f})", _num(r.get("tau_c"), ".2f"),
              f"{_num(r.get('fp_within1_pct'), '.1f')}/{_num(r.get('fn_within1_pct'), '.1f')}",
              _num(r.get("collision_missed_pct_best"), ".2f")] for r in rows]
-    lines.append(markdown_table(body, ["model", "training samples", "epochs", "stopped", "training s",
-                                       "training samples/s (median epoch)", "best F1 % (tau)", "tau_c",
-                                       "FP/FN within 1 voxel %", "missed collisions % (best F1)"], "lrrlrrlrlr"))
+    head = ["model", "training samples", "epochs", "stopped", "training s", "training samples/s (median epoch)",
+            "best F1 % (tau)", "tau_c", "FP/FN within 1 voxel %", "missed collisions % (best F1)"]
+    if len({r.get("card") for r in rows}) > 1:  # budgets of several cards: each row names its own
+        body = [[*b, r.get("card", "-")] for b, r in zip(body, rows)]
+        head.append("card")
+    lines.append(markdown_table(body, head, "lrrlrrlrlrl"))
     if rows:
         lines += ["", *_operating_lines(rows)]
         _plot(rows, root / "f1_vs_size.png", s["robot"], s["sizes"])
