@@ -291,6 +291,14 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     writers = default_writers(device, world) if writers is None else writers
     if writers < 0:
         raise ValueError(f"Expected --writers >= 0. Got {writers}")
+    if not main_importable():
+        if workers > 1 and device == "cpu":
+            raise ValueError(f"workers={workers} starts processes that run this script again, and a script read "
+                             "from standard input (python -) cannot be: run it from a file, or with one worker")
+        if writers:
+            log.warning("writing with threads: writer processes would run this script again, and a script read "
+                        "from standard input (python -) cannot be; run it from a file for writer processes")
+            writers = 0
     with contextlib.ExitStack() as held:
         error, todo = None, None
         if rank == 0:
@@ -390,6 +398,18 @@ def default_writers(device: str, ranks: int = 1) -> int:
     to 8 and leaving two cores, shared among the ``ranks`` builds of one host; on the CPU (where
     computing dominates) none: threads of the builder write."""
     return 0 if device == "cpu" else max(0, min(8, ((os.cpu_count() or 1) - 2) // max(1, ranks)))
+
+
+def main_importable() -> bool:
+    """Whether a process started by ``spawn`` can run this process's ``__main__`` again, as
+    spawn does before it runs anything: not a script read from standard input (``python -``,
+    whose ``__file__`` is ``'<stdin>'``); a module (``python -m``), a file, ``python -c`` and an
+    interactive session can."""
+    main = sys.modules.get("__main__")
+    if getattr(getattr(main, "__spec__", None), "name", None):
+        return True
+    path = getattr(main, "__file__", None)
+    return path is None or os.path.isfile(os.path.join(mp.process.ORIGINAL_DIR or os.getcwd(), path))
 
 
 def _writer_init(out: str) -> None:
@@ -496,10 +516,13 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         return _collect(finished)
 
     pending = {}  # future -> its slot
+    clock = _Phases()
     with contextlib.ExitStack() as cleanup, pool:
         if slots is not None:
             cleanup.callback(slots.close)  # after the pool's shutdown: no writer reads it any more
+        cleanup.callback(clock.mark, "the writers' shutdown")  # the last callback: runs first
         gen = Generator(spec, device)
+        clock.mark("setup (robot, meshes)")
         # compute on the device in this thread; compress and write in the pool, one shard each
         groups = _shard_groups(spec, todo, gen.batch)
         runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]
@@ -512,7 +535,8 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
                 if stop["now"]:
                     break
                 try:
-                    seconds, (c0, c1, packed) = next(results)
+                    with clock.waiting("computed rows"):
+                        seconds, (c0, c1, packed) = next(results)
                 except _Abandon:
                     break
                 for k in group:
@@ -520,12 +544,40 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
                     a, b = spec.shard_range(k)
                     rec = _record(gen, b - a, seconds * (b - a) / (end - start))
                     while len(pending) >= waiting:
-                        done += settle(wait(pending, return_when=FIRST_COMPLETED)[0])
+                        with clock.waiting("a free writer"):
+                            done += settle(wait(pending, return_when=FIRST_COMPLETED)[0])
                     part = slice(a - start, b - start)
                     future, slot = submit(k, (c0[part], c1[part], packed[part]), rec)
                     pending[future] = slot
+            clock.mark("computing and handing off")
             done += settle(wait(pending)[0])
+            clock.mark("the last writes")
+    log.debug("build of %d shards: %s", done, clock)
     return done
+
+
+class _Phases:
+    """Where a build's time went, for ``factory build -v``: the seconds between successive
+    :meth:`mark` calls, and the seconds the builder spent waiting on each thing it waits for."""
+
+    def __init__(self):
+        self.t, self.spans, self.waits = time.perf_counter(), {}, {}
+
+    def mark(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.spans[phase], self.t = now - self.t, now
+
+    @contextlib.contextmanager
+    def waiting(self, what: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.waits[what] = self.waits.get(what, 0.0) + time.perf_counter() - t0
+
+    def __str__(self) -> str:
+        spans = ", ".join(f"{p} {s:.2f} s" for p, s in self.spans.items())
+        return spans + "".join(f"; waited {s:.2f} s for {w}" for w, s in self.waits.items())
 
 
 def _ahead(items, depth: int = 2):

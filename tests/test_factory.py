@@ -308,6 +308,44 @@ def test_writer_processes_write_the_same_bytes(reference, tmp_path):
         build(_spec(), str(tmp_path / "x.zarr"), device="cpu", writers=-1, progress=False)
 
 
+def test_script_from_stdin_writes_with_threads(reference, tmp_path):
+    """A build run by a script read from standard input (``python - <<EOF``), whose ``__main__``
+    a spawned process cannot run again: writer processes asked for, it writes with threads
+    (one warning, the same bytes); CPU worker processes asked for, it refuses in one line,
+    creating nothing."""
+    script = (f"import sys\nfrom factory import BuildSpec\nfrom factory.build import build\n"
+              f"spec = BuildSpec(robot={ROBOT!r}, samples=12, shard_size=4, chunk_size=2, steps=9)\n"
+              f"build(spec, sys.argv[1], device='cpu', workers=int(sys.argv[2]), writers=2, progress=False)\n")
+    run = lambda out, workers: subprocess.run([sys.executable, "-", str(out), str(workers)], input=script,  # noqa: E731
+                                              capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    r = run(tmp_path / "s.zarr", 1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "writing with threads" in r.stderr and "Traceback" not in r.stderr
+    assert _store_files(str(tmp_path / "s.zarr")) == _store_files(reference.path)
+    r = run(tmp_path / "w.zarr", 2)
+    assert r.returncode != 0 and "workers=2 starts processes that run this script again" in r.stderr
+    assert not (tmp_path / "w.zarr").exists()
+
+
+def test_verbose_build_says_where_its_time_went(tmp_path):
+    """``factory -v build`` logs the build's phases and its waits: each phase once, in order,
+    together no longer than the command took, and each wait within the phase that holds it."""
+    import re
+
+    t0 = time.perf_counter()
+    r = _cli("-v", "build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4", "--chunk-size", "2",
+             "--steps", "9", "--device", "cpu", "--writers", "2", "--out", str(tmp_path / "v.zarr"), "--no-progress")
+    wall = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = next(ln for ln in r.stderr.splitlines() if ln.startswith("build of 3 shards: "))
+    spans = re.findall(r"(?:: |, )([a-z' (),]+?) ([\d.]+) s", line.split(";")[0])
+    assert [p for p, _ in spans] == ["setup (robot, meshes)", "computing and handing off", "the last writes",
+                                     "the writers' shutdown"]
+    assert sum(float(s) for _, s in spans) <= wall
+    waits = dict((w, float(s)) for s, w in re.findall(r"waited ([\d.]+) s for ([a-z ]+)", line))
+    assert "computed rows" in waits and sum(waits.values()) <= float(spans[1][1])
+
+
 def test_kill_and_resume_equals_uninterrupted(reference, tmp_path):
     out = str(tmp_path / "killed.zarr")
     args = ["build", "--robot", ROBOT, "--samples", "12", "--shard-size", "4",
