@@ -539,6 +539,7 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
                         seconds, (c0, c1, packed) = next(results)
                 except _Abandon:
                     break
+                clock.busy += seconds
                 for k in group:
                     time.sleep(slow)
                     a, b = spec.shard_range(k)
@@ -558,10 +559,12 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
 
 class _Phases:
     """Where a build's time went, for ``factory build -v``: the seconds between successive
-    :meth:`mark` calls, and the seconds the builder spent waiting on each thing it waits for."""
+    :meth:`mark` calls, the compute thread's busy seconds, and the seconds the builder spent
+    waiting on each thing it waits for."""
 
     def __init__(self):
         self.t, self.spans, self.waits = time.perf_counter(), {}, {}
+        self.busy = 0.0  # seconds the compute thread took for its runs (not counting its waits to hand them over)
 
     def mark(self, phase: str) -> None:
         now = time.perf_counter()
@@ -577,7 +580,8 @@ class _Phases:
 
     def __str__(self) -> str:
         spans = ", ".join(f"{p} {s:.2f} s" for p, s in self.spans.items())
-        return spans + "".join(f"; waited {s:.2f} s for {w}" for w, s in self.waits.items())
+        waits = "".join(f"; waited {s:.2f} s for {w}" for w, s in self.waits.items())
+        return f"{spans}; the compute thread busy {self.busy:.2f} s{waits}"
 
 
 def _ahead(items, depth: int = 2):

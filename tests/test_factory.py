@@ -344,6 +344,8 @@ def test_verbose_build_says_where_its_time_went(tmp_path):
     assert sum(float(s) for _, s in spans) <= wall
     waits = dict((w, float(s)) for s, w in re.findall(r"waited ([\d.]+) s for ([a-z ]+)", line))
     assert "computed rows" in waits and sum(waits.values()) <= float(spans[1][1])
+    busy = float(re.search(r"; the compute thread busy ([\d.]+) s", line).group(1))
+    assert 0 < busy <= float(spans[1][1])
 
 
 def test_kill_and_resume_equals_uninterrupted(reference, tmp_path):
