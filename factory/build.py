@@ -278,6 +278,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     (``None``: :func:`default_writers`; 0: threads of this process)."""
     import kernels
 
+    clock = _Phases()
     rank, world, local = join("gloo")
     if workers == 1:  # one process computes: its kernels compile while torch and the robot load
         kernels.preload(rank_device(device, local, world))
@@ -318,8 +319,9 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
             raise error
         if rank > 0:
             ds = open_dataset(out, mode="r+")
+        clock.mark("the store and its robot")
         done = _run_rank(spec, ds, out, device=device, workers=workers, writers=writers,
-                         todo=todo[rank::world], progress=progress, rank=rank, world=world)
+                         todo=todo[rank::world], progress=progress, rank=rank, world=world, clock=clock)
         if world > 1:
             import torch.distributed as dist
 
@@ -333,7 +335,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     return ds
 
 
-def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, world) -> int:
+def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, world, clock=None) -> int:
     """Compute and write ``todo`` shards; returns how many completed."""
     from tqdm import tqdm
 
@@ -364,7 +366,7 @@ def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, 
         if device == "cpu" and workers > 1:
             done += _run_workers(spec, ds, out, device=device, workers=workers, todo=todo, bar=bar, stop=stop)
         else:
-            done += _run_local(spec, ds, device, todo, bar, stop, writers=writers)
+            done += _run_local(spec, ds, device, todo, bar, stop, writers=writers, clock=clock)
     finally:
         signal.signal(signal.SIGINT, old)
         bar.close()
@@ -487,7 +489,7 @@ def _writer_pool(out: str, writers: int):
     return pool, 2 * writers
 
 
-def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
+def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0, clock=None) -> int:
     from .pipeline import Generator
 
     slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
@@ -516,13 +518,13 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0) -> int:
         return _collect(finished)
 
     pending = {}  # future -> its slot
-    clock = _Phases()
+    clock = clock or _Phases()
     with contextlib.ExitStack() as cleanup, pool:
         if slots is not None:
             cleanup.callback(slots.close)  # after the pool's shutdown: no writer reads it any more
         cleanup.callback(clock.mark, "the writers' shutdown")  # the last callback: runs first
         gen = Generator(spec, device)
-        clock.mark("setup (robot, meshes)")
+        clock.mark("writers started and generator set up")
         # compute on the device in this thread; compress and write in the pool, one shard each
         groups = _shard_groups(spec, todo, gen.batch)
         runs = [(spec.shard_range(g[0])[0], sum(_size(spec, k) for k in g)) for g in groups]

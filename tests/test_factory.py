@@ -339,13 +339,13 @@ def test_verbose_build_says_where_its_time_went(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     line = next(ln for ln in r.stderr.splitlines() if ln.startswith("build of 3 shards: "))
     spans = re.findall(r"(?:: |, )([a-z' (),]+?) ([\d.]+) s", line.split(";")[0])
-    assert [p for p, _ in spans] == ["setup (robot, meshes)", "computing and handing off", "the last writes",
-                                     "the writers' shutdown"]
+    assert [p for p, _ in spans] == ["the store and its robot", "writers started and generator set up",
+                                     "computing and handing off", "the last writes", "the writers' shutdown"]
     assert sum(float(s) for _, s in spans) <= wall
     waits = dict((w, float(s)) for s, w in re.findall(r"waited ([\d.]+) s for ([a-z ]+)", line))
-    assert "computed rows" in waits and sum(waits.values()) <= float(spans[1][1])
+    assert "computed rows" in waits and sum(waits.values()) <= float(spans[2][1])
     busy = float(re.search(r"; the compute thread busy ([\d.]+) s", line).group(1))
-    assert 0 < busy <= float(spans[1][1])
+    assert 0 < busy <= float(spans[2][1])
 
 
 def test_kill_and_resume_equals_uninterrupted(reference, tmp_path):
