@@ -925,6 +925,20 @@ def test_a_training_set_size_reads_the_first_rows_of_the_train_split(tiny_store)
         DeviceSplit(tiny_store, "train", "cpu", limit=len(train_rows) + 1)
 
 
+def test_data_scale_margins_are_best_f1_differences_at_shared_sizes():
+    """The report's margin lines: each trained model's best F1 minus the paper network's at the
+    sizes both ran, in the rows' order; untrained models and sizes the paper lacks left out."""
+    from training.datascale import _margin_lines
+
+    rows = [{"model": "paper", "size": 10, "best_f1_pct": 70.0}, {"model": "paper", "size": 100, "best_f1_pct": 80.5},
+            {"model": "rule", "size": None, "best_f1_pct": 96.0},
+            {"model": "implicit", "size": 10, "best_f1_pct": 95.25},
+            {"model": "implicit", "size": 100, "best_f1_pct": 80.0},
+            {"model": "implicit", "size": 1000, "best_f1_pct": 97.0}]
+    assert _margin_lines(rows) == ["", "- implicit minus paper, best F1: +25.2 points at 10, -0.5 points at 100"]
+    assert _margin_lines(rows[2:]) == []
+
+
 def test_data_scale_study_scores_every_size_on_one_eval_set(tmp_path):
     """``factory study data``: one store of the largest size plus the eval set; every (model,
     size) trained on that many rows and scored on the same eval rows; the report has a row and

@@ -227,6 +227,7 @@ def data_scale_report(root) -> Path:
         body = [[*b, r.get("card", "-")] for b, r in zip(body, rows)]
         head.append("card")
     lines.append(markdown_table(body, head, "lrrlrrlrlrl"))
+    lines += _margin_lines(rows)
     if rows:
         lines += ["", *_operating_lines(rows)]
         _plot(rows, root / "f1_vs_size.png", s["robot"], s["sizes"])
@@ -234,6 +235,19 @@ def data_scale_report(root) -> Path:
     path = root / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def _margin_lines(rows: list[dict], base: str = "paper") -> list[str]:
+    """Each trained model's best F1 against ``base``'s at the sizes both ran (points), one line a model."""
+    ref = {r["size"]: r["best_f1_pct"] for r in rows if r["model"] == base}
+    lines = []
+    for model in dict.fromkeys(r["model"] for r in rows if r["model"] != base and r["size"] is not None):
+        pairs = [(r["size"], r["best_f1_pct"] - ref[r["size"]])
+                 for r in rows if r["model"] == model and r["size"] in ref]
+        if pairs:
+            lines.append(f"- {model} minus {base}, best F1: "
+                         + ", ".join(f"{d:+.1f} points at {n:,}" for n, d in pairs))
+    return [""] + lines if lines else []
 
 
 def _operating_lines(rows: list[dict]) -> list[str]:
