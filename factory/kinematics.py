@@ -169,6 +169,7 @@ class BoxPoses:
         self._half = torch.tensor(half.reshape(-1, 3) / g.voxel, dtype=torch.float32)
         self._on, self._grids, self._fields = {}, None, {}
 
+    @torch.compiler.disable  # made once, in numpy and Warp: not traced
     def fields(self, device) -> Fields:
         """Each link's signed distance to its mesh (``kernels.signed_distance``: negative inside,
         by the sweeps' inside test), in voxels, on a node grid over its bounding box grown by
@@ -211,6 +212,7 @@ class BoxPoses:
             return (boxes, anchored) if frames else boxes
 
 
+@torch.compiler.disable  # a Warp launch: torch.compile calls it as it is (tracing Warp's views recompiles)
 @torch.no_grad()
 def box_reach(centre: torch.Tensor, axes: torch.Tensor, half: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """``(B, Q, L)`` float32: each box's least signed distance over the poses from each point
@@ -239,6 +241,7 @@ def _reach_arrays(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor
             wp.from_torch(p.view(-1, 3), dtype=wp.vec3), out, stream)
 
 
+@torch.compiler.disable  # as box_reach
 @torch.no_grad()
 def field_reach(centre: torch.Tensor, axes: torch.Tensor, points: torch.Tensor, fields: Fields,
                 travel: torch.Tensor | None = None, cap: float | None = None):

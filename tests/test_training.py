@@ -1162,6 +1162,28 @@ def test_implicit_takes_keypoints_and_boxes_from_one_fk(tiny_store, poses, every
     assert torch.equal(kp, ((corners - centre) / half).reshape(len(x), -1))
 
 
+def test_implicit_compiles_around_its_warp_launches(tiny_store):
+    """torch.compile traces implicit's forward whole but for its Warp launches (the reach kernel,
+    called as it is), once its distance fields exist: the same answers as eager, bit for bit
+    (the eager backend runs the traced ops), for all voxels and for queried ones."""
+    import torch._dynamo as dynamo
+
+    ds = open_dataset(tiny_store)
+    torch.manual_seed(0)
+    model = build_model("implicit", ds.robot.dof, ds.robot.shape, (16, 16), ds.spec).eval()
+    x = torch.rand(3, 2 * ds.robot.dof) * 2 - 1
+    q = torch.randint(model.voxels, (3, 5))
+    with torch.no_grad():
+        want, want_q = model(x), model(x, q)
+        dynamo.reset()
+        seen = dynamo.explain(model)(x)
+        assert seen.graph_break_count >= 1
+        assert all("torch.compiler.disable" in b.reason for b in seen.break_reasons), seen.break_reasons
+        compiled = torch.compile(model, backend="eager")
+        assert torch.equal(compiled(x), want) and torch.equal(compiled(x, q), want_q)
+    dynamo.reset()
+
+
 def test_implicit_answers_every_voxel_and_any_block_of_its_workspace(tiny_store):
     """implicit: all voxels equal every voxel queried, a query set equals those columns, and a
     grid that is a block of the training grid (same voxel, origin whole voxels in) answers what
