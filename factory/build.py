@@ -335,7 +335,7 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     return ds
 
 
-def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, world, clock=None) -> int:
+def _run_rank(spec, ds, out, *, device, workers, writers, todo, progress, rank, world, clock) -> int:
     """Compute and write ``todo`` shards; returns how many completed."""
     from tqdm import tqdm
 
@@ -489,7 +489,7 @@ def _writer_pool(out: str, writers: int):
     return pool, 2 * writers
 
 
-def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0, clock=None) -> int:
+def _run_local(spec, ds, device, todo, bar, stop, *, writers: int, clock) -> int:
     from .pipeline import Generator
 
     slow = float(os.environ.get("FACTORY_SLOW_SHARDS", "0"))  # seconds; for kill tests only
@@ -518,7 +518,6 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int = 0, clock=Non
         return _collect(finished)
 
     pending = {}  # future -> its slot
-    clock = clock or _Phases()
     with contextlib.ExitStack() as cleanup, pool:
         if slots is not None:
             cleanup.callback(slots.close)  # after the pool's shutdown: no writer reads it any more

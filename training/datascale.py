@@ -226,7 +226,7 @@ def data_scale_report(root) -> Path:
     if len({r.get("card") for r in rows}) > 1:  # budgets of several cards: each row names its own
         body = [[*b, r.get("card", "-")] for b, r in zip(body, rows)]
         head.append("card")
-    lines.append(markdown_table(body, head, "lrrlrrlrlrl"))
+    lines.append(markdown_table(body, head, "lrrlrrlrlr"))  # a card column: left, as unnamed ones
     lines += _margin_lines(rows)
     if rows:
         lines += ["", *_operating_lines(rows)]
