@@ -441,8 +441,8 @@ class _ShardSlots:
     """Where a shard's rows (c0, c1, packed) go to a writer process: ``count`` slots of one
     shard's bytes in shared memory, made with the first shard (its rows' sizes) and unlinked by
     :meth:`close`. A pickled shard through the pool's pipe moved ~250 MB/s on a 2-core AMD EPYC
-    (~9 ms a 1,000-sample sawyer shard: ~110k samples/s whatever the writer count, the bound of a
-    GPU build); a copy here takes a fraction of a millisecond (the same hand-off: ~3M samples/s)."""
+    (~9 ms a 1,000-sample sawyer shard); a copy here takes a fraction of a millisecond (the same
+    hand-off: ~3M samples/s)."""
 
     def __init__(self, count: int, rows: int):
         self.count, self.rows, self.free = int(count), int(rows), list(range(count))
