@@ -26,7 +26,7 @@ import warp as wp
 
 from kernels import pack_bits, swept_occupancy
 
-from .build import default_writers
+from .build import default_writers, require_spawnable
 from .devices import card, resolve_device
 from .figures import format_value, markdown_table, write_figures
 from .pipeline import Generator, robot_for
@@ -278,6 +278,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
     if devices is None:
         wp.init()
         devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+    if any(str(d).split(":")[0] == "cpu" for d in devices):
+        require_spawnable(workers)
     rows = []
     for name in robots:
         ref = written = None

@@ -293,9 +293,8 @@ def build(spec: BuildSpec, out: str, *, device: str = "auto", workers: int = 1, 
     if writers < 0:
         raise ValueError(f"Expected --writers >= 0. Got {writers}")
     if not main_importable():
-        if workers > 1 and device == "cpu":
-            raise ValueError(f"workers={workers} starts processes that run this script again, and a script read "
-                             "from standard input (python -) cannot be: run it from a file, or with one worker")
+        if device == "cpu":
+            require_spawnable(workers)
         if writers:
             log.warning("writing with threads: writer processes would run this script again, and a script read "
                         "from standard input (python -) cannot be; run it from a file for writer processes")
@@ -412,6 +411,24 @@ def main_importable() -> bool:
         return True
     path = getattr(main, "__file__", None)
     return path is None or os.path.isfile(os.path.join(mp.process.ORIGINAL_DIR or os.getcwd(), path))
+
+
+def require_spawnable(workers: int) -> None:
+    """Refuses, in one line and before anything starts, ``workers`` > 1 CPU processes that a
+    spawned process could not start (:func:`main_importable`)."""
+    if workers > 1 and not main_importable():
+        raise ValueError(f"workers={workers} starts processes that run this script again, and a script read "
+                         "from standard input (python -) cannot be: run it from a file, or with one worker")
+
+
+def spawnable(asked: int, what: str) -> int:
+    """``asked`` processes where ``spawn`` can start them; one (this process does ``what``
+    alone, to the same answers) with a warning where it cannot (:func:`main_importable`)."""
+    if asked <= 1 or main_importable():
+        return asked
+    log.warning("%s in this process, not %d processes: a script read from standard input (python -) cannot be run "
+                "again by a spawned process; run it from a file for processes", what, asked)
+    return 1
 
 
 def _writer_init(out: str) -> None:

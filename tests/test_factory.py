@@ -327,6 +327,26 @@ def test_script_from_stdin_writes_with_threads(reference, tmp_path):
     assert not (tmp_path / "w.zarr").exists()
 
 
+def test_script_from_stdin_spawns_nothing(tmp_path):
+    """Other work that spawns processes, run by a script read from standard input: a study's
+    jobs and the error distances' processes become this process's work (one warning each), and
+    the bench refuses CPU processes in one line before it measures anything; the same lines
+    run from ``python -c`` keep their processes."""
+    script = ("import logging\nlogging.basicConfig(level=logging.INFO)\nfrom factory.build import spawnable\n"
+              "print('asked', spawnable(3, 'the error distances'), spawnable(1, 'one job'))\n"
+              "from factory.bench import bench\n"
+              f"try:\n    bench([{ROBOT!r}], ['cpu'], 2, naive=0, workers=2)\n"
+              "except ValueError as e:\n    print('refused:', e)\n")
+    r = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "asked 1 1" in r.stdout and r.stderr.count("the error distances in this process, not 3 processes") == 1
+    (refusal,) = [ln for ln in r.stdout.splitlines() if ln.startswith("refused:")]
+    assert "workers=2 starts processes that run this script again" in refusal and "samples/s" not in r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-c", script.split("from factory.bench")[0]], capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
+    assert r.returncode == 0 and "asked 3 1" in r.stdout and "in this process" not in r.stderr, r.stderr[-2000:]
+
+
 def test_verbose_build_says_where_its_time_went(tmp_path):
     """``factory -v build`` logs the build's phases and its waits: each phase once, in order,
     together no longer than the command took, and each wait within the phase that holds it."""

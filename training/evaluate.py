@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from evaluation import CollisionCounts, ErrorDistances, ThresholdCounts, write_report
+from factory.build import spawnable
 from factory.devices import card, resolve_device
 from factory.files import atomic_write_text
 
@@ -345,7 +346,7 @@ def _score(model, path, ds, device, cfg: EvalConfig):
     if workers is None:  # processes pay off once the transforms dominate
         big = limit * math.prod(shape) > 50_000_000
         workers = max(1, min(8, (os.cpu_count() or 1) - 1)) if big else 1
-    counts, dists = ThresholdCounts(), ErrorDistances(workers=workers)
+    counts, dists = ThresholdCounts(), ErrorDistances(workers=spawnable(workers, "error distances"))
     hits = CollisionCounts(shape, cfg.obstacles, cfg.obstacle_seed) if cfg.obstacles else None
     seen, shown = 0, None
     t0 = time.perf_counter()

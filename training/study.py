@@ -24,6 +24,7 @@ from scipy import stats
 
 from evaluation import paper
 from evaluation.report import TIMING_KEYS, comparison_table, plot_curves, plot_fp_fn, plot_learning_curves, plot_points
+from factory.build import spawnable
 from factory.devices import git_commit, resolve_device
 from factory.figures import markdown_table
 from factory.files import atomic_write_text
@@ -230,7 +231,7 @@ def run_study(cfg: StudyConfig) -> dict:
     (cfg.root / "data").mkdir(parents=True, exist_ok=True)
     # each robot of the folder evaluated earlier beside other jobs (asked for now or not), while the card is idle
     time_alone(cfg, list(dict.fromkeys([*STUDIES[cfg.study], *names])))
-    if cfg.jobs == 1:
+    if spawnable(cfg.jobs, "the study's robots one at a time") == 1:
         for name in names:
             run_robot(cfg, name)
     else:
