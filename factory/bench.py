@@ -203,6 +203,7 @@ def compute_rate(gen: Generator, samples: int) -> float:
     runs = [(a, min(gen.batch, samples - a)) for a in range(0, samples, gen.batch)]
     for _ in gen.compute_runs(runs[:1]):
         pass
+    gen.stages = dict.fromkeys(gen.stages, 0.0)  # the timed runs' alone
     t0 = time.perf_counter()
     for _ in gen.compute_runs(runs):
         pass
@@ -304,7 +305,9 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 fk = poses_rate(gen, n)
                 rows.append(_row(name, gen.device, n, fk, "poses alone (sampling and FK)"))
                 rows.append(_row(name, gen.device, end_to_end, compute_rate(gen, end_to_end),
-                                 "compute alone (factory build without its writes)"))
+                                 "compute alone (factory build without its writes)",
+                                 stages={k: round(v, 3) for k, v in gen.stages.items()}))
+                log.debug("compute alone, its steps: %s", ", ".join(f"{k} {v:.2f} s" for k, v in gen.stages.items()))
                 written = written or write_rate(name, packed)  # the host's: the same for every device
                 (one, timed), writers = written, default_writers(gen.device)
                 rows.append(_row(name, "cpu", timed, one, "shard writes of one writer", writers=writers))

@@ -572,6 +572,8 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int, clock) -> int
             done += settle(wait(pending)[0])
             clock.mark("the last writes")
     log.debug("build of %d shards: %s", done, clock)
+    if any(gen.stages.values()):
+        log.debug("the compute thread's steps: %s", ", ".join(f"{k} {v:.2f} s" for k, v in gen.stages.items()))
     return done
 
 

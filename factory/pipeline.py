@@ -87,6 +87,8 @@ class Generator:
         budget = (1 << 29) if self.device != "cpu" else (1 << 26)
         self.batch = batch or max(1, min(4096, budget // per_sample))
         self._rate = None  # samples/s of the last batch (sizes the CPU's next one)
+        # seconds ``compute_runs`` spent on each of its steps (on a GPU; ``factory -v build`` prints them)
+        self.stages = dict.fromkeys(STAGES, 0.0)
         # whether compute_runs computes the next batch's poses while this one's kernels run
         self.ahead = self.device != "cpu"
 
@@ -182,7 +184,8 @@ class Generator:
         copies = _HostCopies(self.device, (self.batch, self.grid.packed_size))
 
         def finish(r, b, e, copy):  # batch [b, e) of run r: its rows on the host; the run when whole
-            copies.take(copy, outs[r][b:e])
+            with self._stage("rows to the host"):
+                copies.take(copy, outs[r][b:e])
             if progress is not None:
                 progress(e - b)
             return (*pairs.pop(r), outs.pop(r)) if e == runs[r][1] else None
@@ -190,16 +193,18 @@ class Generator:
         with ThreadPoolExecutor(1, thread_name_prefix="poses") as pool, contextlib.closing(copies):
             upcoming, last = pool.submit(prepare, spans[0]), None
             for i, (r, b, e) in enumerate(spans):
-                P, pad, ready = upcoming.result()
-                if i + 1 < len(spans):
-                    upcoming = pool.submit(prepare, spans[i + 1])
+                with self._stage("the poses"):
+                    P, pad, ready = upcoming.result()
+                    if i + 1 < len(spans):
+                        upcoming = pool.submit(prepare, spans[i + 1])
+                    if ready is not None:
+                        ready.synchronize()  # this batch's poses only: the next one's FK goes on
                 if b == 0:
                     outs[r] = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
-                if ready is not None:
-                    ready.synchronize()  # this batch's poses only: the next one's FK goes on
-                occ = swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
-                # the copy runs beside the next batch's kernels; it holds the poses until it is done
-                copy = copies.start(pack_bits(occ), keep=(P, pad))
+                with self._stage("the kernels' launches"):
+                    occ = swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
+                    # the copy runs beside the next batch's kernels; it holds the poses until it is done
+                    copy = copies.start(pack_bits(occ), keep=(P, pad))
                 del P, pad, occ
                 done = None if last is None else finish(*last)
                 last = (r, b, e, copy)
@@ -208,6 +213,14 @@ class Generator:
             done = finish(*last)
             if done is not None:
                 yield done
+
+    @contextlib.contextmanager
+    def _stage(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.stages[name] += time.perf_counter() - t0
 
     def _next_batch(self) -> int:
         if self.device != "cpu":
@@ -257,6 +270,9 @@ class _HostCopies:
             wp.synchronize_stream(self.stream)
 
 
+# ``Generator.stages``: waiting for a batch's poses (sampled and FK'd ahead in a thread), launching its
+# kernels, packing and copy, and waiting for that copy and taking its rows
+STAGES = ("the poses", "the kernels' launches", "rows to the host")
 CPU_BATCH_SECONDS = 2.0  # target time of one CPU batch (progress and stops between batches)
 MAX_STEPS = 100_000     # poses per sample
 MAX_SHARDS = 1_000_000  # completion records per store

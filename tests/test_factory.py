@@ -17,7 +17,7 @@ import trimesh
 from conftest import table_rows
 
 from factory.build import build
-from factory.pipeline import Generator
+from factory.pipeline import STAGES, Generator
 from factory.spec import GENERATOR, BuildSpec
 from factory.store import StoreError, open_dataset
 from factory.verify import verify
@@ -143,8 +143,12 @@ def test_compute_runs_ahead_equals_compute(robot, device):
     gen.ahead = True
     runs = [(0, 10), (10, 4), (14, 3), (30, 9)]
     seen = []
+    t0 = time.perf_counter()
     got = list(gen.compute_runs(runs, seen.append))
+    took = time.perf_counter() - t0
     assert seen == [4, 4, 2, 4, 3, 4, 4, 1]
+    # its steps' seconds (factory -v build): each one taken, together within the call's
+    assert list(gen.stages) == list(STAGES) and min(gen.stages.values()) > 0 and sum(gen.stages.values()) <= took
     plain = Generator(spec, device, batch=7)
     plain.ahead = False
     for (start, count), (c0, c1, packed) in zip(runs, got, strict=True):
