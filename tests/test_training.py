@@ -927,15 +927,20 @@ def test_a_training_set_size_reads_the_first_rows_of_the_train_split(tiny_store)
 
 def test_data_scale_margins_are_best_f1_differences_at_shared_sizes():
     """The report's margin lines: each trained model's best F1 minus the paper network's at the
-    sizes both ran, in the rows' order; untrained models and sizes the paper lacks left out."""
+    sizes both ran, in the rows' order, and its training rate over the paper network's where
+    both have one; untrained models and sizes the paper lacks left out."""
     from training.datascale import _margin_lines
 
-    rows = [{"model": "paper", "size": 10, "best_f1_pct": 70.0}, {"model": "paper", "size": 100, "best_f1_pct": 80.5},
-            {"model": "rule", "size": None, "best_f1_pct": 96.0},
-            {"model": "implicit", "size": 10, "best_f1_pct": 95.25},
-            {"model": "implicit", "size": 100, "best_f1_pct": 80.0},
-            {"model": "implicit", "size": 1000, "best_f1_pct": 97.0}]
-    assert _margin_lines(rows) == ["", "- implicit minus paper, best F1: +25.2 points at 10, -0.5 points at 100"]
+    rows = [{"model": "paper", "size": 10, "best_f1_pct": 70.0, "rate": 20000.0},
+            {"model": "paper", "size": 100, "best_f1_pct": 80.5, "rate": 24000.0},
+            {"model": "rule", "size": None, "best_f1_pct": 96.0, "rate": None},
+            {"model": "implicit", "size": 10, "best_f1_pct": 95.25, "rate": 3000.0},
+            {"model": "implicit", "size": 100, "best_f1_pct": 80.0, "rate": 12000.0},
+            {"model": "implicit", "size": 1000, "best_f1_pct": 97.0, "rate": 14000.0}]
+    assert _margin_lines(rows) == ["", "- implicit minus paper, best F1: +25.2 points at 10, -0.5 points at 100",
+                                   "- implicit over paper, training samples/s (median epoch): 0.15x at 10, 0.50x at 100"]
+    rows[4]["rate"] = None  # a run without its epochs' log: no multiple there
+    assert _margin_lines(rows)[2] == "- implicit over paper, training samples/s (median epoch): 0.15x at 10"
     assert _margin_lines(rows[2:]) == []
 
 

@@ -238,15 +238,20 @@ def data_scale_report(root) -> Path:
 
 
 def _margin_lines(rows: list[dict], base: str = "paper") -> list[str]:
-    """Each trained model's best F1 against ``base``'s at the sizes both ran (points), one line a model."""
-    ref = {r["size"]: r["best_f1_pct"] for r in rows if r["model"] == base}
+    """Each trained model's best F1 against ``base``'s at the sizes both ran (points) and its
+    training rate (samples/s of the median epoch) as a multiple of ``base``'s, a line each."""
+    ref = {r["size"]: r for r in rows if r["model"] == base}
     lines = []
     for model in dict.fromkeys(r["model"] for r in rows if r["model"] != base and r["size"] is not None):
-        pairs = [(r["size"], r["best_f1_pct"] - ref[r["size"]])
-                 for r in rows if r["model"] == model and r["size"] in ref]
-        if pairs:
+        both = [(r, ref[r["size"]]) for r in rows if r["model"] == model and r["size"] in ref]
+        if both:
             lines.append(f"- {model} minus {base}, best F1: "
-                         + ", ".join(f"{d:+.1f} points at {n:,}" for n, d in pairs))
+                         + ", ".join(f"{r['best_f1_pct'] - b['best_f1_pct']:+.1f} points at {r['size']:,}"
+                                     for r, b in both))
+        rates = [(r["size"], r["rate"] / b["rate"]) for r, b in both if r.get("rate") and b.get("rate")]
+        if rates:
+            lines.append(f"- {model} over {base}, training samples/s (median epoch): "
+                         + ", ".join(f"{x:.2f}x at {n:,}" for n, x in rates))
     return [""] + lines if lines else []
 
 
