@@ -937,10 +937,11 @@ def test_data_scale_margins_are_best_f1_differences_at_shared_sizes():
             {"model": "implicit", "size": 10, "best_f1_pct": 95.25, "rate": 3000.0},
             {"model": "implicit", "size": 100, "best_f1_pct": 80.0, "rate": 12000.0},
             {"model": "implicit", "size": 1000, "best_f1_pct": 97.0, "rate": 14000.0}]
+    rate = "- implicit over paper, training samples/s (median epoch): 0.15x at 10"
     assert _margin_lines(rows) == ["", "- implicit minus paper, best F1: +25.2 points at 10, -0.5 points at 100",
-                                   "- implicit over paper, training samples/s (median epoch): 0.15x at 10, 0.50x at 100"]
+                                   rate + ", 0.50x at 100"]
     rows[4]["rate"] = None  # a run without its epochs' log: no multiple there
-    assert _margin_lines(rows)[2] == "- implicit over paper, training samples/s (median epoch): 0.15x at 10"
+    assert _margin_lines(rows)[2] == rate
     assert _margin_lines(rows[2:]) == []
 
 
