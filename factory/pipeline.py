@@ -149,11 +149,13 @@ class Generator:
 
     def compute_runs(self, runs, progress=None):
         """``compute`` of each ``(start, count >= 1)`` of ``runs`` in turn, each ``(c0, c1, packed)``
-        yielded when done. With ``ahead`` (on a GPU), a thread samples and computes the poses of
-        the next batch, on a CUDA stream of its own, while this batch's kernels run: the device
-        does not wait for the host's FK launches between batches; and a batch's packed rows come
-        to the host (:class:`_HostCopies`) while the next batch's kernels run. The samples are the
-        same; ``progress(n)`` is called as a batch's rows reach the host."""
+        yielded when done. With ``ahead`` (on a GPU) the runs' rows go through the device in
+        full batches (:func:`_batches`: one may end a run and start the next, so runs of whole
+        shards smaller than a batch keep the batch's rate), and a thread samples and computes the
+        poses of the next batch, on a CUDA stream of its own, while this batch's kernels run: the
+        device does not wait for the host's FK launches between batches; and a batch's packed
+        rows come to the host (:class:`_HostCopies`) while the next batch's kernels run. The
+        samples are the same; ``progress(n)`` is called as a batch's rows reach the host."""
         runs = [(int(a), int(n)) for a, n in runs]
         if any(n < 1 for _, n in runs):
             raise ValueError(f"Expected runs of at least one sample. Got {runs}")
@@ -161,20 +163,20 @@ class Generator:
             for start, count in runs:
                 yield self.compute(start, count, progress)
             return
-        spans = [(r, b, min(n, b + self.batch)) for r, (_, n) in enumerate(runs) for b in range(0, n, self.batch)]
-        if not spans:
+        batches = _batches(runs, self.batch)
+        if not batches:
             return
         cuda = self.device != "cpu"
         side = torch.cuda.Stream(self.robot.device) if cuda else None
         pairs = {}  # run -> (c0, c1): written by the thread before the main thread asks for them
 
-        def prepare(span):
-            r, b, e = span
-            if b == 0:
-                pairs[r] = sample_pairs(self.robot, self.spec.seed, *runs[r])
-            c0, c1 = pairs[r]
+        def prepare(pieces):
+            for r, b, _ in pieces:
+                if b == 0:
+                    pairs[r] = sample_pairs(self.robot, self.spec.seed, *runs[r])
+            c0, c1 = (np.concatenate([pairs[r][j][b:e] for r, b, e in pieces]) for j in (0, 1))
             with torch.cuda.stream(side) if cuda else contextlib.nullcontext():
-                P, pad = self.poses(c0[b:e], c1[b:e])
+                P, pad = self.poses(c0, c1)
                 ready = torch.cuda.Event() if cuda else None
                 if cuda:
                     ready.record(side)
@@ -183,36 +185,34 @@ class Generator:
         outs = {}  # run -> its packed rows, filled batch by batch
         copies = _HostCopies(self.device, (self.batch, self.grid.packed_size))
 
-        def finish(r, b, e, copy):  # batch [b, e) of run r: its rows on the host; the run when whole
+        def finish(pieces, copy):  # a batch's rows on the host; the runs it completes
             with self._stage("rows to the host"):
-                copies.take(copy, outs[r][b:e])
+                copies.take(copy, [outs[r][b:e] for r, b, e in pieces])
             if progress is not None:
-                progress(e - b)
-            return (*pairs.pop(r), outs.pop(r)) if e == runs[r][1] else None
+                progress(sum(e - b for _, b, e in pieces))
+            return [(*pairs.pop(r), outs.pop(r)) for r, _, e in pieces if e == runs[r][1]]
 
         with ThreadPoolExecutor(1, thread_name_prefix="poses") as pool, contextlib.closing(copies):
-            upcoming, last = pool.submit(prepare, spans[0]), None
-            for i, (r, b, e) in enumerate(spans):
+            upcoming, last = pool.submit(prepare, batches[0]), None
+            for i, pieces in enumerate(batches):
                 with self._stage("the poses"):
                     P, pad, ready = upcoming.result()
-                    if i + 1 < len(spans):
-                        upcoming = pool.submit(prepare, spans[i + 1])
+                    if i + 1 < len(batches):
+                        upcoming = pool.submit(prepare, batches[i + 1])
                     if ready is not None:
                         ready.synchronize()  # this batch's poses only: the next one's FK goes on
-                if b == 0:
-                    outs[r] = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
+                for r, b, _ in pieces:
+                    if b == 0:
+                        outs[r] = np.empty((runs[r][1], self.grid.packed_size), np.uint8)
                 with self._stage("the kernels' launches"):
                     occ = swept_occupancy(self.meshes, P, self.grid, self.spec.semantics, pad=pad)
                     # the copy runs beside the next batch's kernels; it holds the poses until it is done
                     copy = copies.start(pack_bits(occ), keep=(P, pad))
                 del P, pad, occ
-                done = None if last is None else finish(*last)
-                last = (r, b, e, copy)
-                if done is not None:
-                    yield done
-            done = finish(*last)
-            if done is not None:
-                yield done
+                done = [] if last is None else finish(*last)
+                last = (pieces, copy)
+                yield from done
+            yield from finish(*last)
 
     @contextlib.contextmanager
     def _stage(self, name: str):
@@ -255,19 +255,40 @@ class _HostCopies:
         return packed, buffer, self.stream.record_event(), keep
 
     @staticmethod
-    def take(copy, out: np.ndarray) -> None:
-        """The copied rows into ``out`` (host rows of ``packed``'s shape)."""
+    def take(copy, outs) -> None:
+        """The copied rows into ``outs``: host arrays whose rows, one after another, are ``packed``'s."""
         packed, buffer, event, _ = copy
         if event is None:
-            out[...] = packed.numpy()
-            return
-        wp.synchronize_event(event)
-        out[...] = buffer.numpy()[:packed.size].reshape(packed.shape)
+            rows = packed.numpy()
+        else:
+            wp.synchronize_event(event)
+            rows = buffer.numpy()[:packed.size].reshape(packed.shape)
+        at = 0
+        for out in outs:
+            out[...] = rows[at:at + len(out)]
+            at += len(out)
 
     def close(self) -> None:
         """Waits for a copy still running (a stopped run), before its buffer goes."""
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
+
+
+def _batches(runs, batch: int) -> list[list[tuple[int, int, int]]]:
+    """The rows of ``runs`` (``(start, count)``), in order, in batches of ``batch`` rows (the last
+    one shorter): each batch a list of pieces ``(run, b, e)``, rows ``b .. e-1`` of that run."""
+    out, cur, room = [], [], batch
+    for r, (_, n) in enumerate(runs):
+        b = 0
+        while b < n:
+            e = min(n, b + room)
+            cur.append((r, b, e))
+            room -= e - b
+            b = e
+            if room == 0:
+                out.append(cur)
+                cur, room = [], batch
+    return out + [cur] if cur else out
 
 
 # ``Generator.stages``: waiting for a batch's poses (sampled and FK'd ahead in a thread), launching its

@@ -136,17 +136,18 @@ def test_round_trip_matches_direct_computation(reference):
 def test_compute_runs_ahead_equals_compute(robot, device):
     """``compute_runs`` with the next batch's poses computed ahead (a thread; on CUDA a stream
     of its own) yields, run by run, what ``compute`` of each run gives: runs of several
-    batches, of one, and shorter than one; every batch reported to ``progress``; a
+    batches, of one, and shorter than one, the device's batches full across them (one holds
+    the end of a run and two whole ones); every batch reported to ``progress``; a
     ``progress`` that raises stops it (and the thread) at once."""
-    spec = BuildSpec(robot=robot, samples=40, steps=7)
+    spec = BuildSpec(robot=robot, samples=80, steps=7)
     gen = Generator(spec, device, batch=4)
     gen.ahead = True
-    runs = [(0, 10), (10, 4), (14, 3), (30, 9)]
+    runs = [(0, 10), (10, 4), (14, 3), (30, 9), (50, 1), (60, 1), (70, 2)]
     seen = []
     t0 = time.perf_counter()
     got = list(gen.compute_runs(runs, seen.append))
     took = time.perf_counter() - t0
-    assert seen == [4, 4, 2, 4, 3, 4, 4, 1]
+    assert seen == [4, 4, 4, 4, 4, 4, 4, 2]
     # its steps' seconds (factory -v build): each one taken, together within the call's
     assert list(gen.stages) == list(STAGES) and min(gen.stages.values()) > 0 and sum(gen.stages.values()) <= took
     plain = Generator(spec, device, batch=7)
