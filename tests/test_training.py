@@ -122,14 +122,15 @@ def test_bench_streams_a_whole_epoch(tiny_store, workers):
 
 def test_bench_train_rows_and_json(tiny_store, tmp_path):
     """factory bench --robot R --train STORE: the kernel rows and the training rows in one JSON
-    file; each data path's ratio is its rate over the step's, prediction rows in ms and pairs/s."""
+    file (with --compile, the compiled step's beside the op-by-op one); each data path's ratio is
+    its rate over the step's, prediction rows in ms and pairs/s."""
     import subprocess
     import sys
 
     out = tmp_path / "b.json"
     r = subprocess.run([sys.executable, "-m", "factory", "bench", "--robot", "planar", "--device", "cpu",
                         "--naive", "0", "--samples", "2", "--train", tiny_store, "--batch", "4",
-                        "--steps", "3", "--loader-workers", "0", "--json", str(out)],
+                        "--steps", "3", "--loader-workers", "0", "--compile", "eager", "--json", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     rows = json.loads(out.read_text())["rows"]
@@ -137,6 +138,9 @@ def test_bench_train_rows_and_json(tiny_store, tmp_path):
     step = rows[1]
     name = open_dataset(tiny_store).robot.name
     assert step["figure"] == f"training step, paper network, {name}, batch 4" and step["value"] > 0
+    ratio = rows[2]["value"] / step["value"]
+    assert rows[2]["figure"] == (f"training step, forward compiled (--compile eager), paper network, {name}, "
+                                 f"batch 4 ({ratio:.2f}x op by op)") and rows[2]["value"] > 0
     paths = [x for x in rows if "x_training" in x]
     assert [x["figure"].split(",")[0] for x in paths] == [
         "in-memory device split (shuffled", "Zarr stream", "Zarr stream"]
@@ -238,6 +242,51 @@ def test_graphed_training_steps_equal_eager_ones_cuda(tiny_store, tmp_path):
     more = {g: train(TrainConfig(out=str(tmp_path / str(g)), cuda_graph=g, resume=True, **{**base, "epochs": 5}))
             for g in (False, True)}
     assert more[True]["best_eval_loss"] == more[False]["best_eval_loss"]
+
+
+@pytest.mark.parametrize("model", ["paper", "implicit"])
+def test_compiled_training_forward_trains_as_op_by_op(tiny_store, tmp_path, model):
+    """--compile eager (torch.compile's tracing without its compiler; implicit breaks the trace
+    at Warp's launches): every epoch's losses and the last weights equal op by op's bit for bit,
+    the checkpoint is the plain module's (it loads into one); the setting is in the run's model
+    key, so a resume without it is refused; with --cuda-graph it is refused in one line."""
+    import csv
+
+    from training.trainer import CheckpointError
+
+    base = dict(dataset=tiny_store, epochs=2, lr=3e-3, in_memory="yes", model=model, **{**SMALL, "batch": 7},
+                **({"loss": "bce", "queries": 16} if model == "implicit" else {}))
+    from torch._dynamo.utils import counters
+
+    graphs = {}
+    for c in ("off", "eager"):
+        torch._dynamo.reset()
+        counters.clear()
+        train(TrainConfig(out=str(tmp_path / c), compile=c, **base))
+        graphs[c] = counters["stats"]["unique_graphs"]
+    assert graphs["off"] == 0 and graphs["eager"] >= 1  # the forward went through torch.compile, only when asked
+    logs = [[(r["train_loss"], r["eval_loss"]) for r in csv.DictReader(open(tmp_path / c / "log.csv"))]
+            for c in ("off", "eager")]
+    assert logs[0] == logs[1] and len(logs[0]) == 2
+    states = [load_checkpoint(tmp_path / c / "last.pt")["model_state"] for c in ("off", "eager")]
+    assert list(states[0]) == list(states[1]) and all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    with pytest.raises(CheckpointError, match="made with"):
+        train(TrainConfig(out=str(tmp_path / "eager"), resume=True, **{**base, "epochs": 3}))
+    with pytest.raises(ValueError, match="choose one"):
+        TrainConfig(dataset=tiny_store, compile="inductor", cuda_graph=True)
+
+
+def test_inductor_compiled_training_is_close_to_op_by_op(tiny_store, tmp_path):
+    """--compile (inductor, a compiled forward of fused kernels): the paper network's losses
+    within float32 rounding of op by op's, epoch by epoch."""
+    import csv
+
+    base = dict(dataset=tiny_store, epochs=2, lr=3e-3, in_memory="yes", **{**SMALL, "batch": 7})
+    for c in ("off", "inductor"):
+        train(TrainConfig(out=str(tmp_path / c), compile=c, **base))
+    logs = [[(float(r["train_loss"]), float(r["eval_loss"])) for r in csv.DictReader(open(tmp_path / c / "log.csv"))]
+            for c in ("off", "inductor")]
+    np.testing.assert_allclose(logs[1], logs[0], rtol=1e-4)
 
 
 def test_graphable_says_why_a_run_steps_op_by_op(tiny_store):

@@ -77,12 +77,13 @@ def _split_rate(path: str, device: str, batch: int) -> float:
 
 
 def training_rows(path: str, device: str = "auto", *, model: str = "paper", batch: int | None = None,
-                  workers: int = 4, steps: int = 200) -> list[dict]:
+                  workers: int = 4, steps: int = 200, compile: str = "off") -> list[dict]:
     """The training step's samples/s (``model`` trained by its recipe,
     :data:`training.compare.VARIANTS`; ``batch`` overrides the recipe's), each data path's (the
     in-memory device split where it fits; the Zarr stream with 0 and ``workers`` DataLoader
     workers, first and later epochs) and prediction (one pair's latency, batched pairs/s) on
-    ``path``'s robot and grid."""
+    ``path``'s robot and grid; with ``compile`` (a :data:`~training.options.COMPILERS` backend)
+    the step with its forward compiled beside the op-by-op one (its warm-up steps hold the compilation)."""
     device = resolve_device(device)
     ds = open_for_training(path)
     robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
@@ -97,6 +98,11 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
         graphed = step_rate(net, replace(cfg, cuda_graph=True), dof=dof, voxels=voxels, device=device, steps=steps)
         rows.append({"figure": f"training step from a CUDA graph (--cuda-graph), {model} network, {robot}, "
                                f"batch {batch} ({graphed / train:.2f}x op by op)", "value": graphed,
+                     "unit": "samples/s", **base})
+    if compile != "off":
+        compiled = step_rate(net, replace(cfg, compile=compile), dof=dof, voxels=voxels, device=device, steps=steps)
+        rows.append({"figure": f"training step, forward compiled (--compile {compile}), {model} network, {robot}, "
+                               f"batch {batch} ({compiled / train:.2f}x op by op)", "value": compiled,
                      "unit": "samples/s", **base})
     paths = []
     if DeviceSplit.fits(path, device):

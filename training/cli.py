@@ -25,7 +25,7 @@ def _cmd_train(a):
                       in_memory=a.in_memory, max_minutes=a.max_minutes,
                       pos_weight=a.pos_weight, hidden=a.hidden, save_every=a.save_every, resume=a.resume,
                       overwrite=a.overwrite, progress=not a.no_progress, tf32=not a.no_tf32, cuda_graph=a.cuda_graph,
-                      **{**recipe, **given, "model": model})
+                      compile=a.compile, **{**recipe, **given, "model": model})
     summary = train(cfg)
     if summary["rank"] == 0:
         print(json.dumps(summary, indent=2))
@@ -116,7 +116,7 @@ def register(sub) -> None:
 
 
 def _extend_bench(sub) -> None:
-    from .options import MODELS
+    from .options import COMPILERS, MODELS
 
     b = sub.choices.get("bench")
     if b is None:
@@ -134,6 +134,9 @@ def _extend_bench(sub) -> None:
                    help="with --train: DataLoader workers of the streamed path (default: 4)")
     g.add_argument("--steps", type=int, default=200,
                    help="with --train: training steps timed, after 10 warm-up steps (default: 200)")
+    g.add_argument("--compile", nargs="?", const="inductor", default="off", choices=COMPILERS,
+                   help="with --train: also the step with its forward through torch.compile "
+                        "(inductor unless named), beside the op-by-op one")
     kernels = b.get_default("func")
     b.set_defaults(func=lambda a: _cmd_bench(a, kernels))
 
@@ -151,7 +154,7 @@ def _cmd_bench(a, kernels) -> None:
     from .bench import training_rows, training_table
 
     rows = training_rows(a.train, (a.device or ["auto"])[0], model=a.model, batch=a.batch,
-                         workers=a.loader_workers, steps=a.steps)
+                         workers=a.loader_workers, steps=a.steps, compile=a.compile)
     print(training_table(rows))
     if a.json:  # beside the kernel rows this run wrote, if any
         earlier = json.loads(Path(a.json).read_text())["rows"] if a.robot else []
@@ -217,6 +220,8 @@ def _add_train(sub) -> None:
 
 def _add_device(t) -> None:
     """``factory train``'s options of where it runs and how fast."""
+    from .options import COMPILERS
+
     g = t.add_argument_group("device and speed")
     g.add_argument("--device", default="auto", help="auto, cpu or cuda[:N] (default: auto, a GPU if present)")
     g.add_argument("--workers", type=int, default=0, help="DataLoader workers when streaming (default: 0)")
@@ -229,6 +234,12 @@ def _add_device(t) -> None:
                         "each kernel's; the same arithmetic). Needs a constant learning rate and a model "
                         "that answers every voxel (not implicit); otherwise the steps run op by op and a "
                         "line says why")
+    g.add_argument("--compile", nargs="?", const="inductor", default="off", choices=COMPILERS,
+                   help="the training forward through torch.compile: inductor (the default of a bare "
+                        "--compile) fuses its kernels, a first step slower by the compilation and an "
+                        "arithmetic not op by op's, so a resume must match it; eager traces without "
+                        "compiling (op by op's arithmetic: a check of the tracing). Evaluation and "
+                        "prediction stay op by op")
 
 
 def _add_model_shape(t) -> None:

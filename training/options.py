@@ -17,6 +17,9 @@ LOSSES = ("mse", "bce", "bce_dice", "conservative")
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("constant", "cosine")
 AMPS = ("off", "bf16")
+#: torch.compile of the training forward: off, inductor (compiled kernels; its arithmetic is not op by op's, so
+#: a run's model key holds it), eager (traced, not compiled: op by op's arithmetic, to check the tracing)
+COMPILERS = ("off", "inductor", "eager")
 
 # The paper's network keeps the paper's recipe (MSE, Adam lr 1e-4, batch 100); fc is the paper's
 # widths with logits under a large-batch recipe (BCE, batch 1024, AdamW 1e-3 with a cosine to zero

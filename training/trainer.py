@@ -49,7 +49,7 @@ from .models import (
     KIN_POSES,
     build_model,
 )
-from .options import AMPS, LOSSES, OPTIMIZERS, SCHEDULES
+from .options import AMPS, COMPILERS, LOSSES, OPTIMIZERS, SCHEDULES
 
 __all__ = ["TrainConfig", "train", "load_checkpoint", "LOSSES", "CheckpointError", "bf16_native", "effective_amp",
            "recipe", "RECIPE_KEYS"]
@@ -64,7 +64,8 @@ EVAL_ROWS = 10_000
 # so runs made before them still resume.
 _LATER_KEYS = {"train_samples": None, "optimizer": "adam", "weight_decay": 0.0, "schedule": "constant",
                "warmup": 0, "decay_epochs": None, "amp": "off", "poses": None,
-               "boxes_per_link": None, "queries": None, "near_surface": None, "eval_rows": EVAL_ROWS}
+               "boxes_per_link": None, "queries": None, "near_surface": None, "eval_rows": EVAL_ROWS,
+               "compile": "off"}
 
 
 def _stored_key(key: dict) -> dict:
@@ -115,6 +116,7 @@ class TrainConfig:
     amp: str = "off"                # off | bf16: forward and loss under bfloat16 autocast
     tf32: bool = True               # CUDA: TF32 tensor-core matmuls and convolutions (False: strict FP32)
     cuda_graph: bool = False        # CUDA: each full-size step replayed from a CUDA graph (GraphedStep)
+    compile: str = "off"            # off | inductor | eager: the training forward through torch.compile (COMPILERS)
     resume: bool = False
     overwrite: bool = False         # replace a finished or partial run in ``out``
     progress: bool = True
@@ -151,9 +153,12 @@ class TrainConfig:
         if self.model != "paper" and self.loss == "mse":
             raise ValueError(f"--model {self.model} outputs logits; use --loss bce, bce_dice "
                              "or conservative")
-        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("amp", AMPS)):
+        for name, allowed in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES), ("amp", AMPS),
+                              ("compile", COMPILERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Expected --{name} one of {', '.join(allowed)}. Got {getattr(self, name)!r}")
+        if self.compile != "off" and self.cuda_graph:
+            raise ValueError("--compile and --cuda-graph: choose one (a compiled step is not captured)")
         if self.decay_epochs is not None and self.decay_epochs < 1:
             raise ValueError(f"Expected --decay-epochs >= 1. Got {self.decay_epochs}")
         if self.weight_decay < 0 or self.warmup < 0 or self.lr <= 0:
@@ -512,10 +517,12 @@ class EagerStep:
     def __init__(self, cfg: TrainConfig, net, opt):
         self.cfg, self.net, self.opt = cfg, net, opt
         self.device = next(net.parameters()).device
+        # compiled: the forward alone (the module keeps its parameters and state_dict; Warp's launches stay outside)
+        self.forward = net if cfg.compile == "off" else torch.compile(net, backend=cfg.compile)
 
     def __call__(self, x, y, rows, step: int) -> torch.Tensor:
         with _autocast(self.cfg, self.device):
-            loss = _loss(self.cfg, *_train_pair(self.cfg, self.net, x, y, rows, step))
+            loss = _loss(self.cfg, *_train_pair(self.cfg, self.forward, x, y, rows, step))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -564,9 +571,10 @@ class GraphedStep(EagerStep):
 
 def _stepper(cfg: TrainConfig, net, opt, device, world: int, *, main: bool):
     """The run's :class:`GraphedStep` where ``cuda_graph`` is asked for and :func:`graphable`
-    allows it, else None (op by op; where it was asked for, a line says why)."""
-    if not cfg.cuda_graph:
-        return None
+    allows it (where it does not, a line says why); an :class:`EagerStep` whose forward is
+    compiled where ``compile`` is asked for; else None (op by op)."""
+    if not cfg.cuda_graph:  # a compiled forward made once, for every epoch
+        return None if cfg.compile == "off" else EagerStep(cfg, net, opt)
     why = graphable(cfg, net, device, world)
     if why is None:
         return GraphedStep(cfg, net, opt)
