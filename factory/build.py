@@ -35,6 +35,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
 
+from .clock import adding_seconds
 from .distributed import broadcast, join, rank_device
 from .spec import BuildSpec, StoreRobot
 from .store import Dataset, StoreError, create_store, open_dataset, store_kind
@@ -590,13 +591,8 @@ class _Phases:
         now = time.perf_counter()
         self.spans[phase], self.t = now - self.t, now
 
-    @contextlib.contextmanager
     def waiting(self, what: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.waits[what] = self.waits.get(what, 0.0) + time.perf_counter() - t0
+        return adding_seconds(self.waits, what)
 
     def __str__(self) -> str:
         spans = ", ".join(f"{p} {s:.2f} s" for p, s in self.spans.items())

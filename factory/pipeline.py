@@ -21,6 +21,7 @@ import warp as wp
 from kernels import Chain, Grid, LinkMeshes, chain_poses, pack_bits, swept_occupancy
 from robots import Robot, UserRobot, chain_arrays, joint_values, link_poses, load_robot, sample_pairs
 
+from .clock import adding_seconds
 from .devices import resolve_device
 from .spec import GENERATOR, BuildSpec
 
@@ -214,13 +215,8 @@ class Generator:
                 yield from done
             yield from finish(*last)
 
-    @contextlib.contextmanager
     def _stage(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.stages[name] += time.perf_counter() - t0
+        return adding_seconds(self.stages, name)
 
     def _next_batch(self) -> int:
         if self.device != "cpu":
