@@ -196,6 +196,11 @@ def poses_rate(gen: Generator, samples: int) -> float:
     return samples / (time.perf_counter() - t0)
 
 
+#: the compute-alone figure of a larger end-to-end run is timed over this many samples (steady by then: a 10M
+#: run's time goes to the build it measures)
+COMPUTE_ALONE_SAMPLES = 1_000_000
+
+
 def compute_rate(gen: Generator, samples: int) -> float:
     """Samples/s of the build's compute alone: ``compute_runs`` (sampling, FK, kernels,
     packing, the copies to the host; with the next poses computed ahead where the generator
@@ -304,7 +309,8 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
             if end_to_end:  # the pipeline's rate, and its stages' beside the kernels'
                 fk = poses_rate(gen, n)
                 rows.append(_row(name, gen.device, n, fk, "poses alone (sampling and FK)"))
-                rows.append(_row(name, gen.device, end_to_end, compute_rate(gen, end_to_end),
+                alone = min(end_to_end, COMPUTE_ALONE_SAMPLES)
+                rows.append(_row(name, gen.device, alone, compute_rate(gen, alone),
                                  "compute alone (factory build without its writes)",
                                  stages={k: round(v, 3) for k, v in gen.stages.items()}))
                 log.debug("compute alone, its steps: %s", ", ".join(f"{k} {v:.2f} s" for k, v in gen.stages.items()))

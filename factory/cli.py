@@ -263,7 +263,8 @@ def _build_parser():
     b.add_argument("--end-to-end", type=int, default=0, metavar="N",
                    help="also build N samples with 'factory build' on each device and print the "
                         "pipeline rate beside the kernel rate, with its stages' own: the poses alone "
-                        "(sampling, FK), the compute without writes and one shard writer (0: skip)")
+                        "(sampling, FK), the compute without writes (over at most 1M samples) and one "
+                        "shard writer (0: skip)")
     b.add_argument("--cold-start", type=int, default=0, metavar="N",
                    help="also time 'factory build' of N samples as a new process on each device, over an "
                         "empty Warp kernel cache (a fresh machine's first build: every kernel compiled) "

@@ -695,6 +695,18 @@ def test_bench_offers_every_kernel_layout(capsys):
         _build_parser().parse_args(["bench", "--layout", "nope"])
 
 
+def test_bench_times_compute_alone_over_at_most_its_cap(monkeypatch):
+    """A large --end-to-end run times its compute-alone figure over COMPUTE_ALONE_SAMPLES (here 2 of
+    4), the build itself over all of them."""
+    import factory.bench as fb
+
+    monkeypatch.setattr(fb, "COMPUTE_ALONE_SAMPLES", 2)
+    rows = fb.bench(["kuka10"], ["cpu"], 2, naive=0, end_to_end=4)
+    compute = next(r for r in rows if r["figure"].startswith("compute alone"))
+    e2e = next(r for r in rows if r["figure"].startswith("end to end"))
+    assert (compute["samples"], e2e["samples"]) == (2, 4) and compute["value"] > 0
+
+
 def test_bench_json_hash_is_the_stores_and_renders_into_the_figures_page(tmp_path):
     """``factory bench --json`` records the sha256 of the packed samples it timed: the same
     bytes as samples 0..k of a store ``factory build`` writes (another code path), and with
