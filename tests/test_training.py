@@ -278,8 +278,16 @@ def test_compiled_training_forward_trains_as_op_by_op(tiny_store, tmp_path, mode
 
 def test_inductor_compiled_training_is_close_to_op_by_op(tiny_store, tmp_path):
     """--compile (inductor, a compiled forward of fused kernels): the paper network's losses
-    within float32 rounding of op by op's, epoch by epoch."""
+    within float32 rounding of op by op's, epoch by epoch; without the C++ compiler inductor calls
+    on the CPU, refused in one line before the run's folder exists."""
     import csv
+
+    from torch._inductor import config
+
+    with config.patch({"cpp.cxx": (None, "no-such-c++")}):
+        with pytest.raises(ValueError, match=r"needs a C\+\+ compiler \(no-such-c\+\+ not found"):
+            train(TrainConfig(dataset=tiny_store, out=str(tmp_path / "none"), compile="inductor", **SMALL))
+    assert not (tmp_path / "none").exists()
 
     base = dict(dataset=tiny_store, epochs=2, lr=3e-3, in_memory="yes", **{**SMALL, "batch": 7})
     for c in ("off", "inductor"):

@@ -22,7 +22,7 @@ from .data import DeviceSplit, StoreStream, open_for_training
 from .evaluate import _sync, prediction_timing
 from .models import build_model
 from .options import VARIANTS
-from .trainer import EagerStep, GraphedStep, TrainConfig, graphable, make_optimizer
+from .trainer import EagerStep, GraphedStep, TrainConfig, check_compiler, graphable, make_optimizer
 
 __all__ = ["stream_rates", "step_rate", "training_rows", "training_table"]
 
@@ -85,6 +85,7 @@ def training_rows(path: str, device: str = "auto", *, model: str = "paper", batc
     ``path``'s robot and grid; with ``compile`` (a :data:`~training.options.COMPILERS` backend)
     the step with its forward compiled beside the op-by-op one (its warm-up steps hold the compilation)."""
     device = resolve_device(device)
+    check_compiler(compile, device)
     ds = open_for_training(path)
     robot, dof, voxels = ds.robot.name, ds.robot.dof, int(np.prod(ds.grid_shape))
     net = build_model(model, dof, tuple(ds.grid_shape), spec=ds.spec).to(device)

@@ -569,6 +569,26 @@ class GraphedStep(EagerStep):
         self.loss = loss.detach()
 
 
+def check_compiler(compile: str, device) -> None:
+    """Refuses, in one line, ``--compile inductor`` where inductor cannot build its kernels: without
+    Triton on CUDA, without the C++ compiler it calls on the CPU."""
+    import importlib.util
+    import shutil
+
+    if compile != "inductor":
+        return
+    if torch.device(device).type == "cuda":
+        missing = None if importlib.util.find_spec("triton") else "Triton (torch's CUDA wheels bring it)"
+    else:
+        from torch._inductor import config
+
+        cxx = config.cpp.cxx[-1]
+        missing = None if shutil.which(cxx) else f"a C++ compiler ({cxx} not found; $CXX names another)"
+    if missing:
+        raise ValueError(f"--compile inductor needs {missing} on {device}: install it, or train with "
+                         "--compile eager or without --compile")
+
+
 def _stepper(cfg: TrainConfig, net, opt, device, world: int, *, main: bool):
     """The run's :class:`GraphedStep` where ``cuda_graph`` is asked for and :func:`graphable`
     allows it (where it does not, a line says why); an :class:`EagerStep` whose forward is
@@ -700,6 +720,7 @@ def train(cfg: TrainConfig) -> dict:
     from tqdm import tqdm
 
     rank, world, device = _setup_distributed(resolve_device(cfg.device))
+    check_compiler(cfg.compile, device)  # before the run's folder is made
     parts, st = _start(cfg, rank, device)
     model, opt, run = parts.model, parts.opt, parts.run
     net = model if world <= 1 else torch.nn.parallel.DistributedDataParallel(
