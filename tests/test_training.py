@@ -714,6 +714,23 @@ def test_report_regenerates_studies_and_combines_them(tiny_studies, tmp_path):
     assert (work / "reports" / "robots" / "report.md").read_text() == written[dirs[0]]
 
 
+def test_study_jobs_from_a_stdin_script_run_here_and_are_recorded_so(tmp_path):
+    """A study asked for ``--jobs 2`` by a script read from standard input (whose ``__main__`` a
+    spawned process cannot run again) runs its robots in this process, says so once, and records
+    each evaluation as alone on the card (``jobs`` 1: nothing to time again)."""
+    import subprocess
+    import sys
+
+    args = ["study", "resolution", "--samples", "10", "--steps", "3", "--epochs", "2", "--hidden", "16", "32",
+            "--device", "cpu", "--out", str(tmp_path / "s"), "--no-progress", "--jobs", "2", "--robot", "kuka10"]
+    script = f"import sys\nfrom factory.cli import main\nsys.exit(main({args!r}))\n"
+    r = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("the study's robots one at a time in this process, not 2 processes") == 1
+    assert json.loads((tmp_path / "s" / "kuka10" / "run.json").read_text())["jobs"] == 1
+    assert not (tmp_path / "s" / "kuka10" / "timing.json").exists()
+
+
 def test_study_jobs_and_settings_refusal(tmp_path):
     """Two robots at once (``--jobs 2``) give what one robot at a time gives; a rerun over the
     folder with other settings is refused in one line naming the difference, changing nothing; one

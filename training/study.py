@@ -225,13 +225,14 @@ def run_study(cfg: StudyConfig) -> dict:
     network at batch 100 leaves most of a GPU idle, but replayed from CUDA graphs one
     sawyer-sized training nearly fills it, and jobs sharing a card stretch the seconds each
     training reports (``--ours`` trains for those seconds)."""
-    cfg = replace(cfg, device=resolve_device(cfg.device))
+    # jobs that spawn cannot start run one at a time here, and their records say so (jobs 1)
+    cfg = replace(cfg, device=resolve_device(cfg.device), jobs=spawnable(cfg.jobs, "the study's robots one at a time"))
     cfg = replace(cfg, recipes=_check_settings(cfg))
     names = list(cfg.robots or STUDIES[cfg.study])
     (cfg.root / "data").mkdir(parents=True, exist_ok=True)
     # each robot of the folder evaluated earlier beside other jobs (asked for now or not), while the card is idle
     time_alone(cfg, list(dict.fromkeys([*STUDIES[cfg.study], *names])))
-    if spawnable(cfg.jobs, "the study's robots one at a time") == 1:
+    if cfg.jobs == 1:
         for name in names:
             run_robot(cfg, name)
     else:
