@@ -27,6 +27,7 @@ import warp as wp
 from kernels import pack_bits, swept_occupancy
 
 from .build import default_writers, require_spawnable
+from .clock import seconds_text
 from .devices import card, resolve_device
 from .figures import format_value, markdown_table, write_figures
 from .pipeline import Generator, robot_for
@@ -313,7 +314,7 @@ def bench(robots=None, devices=None, samples=None, *, naive: int = 2, out: str |
                 rows.append(_row(name, gen.device, alone, compute_rate(gen, alone),
                                  "compute alone (factory build without its writes)",
                                  stages={k: round(v, 3) for k, v in gen.stages.items()}))
-                log.debug("compute alone, its steps: %s", ", ".join(f"{k} {v:.2f} s" for k, v in gen.stages.items()))
+                log.debug("compute alone, its steps: %s", seconds_text(gen.stages))
                 written = written or write_rate(name, packed)  # the host's: the same for every device
                 (one, timed), writers = written, default_writers(gen.device)
                 rows.append(_row(name, "cpu", timed, one, "shard writes of one writer", writers=writers))

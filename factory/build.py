@@ -35,7 +35,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
 
-from .clock import adding_seconds
+from .clock import adding_seconds, seconds_text
 from .distributed import broadcast, join, rank_device
 from .spec import BuildSpec, StoreRobot
 from .store import Dataset, StoreError, create_store, open_dataset, store_kind
@@ -574,7 +574,7 @@ def _run_local(spec, ds, device, todo, bar, stop, *, writers: int, clock) -> int
             clock.mark("the last writes")
     log.debug("build of %d shards: %s", done, clock)
     if any(gen.stages.values()):
-        log.debug("the compute thread's steps: %s", ", ".join(f"{k} {v:.2f} s" for k, v in gen.stages.items()))
+        log.debug("the compute thread's steps: %s", seconds_text(gen.stages))
     return done
 
 
@@ -595,9 +595,8 @@ class _Phases:
         return adding_seconds(self.waits, what)
 
     def __str__(self) -> str:
-        spans = ", ".join(f"{p} {s:.2f} s" for p, s in self.spans.items())
         waits = "".join(f"; waited {s:.2f} s for {w}" for w, s in self.waits.items())
-        return f"{spans}; the compute thread busy {self.busy:.2f} s{waits}"
+        return f"{seconds_text(self.spans)}; the compute thread busy {self.busy:.2f} s{waits}"
 
 
 def _ahead(items, depth: int = 2):

@@ -14,3 +14,8 @@ def adding_seconds(totals: dict, key: str):
         yield
     finally:
         totals[key] = totals.get(key, 0.0) + time.perf_counter() - t0
+
+
+def seconds_text(totals: dict) -> str:
+    """``"a 1.23 s, b 0.45 s"``: each name with its seconds, in order."""
+    return ", ".join(f"{k} {v:.2f} s" for k, v in totals.items())
